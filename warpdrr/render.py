@@ -1,0 +1,290 @@
+"""The one public renderer: ``render(volume, pose, geometry)``.
+
+Two backends compute the same function (same rays, same sample lattice, same trilinear interpolant):
+
+* ``"warp"`` (default): the Warp kernels in ``warpdrr/kernels``, bridged to torch autograd by
+  ``_WarpDRR``. Fast, first derivatives only (Warp has no double backward).
+* ``"torch"``: :func:`render_reference`, plain torch ops, differentiable to any order; the tests use it
+  to cross-check the kernels, and learned similarities that need a second derivative of the image
+  with respect to the pose use it for that path. Much slower and memory-hungry.
+
+The two agree to float32 rounding (about 1e-5 relative on pelvis DRRs; see tests/test_render.py).
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+from . import kernels
+from .geometry import Geometry, Volume, check_pose, pose_to_rt
+
+__all__ = ["render", "render_reference", "ray_directions"]
+
+# Occupancy cells of this many voxels per side for empty-space skipping (measured: bench/drr_speed.py).
+DEFAULT_CELL = 8
+_CUDA_BLOCK = 256
+
+_wp_initialised = False
+
+
+def _warp_device(device: torch.device) -> str:
+    global _wp_initialised
+    if not _wp_initialised:
+        wp.init()
+        _wp_initialised = True
+    if device.type == "cpu":
+        return "cpu"
+    if device.type == "cuda":
+        return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
+    raise ValueError(f"render supports 'cpu' and 'cuda' devices, got {device}")
+
+
+class _Launcher:
+    """Launches kernels on torch's current stream for ``device`` and wraps torch tensors as Warp
+    arrays that share memory (no copies)."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.wp_device = _warp_device(device)
+
+    def __enter__(self):
+        self._scope = (
+            wp.ScopedStream(wp.stream_from_torch(self.device)) if self.device.type == "cuda" else wp.ScopedDevice("cpu")
+        )
+        self._scope.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._scope.__exit__(*exc)
+
+    @staticmethod
+    def array(t: torch.Tensor, dtype=None):
+        return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+    def launch(self, kernel, dim, inputs, block_dim=None):
+        if block_dim is None:
+            wp.launch(kernel, dim=dim, inputs=inputs, device=self.wp_device)
+        else:
+            wp.launch_tiled(kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device)
+
+
+def _kernel_args(values, occupancy, cell, skip_empty, spacing_xyz, rotations, translations, geometry, launcher):
+    a = launcher.array
+    return [
+        a(values),
+        a(occupancy),
+        float(cell),
+        int(skip_empty),
+        wp.vec3(*spacing_xyz),
+        a(rotations, wp.mat33),
+        a(translations, wp.vec3),
+        float(geometry.sid),
+        float(geometry.sdd),
+        float(geometry.pixel_size),
+        float(geometry.step),
+    ]
+
+
+class _WarpDRR(torch.autograd.Function):
+    """Image (B, H, W) from values, R (B, 3, 3), t (B, 3). Backward: hand-written Warp adjoints."""
+
+    @staticmethod
+    def forward(ctx, values, rotations, translations, occupancy, spacing, geometry, cell, skip_empty):
+        device = values.device
+        dtype = rotations.dtype
+        values_c = values.detach().contiguous()
+        rot32 = rotations.detach().to(torch.float32).contiguous()
+        trans32 = translations.detach().to(torch.float32).contiguous()
+        spacing_xyz = (spacing[2], spacing[1], spacing[0])
+        batch = rot32.shape[0]
+        image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
+        with _Launcher(device) as launcher:
+            args = _kernel_args(values_c, occupancy, cell, skip_empty, spacing_xyz, rot32, trans32, geometry, launcher)
+            launcher.launch(kernels.drr_forward, (batch, geometry.height, geometry.width), args + [launcher.array(image)])
+        ctx.save_for_backward(values_c, rot32, trans32, occupancy)
+        ctx.settings = (spacing_xyz, geometry, cell, skip_empty, dtype)
+        return image
+
+    @staticmethod
+    def backward(ctx, grad_image):
+        values_c, rot32, trans32, occupancy = ctx.saved_tensors
+        spacing_xyz, geometry, cell, skip_empty, dtype = ctx.settings
+        device = values_c.device
+        # A fresh contiguous float32 copy: the kernels only read it, and no buffer outlives the call.
+        grad_image = grad_image.detach().to(torch.float32).contiguous().clone()
+        batch, height, width = grad_image.shape
+        grad_values = grad_rot = grad_trans = None
+        with _Launcher(device) as launcher:
+            if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+                block = _CUDA_BLOCK if device.type == "cuda" else 1
+                blocks = (height * width + block - 1) // block
+                partials = torch.zeros((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
+                args = _kernel_args(
+                    values_c, occupancy, cell, skip_empty, spacing_xyz, rot32, trans32, geometry, launcher
+                )
+                launcher.launch(
+                    kernels.drr_pose_adjoint,
+                    (batch, blocks),
+                    args + [launcher.array(grad_image), launcher.array(partials)],
+                    block_dim=block,
+                )
+                # Deterministic: a fixed-order sum over blocks, no float atomics.
+                per_pose = partials.sum(1)
+                grad_rot = per_pose[:, :9].reshape(batch, 3, 3).to(dtype)
+                grad_trans = per_pose[:, 9:].to(dtype)
+            if ctx.needs_input_grad[0]:
+                grad_values = torch.zeros_like(values_c)
+                a = launcher.array
+                launcher.launch(
+                    kernels.drr_volume_adjoint,
+                    (batch, height, width),
+                    [
+                        a(values_c),
+                        wp.vec3(*spacing_xyz),
+                        a(rot32, wp.mat33),
+                        a(trans32, wp.vec3),
+                        float(geometry.sid),
+                        float(geometry.sdd),
+                        float(geometry.pixel_size),
+                        float(geometry.step),
+                        a(grad_image),
+                        a(grad_values),
+                    ],
+                )
+        return grad_values, grad_rot, grad_trans, None, None, None, None, None
+
+
+def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> None:
+    if not isinstance(volume, Volume):
+        raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
+    if not isinstance(geometry, Geometry):
+        raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
+    check_pose(pose)
+    if pose.device != volume.device:
+        raise ValueError(
+            f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)"
+        )
+
+
+def render(
+    volume: Volume,
+    pose: torch.Tensor,
+    geometry: Geometry,
+    *,
+    backend: str = "warp",
+    skip_empty: bool = True,
+    cell: int = DEFAULT_CELL,
+) -> torch.Tensor:
+    """Render DRRs of ``volume`` at ``pose`` under ``geometry``.
+
+    Args:
+        volume: attenuation per mm on a voxel grid (see :class:`warpdrr.Volume` for its frame).
+        pose: (B, 6) tensor (rx, ry, rz in degrees; tx, ty, tz in mm) mapping volume coordinates into
+            the camera frame, ``p_cam = R p_vol + t``, ``R = Rx(rx) Ry(ry) Rz(rz)``. The device of
+            ``pose`` picks the device ("cpu" or "cuda"); the volume must already be there.
+        geometry: the C-arm (see :class:`warpdrr.Geometry`).
+        backend: ``"warp"`` (fast kernels) or ``"torch"`` (reference, twice differentiable).
+        skip_empty: skip occupancy cells whose voxels are all zero (exact; warp backend only, and
+            only when the volume's values do not require grad).
+        cell: occupancy cell size in voxels.
+
+    Returns:
+        (B, H, W) float32 line integrals sum(mu * step) (dimensionless), row 0 at the detector's
+        -y edge. Differentiable with respect to ``pose`` and to ``volume.values`` if it requires grad.
+        Poses in a batch are independent: each image depends only on its own pose.
+    """
+    _check_inputs(volume, pose, geometry)
+    if backend == "torch":
+        return render_reference(volume, pose, geometry)
+    if backend != "warp":
+        raise ValueError(f"unknown backend {backend!r}: choose 'warp' or 'torch'")
+    if not isinstance(cell, int) or cell < 1:
+        raise ValueError(f"cell must be a positive number of voxels, got {cell!r}")
+    rotations, translations = pose_to_rt(pose)
+    skip = bool(skip_empty) and not volume.values.requires_grad
+    occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
+    return _WarpDRR.apply(volume.values, rotations, translations, occupancy, volume.spacing, geometry, cell, skip)
+
+
+def ray_directions(geometry: Geometry, dtype=torch.float32, device=None) -> torch.Tensor:
+    """(H, W, 3) unit vectors in the camera frame from the source to each pixel centre."""
+    j = torch.arange(geometry.width, dtype=dtype, device=device)
+    i = torch.arange(geometry.height, dtype=dtype, device=device)
+    x = (j - (geometry.width - 1) / 2) * geometry.pixel_size
+    y = (i - (geometry.height - 1) / 2) * geometry.pixel_size
+    yy, xx = torch.meshgrid(y, x, indexing="ij")
+    d = torch.stack([xx, yy, torch.full_like(xx, geometry.sdd)], -1)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def _trilinear_reference(values: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Trilinear interpolation with zero padding at continuous indices u (..., 3) = (x, y, z)."""
+    D, H, W = values.shape
+    base = torch.floor(u.detach())
+    frac = u - base
+    base = base.long()
+    flat = values.reshape(-1)
+    total = 0
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                ix, iy, iz = base[..., 0] + dx, base[..., 1] + dy, base[..., 2] + dz
+                inside = (ix >= 0) & (iy >= 0) & (iz >= 0) & (ix < W) & (iy < H) & (iz < D)
+                index = (iz.clamp(0, D - 1) * H + iy.clamp(0, H - 1)) * W + ix.clamp(0, W - 1)
+                v = flat[index] * inside
+                wx = frac[..., 0] if dx else 1 - frac[..., 0]
+                wy = frac[..., 1] if dy else 1 - frac[..., 1]
+                wz = frac[..., 2] if dz else 1 - frac[..., 2]
+                total = total + v * wx * wy * wz
+    return total
+
+
+def render_reference(volume: Volume, pose: torch.Tensor, geometry: Geometry, max_samples: int = 2**24) -> torch.Tensor:
+    """Pure-torch DRR with exactly the kernels' ray model; differentiable to any order.
+
+    Computes in ``pose.dtype`` (float64 poses give a float64 image from the float32 volume values cast
+    up). ``max_samples`` bounds the samples evaluated at once (memory), by splitting the batch.
+    """
+    _check_inputs(volume, pose, geometry)
+    dtype = pose.dtype
+    values = volume.values.to(dtype)
+    D, H, W = volume.shape
+    spacing_xyz = torch.tensor(volume.spacing[::-1], dtype=dtype, device=pose.device)
+    grid = torch.tensor([W, H, D], dtype=dtype, device=pose.device)
+    centre = (grid - 1) / 2
+    directions = ray_directions(geometry, dtype, pose.device)  # (h, w, 3)
+    source = torch.tensor([0.0, 0.0, -geometry.sid], dtype=dtype, device=pose.device)
+    rotations, translations = pose_to_rt(pose)
+    images = []
+    rays = geometry.height * geometry.width
+    for b in range(pose.shape[0]):
+        R, t = rotations[b], translations[b]
+        u0 = (R.T @ (source - t)) / spacing_xyz + centre  # (3,)
+        du = (directions @ R) / spacing_xyz  # (h, w, 3): R^T d per ray
+        with torch.no_grad():
+            safe = torch.where(du.abs() > 1e-12, du, torch.full_like(du, 1e-12))
+            s0, s1 = (-1 - u0) / safe, (grid - u0) / safe
+            near = torch.minimum(s0, s1).amax(-1)
+            far = torch.maximum(s0, s1).amin(-1)
+            k_first = torch.ceil(near / geometry.step - 0.5)
+            k_last = torch.floor(far / geometry.step - 0.5)
+            count = (k_last - k_first + 1).clamp_min(0)
+            n = int(count.max().item()) if rays else 0
+        if n == 0:
+            images.append(torch.zeros((geometry.height, geometry.width), dtype=dtype, device=pose.device))
+            continue
+        chunk = max(1, max_samples // n)
+        flat_du = du.reshape(-1, 3)
+        flat_k, flat_count = k_first.reshape(-1), count.reshape(-1)
+        pieces = []
+        for start in range(0, rays, chunk):
+            sl = slice(start, start + chunk)
+            offsets = torch.arange(n, dtype=dtype, device=pose.device)
+            s = (flat_k[sl, None] + offsets + 0.5) * geometry.step  # (r, n)
+            valid = offsets < flat_count[sl, None]
+            u = u0 + s[..., None] * flat_du[sl, None, :]
+            mu = _trilinear_reference(values, u) * valid
+            pieces.append(mu.sum(-1) * geometry.step)
+        images.append(torch.cat(pieces).reshape(geometry.height, geometry.width))
+    return torch.stack(images)
