@@ -160,11 +160,11 @@ def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> Non
         raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
     if not isinstance(geometry, Geometry):
         raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
-    check_pose(pose)
-    if pose.device != volume.device:
+    if isinstance(pose, torch.Tensor) and pose.device != volume.device:
         raise ValueError(
             f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)"
         )
+    check_pose(pose)
 
 
 def render(

@@ -1,0 +1,122 @@
+import math
+
+import pytest
+import torch
+
+import warpdrr as wd
+
+
+def test_presets_match_notes():
+    paper = wd.Geometry.paper()
+    assert (paper.sdd, paper.sid, paper.height, paper.width, paper.pixel_size) == (1020, 800, 128, 128, 2.176)
+    code = wd.Geometry.prost_code()
+    assert (code.sdd, code.sid, code.height, code.width, code.pixel_size) == (1020, 620, 128, 128, 2.92)
+    assert code.step == 1.75
+
+
+def test_with_detector_keeps_field_of_view():
+    g = wd.Geometry.paper().with_detector(37, 64)
+    assert (g.height, g.width) == (37, 64)
+    assert g.width * g.pixel_size <= 128 * 2.176 + 1e-9
+    assert g.pixel_size == pytest.approx(2.176 * 128 / 64)
+
+
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"sdd": -1.0}, "sdd"),
+        ({"sid": float("nan")}, "sid"),
+        ({"height": 0}, "height"),
+        ({"width": 12.5}, "width"),
+        ({"step": 0.0}, "step"),
+        ({"sid": 1200.0}, "smaller than sdd"),
+    ],
+)
+def test_geometry_rejects_bad_values(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        wd.Geometry(**kwargs)
+
+
+def test_geometry_dict_round_trip():
+    g = wd.Geometry.prost_code()
+    assert wd.Geometry.from_dict(g.to_dict()) == g
+
+
+def test_euler_convention_is_rx_ry_rz():
+    angles = torch.tensor([30.0, -20.0, 50.0], dtype=torch.float64)
+    a = torch.deg2rad(angles)
+    rx = torch.tensor([[1, 0, 0], [0, math.cos(a[0]), -math.sin(a[0])], [0, math.sin(a[0]), math.cos(a[0])]])
+    ry = torch.tensor([[math.cos(a[1]), 0, math.sin(a[1])], [0, 1, 0], [-math.sin(a[1]), 0, math.cos(a[1])]])
+    rz = torch.tensor([[math.cos(a[2]), -math.sin(a[2]), 0], [math.sin(a[2]), math.cos(a[2]), 0], [0, 0, 1]])
+    expected = (rx @ ry @ rz).to(torch.float64)
+    assert torch.allclose(wd.euler_to_matrix(angles), expected, atol=1e-12)
+
+
+def test_euler_round_trip():
+    g = torch.Generator().manual_seed(0)
+    angles = (torch.rand(200, 3, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor([179.0, 89.0, 179.0])
+    back = wd.matrix_to_euler(wd.euler_to_matrix(angles))
+    assert torch.allclose(back, angles, atol=1e-8)
+
+
+def test_axis_angle_round_trip_and_small_angles():
+    g = torch.Generator().manual_seed(1)
+    v = torch.randn(300, 3, generator=g, dtype=torch.float64)
+    v = v / v.norm(dim=-1, keepdim=True) * torch.rand(300, 1, generator=g, dtype=torch.float64) * 3.1
+    R = wd.axis_angle_to_matrix(v)
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-12)
+    assert torch.allclose(wd.matrix_to_axis_angle(R), v, atol=1e-7)
+    tiny = torch.tensor([[1e-9, -2e-9, 3e-9]], dtype=torch.float64, requires_grad=True)
+    wd.axis_angle_to_matrix(tiny).sum().backward()
+    assert torch.isfinite(tiny.grad).all()
+
+
+def test_axis_angle_near_pi():
+    v = torch.tensor([[0.0, math.pi - 1e-9, 0.0], [math.pi / math.sqrt(2), -math.pi / math.sqrt(2), 0.0]], dtype=torch.float64)
+    back = wd.matrix_to_axis_angle(wd.axis_angle_to_matrix(v))
+    # At pi, v and -v are the same rotation.
+    assert torch.allclose(wd.axis_angle_to_matrix(back), wd.axis_angle_to_matrix(v), atol=1e-7)
+
+
+def test_sample_poses_ranges_and_errors():
+    g = torch.Generator().manual_seed(0)
+    p = wd.sample_poses(5000, "extended", g)
+    assert p.shape == (5000, 6)
+    assert p[:, :3].abs().max() <= 45 and p[:, 3:].abs().max() <= 50
+    assert p[:, :3].abs().max() > 44 and p[:, 3:].abs().max() > 49
+    q = wd.sample_poses(10, "gao", torch.Generator().manual_seed(3))
+    assert torch.equal(q, wd.sample_poses(10, "gao", torch.Generator().manual_seed(3)))
+    with pytest.raises(ValueError, match="unknown pose range"):
+        wd.sample_poses(3, "huge")
+    with pytest.raises(ValueError, match="positive integer"):
+        wd.sample_poses(0)
+
+
+def test_volume_validation():
+    with pytest.raises(ValueError, match="empty"):
+        wd.Volume(torch.zeros(0, 4, 4), (1, 1, 1))
+    with pytest.raises(ValueError, match=r"\(D, H, W\)"):
+        wd.Volume(torch.zeros(4, 4), (1, 1, 1))
+    with pytest.raises(TypeError, match="float32"):
+        wd.Volume(torch.zeros(4, 4, 4, dtype=torch.float64), (1, 1, 1))
+    with pytest.raises(ValueError, match="NaN"):
+        wd.Volume(torch.full((2, 2, 2), float("nan")), (1, 1, 1))
+    with pytest.raises(ValueError, match="spacing"):
+        wd.Volume(torch.zeros(2, 2, 2), (1, 0, 1))
+    v = wd.Volume(torch.zeros(3, 4, 5).numpy(), (1.0, 2.0, 3.0))
+    assert v.shape == (3, 4, 5) and v.extent == (3.0, 8.0, 15.0)
+
+
+def test_occupancy_marks_cells_that_touch_non_zero_voxels():
+    values = torch.zeros(20, 20, 20)
+    values[9, 3, 15] = 1.0
+    occ = wd.Volume(values, (1, 1, 1)).occupancy(4)
+    assert occ.shape == (6, 6, 6)
+    # Continuous index u touches voxel n when u in (n - 1, n + 1): cells holding (u + 1) / 4 in (n/4, (n+2)/4).
+    expected = torch.zeros(6, 6, 6, dtype=torch.uint8)
+    for cz in range(6):
+        for cy in range(6):
+            for cx in range(6):
+                near = all(c * 4 < n + 2 and (c + 1) * 4 > n for c, n in ((cz, 9), (cy, 3), (cx, 15)))
+                expected[cz, cy, cx] = near
+    assert torch.equal(occ, expected)

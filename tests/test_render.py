@@ -1,0 +1,307 @@
+"""The renderer: Warp kernels against the torch reference, finite differences and pinhole geometry.
+
+Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the GPU machine).
+"""
+
+import pytest
+import torch
+
+import warpdrr as wd
+
+# A small detector and volume so that all of this runs in seconds on one CPU core.
+GEOMETRY = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5)
+
+
+def blob_volume(device="cpu", seed=0, shape=(20, 18, 22), spacing=(2.0, 2.5, 1.8)):
+    """A smooth random blob surrounded by air: interior gradients everywhere, empty cells around it.
+
+    Smoothed like real anatomy is against its voxels, so finite differences of float32 images see a
+    smooth function and not only the kinks of trilinear interpolation.
+    """
+    g = torch.Generator().manual_seed(seed)
+    values = torch.zeros(shape)
+    core = torch.rand((1, 1, shape[0] - 8, shape[1] - 6, shape[2] - 8), generator=g) * 0.1
+    core = torch.nn.functional.avg_pool3d(core, 3, stride=1, padding=1, count_include_pad=False)[0, 0]
+    values[4:-4, 3:-3, 4:-4] = core
+    return wd.Volume(values.to(device), spacing)
+
+
+def random_poses(n, seed, dtype=torch.float64, device="cpu"):
+    g = torch.Generator().manual_seed(seed)
+    half = torch.tensor([15.0, 15.0, 15.0, 10.0, 10.0, 30.0], dtype=dtype)
+    return ((torch.rand((n, 6), generator=g, dtype=dtype) * 2 - 1) * half).to(device)
+
+
+def test_warp_image_equals_reference(device):
+    volume = blob_volume(device)
+    pose = random_poses(3, seed=1, device=device)
+    image = wd.render(volume, pose, GEOMETRY)
+    reference = wd.render_reference(volume, pose, GEOMETRY)
+    assert image.shape == (3, GEOMETRY.height, GEOMETRY.width) and image.dtype == torch.float32
+    assert image.max() > 0.1
+    torch.testing.assert_close(image.double(), reference, rtol=1e-4, atol=1e-5)
+
+
+def test_empty_space_skipping_is_exact(device):
+    volume = blob_volume(device)
+    pose = random_poses(3, seed=2, device=device).requires_grad_(True)
+    weights = torch.randn(3, GEOMETRY.height, GEOMETRY.width, device=device)
+    grads = []
+    images = []
+    for skip, cell in ((False, 8), (True, 2), (True, 5), (True, 8)):
+        image = wd.render(volume, pose, GEOMETRY, skip_empty=skip, cell=cell)
+        (grad,) = torch.autograd.grad((image * weights).sum(), pose)
+        images.append(image)
+        grads.append(grad)
+    for image, grad in zip(images[1:], grads[1:]):
+        torch.testing.assert_close(image, images[0], rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(grad, grads[0], rtol=1e-5, atol=1e-6)
+
+
+def test_pose_gradient_matches_reference_autograd(device):
+    volume = blob_volume(device)
+    pose = random_poses(4, seed=3, device=device).requires_grad_(True)
+    weights = torch.randn(4, GEOMETRY.height, GEOMETRY.width, dtype=torch.float64, device=device)
+    (warp_grad,) = torch.autograd.grad((wd.render(volume, pose, GEOMETRY) * weights).sum(), pose)
+    (ref_grad,) = torch.autograd.grad((wd.render_reference(volume, pose, GEOMETRY) * weights).sum(), pose)
+    torch.testing.assert_close(warp_grad, ref_grad, rtol=2e-4, atol=2e-4 * ref_grad.abs().max().item())
+
+
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_pose_gradient_matches_central_differences(seed):
+    """float64 central differences of the (identical) reference function, per parameter."""
+    volume = blob_volume()
+    pose = random_poses(1, seed=seed)
+    weights = torch.randn(1, GEOMETRY.height, GEOMETRY.width, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+
+    def loss(p):
+        return (wd.render_reference(volume, p, GEOMETRY) * weights).sum()
+
+    p = pose.clone().requires_grad_(True)
+    (warp_grad,) = torch.autograd.grad((wd.render(volume, p, GEOMETRY) * weights).sum(), p)
+    eps = 1e-4
+    fd = torch.zeros(6, dtype=torch.float64)
+    for k in range(6):
+        step = torch.zeros_like(pose)
+        step[0, k] = eps
+        fd[k] = (loss(pose + step) - loss(pose - step)) / (2 * eps)
+    torch.testing.assert_close(warp_grad[0], fd, rtol=2e-3, atol=2e-3 * fd.abs().max().item())
+
+
+def test_pose_gradient_matches_warp_finite_differences():
+    """The kernels' own float32 image, differenced with a step large against float32 rounding."""
+    volume = blob_volume()
+    pose = random_poses(2, seed=7)
+    weights = torch.randn(2, GEOMETRY.height, GEOMETRY.width, dtype=torch.float64, generator=torch.Generator().manual_seed(7))
+    p = pose.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad((wd.render(volume, p, GEOMETRY) * weights).sum(), p)
+    eps = 0.02
+    fd = torch.zeros_like(pose)
+    for k in range(6):
+        step = torch.zeros_like(pose)
+        step[:, k] = eps
+        plus = (wd.render(volume, pose + step, GEOMETRY).double() * weights).sum((1, 2))
+        minus = (wd.render(volume, pose - step, GEOMETRY).double() * weights).sum((1, 2))
+        fd[:, k] = (plus - minus) / (2 * eps)
+    torch.testing.assert_close(grad, fd, rtol=2e-2, atol=2e-2 * fd.abs().max().item())
+
+
+def test_volume_gradient(device):
+    volume = blob_volume(device)
+    values = volume.values.clone().requires_grad_(True)
+    pose = random_poses(2, seed=8, device=device)
+    weights = torch.randn(2, GEOMETRY.height, GEOMETRY.width, device=device)
+    (warp_grad,) = torch.autograd.grad((wd.render(wd.Volume(values, volume.spacing), pose, GEOMETRY) * weights).sum(), values)
+    ref_values = volume.values.clone().requires_grad_(True)
+    ref = wd.render_reference(wd.Volume(ref_values, volume.spacing), pose, GEOMETRY)
+    (ref_grad,) = torch.autograd.grad((ref * weights.double()).sum(), ref_values)
+    assert warp_grad.abs().sum() > 0
+    # Voxels in the surrounding air get gradient too: skipping is off when values require grad.
+    assert warp_grad[0].abs().sum() > 0 or warp_grad[-1].abs().sum() > 0
+    torch.testing.assert_close(warp_grad, ref_grad.float(), rtol=1e-4, atol=1e-4 * ref_grad.abs().max().item())
+    # The image is linear in the values, so a central difference of any size is exact up to rounding.
+    flat = warp_grad.flatten()
+    for index in [int(flat.abs().argmax()), int(flat.abs().argmin()), 1234]:
+        bump = torch.zeros_like(volume.values).flatten()
+        bump[index] = 0.5
+        bump = bump.reshape(volume.shape)
+        plus = (wd.render_reference(wd.Volume(volume.values + bump, volume.spacing), pose, GEOMETRY) * weights.double()).sum()
+        minus = (wd.render_reference(wd.Volume(volume.values - bump, volume.spacing), pose, GEOMETRY) * weights.double()).sum()
+        assert float(flat[index]) == pytest.approx(float((plus - minus) / 1.0), rel=1e-3, abs=1e-4)
+
+
+def test_reference_is_twice_differentiable():
+    volume = blob_volume(shape=(12, 12, 12), spacing=(5.0, 5.0, 5.0))
+    g = wd.Geometry(sdd=1020.0, sid=800.0, height=5, width=4, pixel_size=10.0, step=4.0)
+    pose = random_poses(1, seed=9).requires_grad_(True)
+    image = wd.render_reference(volume, pose, g)
+    (grad,) = torch.autograd.grad(image.square().sum(), pose, create_graph=True)
+    (second,) = torch.autograd.grad(grad.square().sum(), pose)
+    assert torch.isfinite(second).all() and second.abs().sum() > 0
+
+
+def test_single_voxel_projects_onto_pinhole_pixel(device):
+    values = torch.zeros(41, 41, 41)
+    values[20 + 6, 20 - 5, 20 + 8] = 1.0  # volume point (x, y, z) = (8, -5, 6) * spacing
+    spacing = 2.0
+    volume = wd.Volume(values.to(device), (spacing,) * 3)
+    g = wd.Geometry(sdd=1020.0, sid=800.0, height=61, width=71, pixel_size=1.0, step=0.25)
+    pose = torch.tensor([[0.0, 0.0, 0.0, 7.0, -3.0, 20.0]], device=device)
+    image = wd.render(volume, pose, g)[0].cpu()
+    point = torch.tensor([8.0, -5.0, 6.0]) * spacing + pose[0, 3:].cpu()
+    scale = g.sdd / (g.sid + point[2])
+    col = point[0] * scale / g.pixel_size + (g.width - 1) / 2
+    row = point[1] * scale / g.pixel_size + (g.height - 1) / 2
+    peak = int(image.argmax())
+    assert (peak // g.width, peak % g.width) == (round(float(row)), round(float(col)))
+    # The intensity centroid lands on the predicted sub-pixel position.
+    rows, cols = torch.meshgrid(torch.arange(g.height), torch.arange(g.width), indexing="ij")
+    total = image.sum()
+    assert float((image * rows).sum() / total) == pytest.approx(float(row), abs=0.05)
+    assert float((image * cols).sum() / total) == pytest.approx(float(col), abs=0.05)
+
+
+def centroid_spread(image):
+    cols = torch.arange(image.shape[-1], dtype=torch.float64)
+    profile = image.double().sum(-2)
+    mean = (profile * cols).sum() / profile.sum()
+    return torch.sqrt((profile * (cols - mean) ** 2).sum() / profile.sum())
+
+
+def test_magnification_is_sdd_over_source_distance():
+    """Two points 60 mm apart at depth z appear sdd / (sid + z) * 60 mm apart on the detector.
+
+    Moving the object by +tz (towards the detector) therefore shrinks it, as in a real C-arm.
+    """
+    values = torch.zeros(9, 9, 81)
+    values[4, 4, 40 - 30] = 1.0
+    values[4, 4, 40 + 30] = 1.0
+    volume = wd.Volume(values, (1.0, 1.0, 1.0))
+    g = wd.Geometry(sdd=1020.0, sid=800.0, height=3, width=301, pixel_size=0.5, step=0.2)
+    spreads = []
+    for tz in (0.0, 100.0, -100.0):
+        image = wd.render(volume, torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, tz]]), g)[0]
+        spreads.append(float(centroid_spread(image)) * g.pixel_size)
+        assert spreads[-1] == pytest.approx(30.0 * g.sdd / (g.sid + tz), rel=2e-3)
+    assert spreads[1] < spreads[0] < spreads[2]
+    assert spreads[0] / 30.0 == pytest.approx(g.magnification, rel=2e-3)
+
+
+def test_identity_pose_is_parallel_projection_in_the_far_field():
+    volume = blob_volume()
+    D, H, W = volume.shape
+    s0, s1, s2 = volume.spacing
+    # A source very far away makes the rays parallel; pixels then sit on the voxel columns when
+    # pixel_size * sid / sdd equals the voxel size (square voxels in x, y are needed for that).
+    values = volume.values
+    square = wd.Volume(values, (s0, 2.0, 2.0))
+    sid = 1.0e6
+    g = wd.Geometry(sdd=sid + 10.0, sid=sid, height=H, width=W, pixel_size=2.0 * (sid + 10.0) / sid, step=0.05)
+    image = wd.render(square, torch.zeros(1, 6), g)[0]
+    torch.testing.assert_close(image, values.sum(0) * s0, rtol=2e-3, atol=2e-4)
+
+
+def test_batch_independence(device):
+    volume = blob_volume(device)
+    poses = random_poses(5, seed=10, dtype=torch.float32, device=device)
+    together = wd.render(volume, poses, GEOMETRY)
+    for b in range(5):
+        alone = wd.render(volume, poses[b : b + 1], GEOMETRY)
+        assert torch.equal(alone[0], together[b])
+    shuffled = wd.render(volume, poses.flip(0), GEOMETRY)
+    assert torch.equal(shuffled.flip(0), together)
+
+
+def test_pose_gradient_of_a_case_ignores_its_batch_mates(device):
+    volume = blob_volume(device)
+    poses = random_poses(4, seed=11, dtype=torch.float32, device=device).requires_grad_(True)
+    image = wd.render(volume, poses, GEOMETRY)
+    (grad_all,) = torch.autograd.grad(image.square().sum(), poses)
+    single = poses[2:3].detach().clone().requires_grad_(True)
+    (grad_single,) = torch.autograd.grad(wd.render(volume, single, GEOMETRY).square().sum(), single)
+    torch.testing.assert_close(grad_all[2:3], grad_single, rtol=1e-6, atol=1e-7)
+
+
+def test_repeated_backward_and_retain_graph(device):
+    volume = blob_volume(device)
+    pose = random_poses(2, seed=12, dtype=torch.float32, device=device).requires_grad_(True)
+    image = wd.render(volume, pose, GEOMETRY)
+    loss = image.square().sum()
+    loss.backward(retain_graph=True)
+    first = pose.grad.clone()
+    loss.backward()
+    torch.testing.assert_close(pose.grad, 2 * first)  # torch accumulates; the bridge never doubles or zeroes
+    pose.grad = None
+    wd.render(volume, pose, GEOMETRY).square().sum().backward()
+    assert torch.equal(pose.grad, first)  # deterministic: bit-identical on a fresh graph
+
+
+def test_grad_output_buffer_reuse_does_not_corrupt_gradients():
+    volume = blob_volume()
+    pose = random_poses(1, seed=13, dtype=torch.float32).requires_grad_(True)
+    grad_out = torch.ones(1, GEOMETRY.height, GEOMETRY.width)
+    results = []
+    for _ in range(3):
+        image = wd.render(volume, pose, GEOMETRY)
+        (g,) = torch.autograd.grad(image, pose, grad_out)
+        results.append(g)
+    assert results[0].abs().sum() > 0
+    for g in results[1:]:
+        assert torch.equal(g, results[0])
+
+
+def test_odd_detector_sizes_and_any_batch():
+    volume = blob_volume()
+    g = wd.Geometry(sdd=1020.0, sid=800.0, height=37, width=23, pixel_size=2.5, step=2.0)
+    pose = random_poses(7, seed=14)
+    torch.testing.assert_close(wd.render(volume, pose, g).double(), wd.render_reference(volume, pose, g), rtol=1e-4, atol=1e-5)
+
+
+def test_ray_missing_the_volume_gives_zero():
+    volume = blob_volume()
+    image = wd.render(volume, torch.tensor([[0.0, 0.0, 0.0, 5000.0, 0.0, 0.0]]), GEOMETRY)
+    assert torch.equal(image, torch.zeros_like(image))
+
+
+@pytest.mark.parametrize(
+    "pose, error, word",
+    [
+        (torch.tensor([[0.0, float("nan"), 0, 0, 0, 0]]), ValueError, "NaN"),
+        (torch.tensor([[0.0, 0, 0, float("inf"), 0, 0]]), ValueError, "infinity"),
+        (torch.zeros(6), ValueError, r"\(B, 6\)"),
+        (torch.zeros(2, 7), ValueError, r"\(B, 6\)"),
+        (torch.zeros(0, 6), ValueError, "empty"),
+        (torch.zeros(1, 6, dtype=torch.int64), TypeError, "floating point"),
+        ([[0.0] * 6], TypeError, "torch tensor"),
+    ],
+)
+def test_bad_poses_are_rejected(pose, error, word):
+    with pytest.raises(error, match=word):
+        wd.render(blob_volume(), pose, GEOMETRY)
+
+
+def test_device_mismatch_and_bad_options_are_rejected():
+    volume = blob_volume()
+    with pytest.raises(ValueError, match="move one with"):
+        wd.render(volume, torch.zeros(1, 6, device="meta"), GEOMETRY)
+    with pytest.raises(ValueError, match="unknown backend"):
+        wd.render(volume, torch.zeros(1, 6), GEOMETRY, backend="cuda")
+    with pytest.raises(ValueError, match="cell"):
+        wd.render(volume, torch.zeros(1, 6), GEOMETRY, cell=0)
+    with pytest.raises(TypeError, match="Volume"):
+        wd.render(volume.values, torch.zeros(1, 6), GEOMETRY)
+    with pytest.raises(TypeError, match="Geometry"):
+        wd.render(volume, torch.zeros(1, 6), (1020, 800))
+
+
+@pytest.mark.cuda
+def test_cuda_matches_cpu():
+    volume = blob_volume()
+    pose = random_poses(3, seed=15, dtype=torch.float32).requires_grad_(True)
+    cpu_image = wd.render(volume, pose, GEOMETRY)
+    (cpu_grad,) = torch.autograd.grad(cpu_image.sum(), pose)
+    cuda_pose = pose.detach().cuda().requires_grad_(True)
+    cuda_image = wd.render(volume.to("cuda"), cuda_pose, GEOMETRY)
+    (cuda_grad,) = torch.autograd.grad(cuda_image.sum(), cuda_pose)
+    torch.testing.assert_close(cuda_image.cpu(), cpu_image, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(cuda_grad.cpu(), cpu_grad, rtol=1e-4, atol=1e-4)
