@@ -16,6 +16,8 @@ from .geometry import (
     sample_poses,
 )
 from .render import ray_directions, render, render_reference
+from . import metrics, similarity
+from .register import register
 
 __version__ = "0.1.0"
 
@@ -33,4 +35,7 @@ __all__ = [
     "check_pose",
     "POSE_RANGES",
     "sample_poses",
+    "register",
+    "similarity",
+    "metrics",
 ]

@@ -1,0 +1,198 @@
+"""Image similarity losses for intensity-based 2D/3D registration.
+
+Every function takes a moving and a target image batch of shape (B, H, W) (or (B, 1, H, W)) and
+returns a per-case **loss** of shape (B,): 0 when the images match (up to the function's
+invariances) and larger otherwise; "similarity" is ``1 - loss``. Cases never mix: each case's loss
+depends only on its own pair of images, and it is computed with element-wise operations and
+per-case reductions only (no convolution kernels whose algorithm may change with the batch size),
+so a case gives the same value alone or inside a batch.
+
+* :func:`grad_ncc` -- the authors' gradient NCC (their ``util.gradncc``): Sobel gradients of both
+  images (zero padding, same size), then ``1 - ncc_x/2 - ncc_y/2`` with their ``ncc`` formula
+  ``sum(dI dJ) / sum(sqrt(dI^2 dJ^2 + eps))`` of mean-centred gradients. That denominator is the sum of
+  per-pixel ``|dI| |dJ|``, not ``sqrt(sum dI^2 * sum dJ^2)``: the coefficient reaches 1 whenever the
+  centred gradients agree in sign at every pixel, and it is not the textbook correlation. This is the
+  loss the paper's "Intensity" estimator minimises.
+* :func:`grad_ncc_standard` -- textbook gradient correlation (Penney et al. 1998): the same Sobel
+  gradients, Pearson correlation of each gradient image, averaged.
+* :func:`ncc` -- ``1 - `` Pearson correlation of the two images over all pixels.
+* :func:`multiscale_ncc` -- weighted mean of global NCC and local (patch) NCC losses, the way DiffDRR's
+  ``MultiscaleNormalizedCrossCorrelation2d`` combines them.
+
+All of them are invariant to a positive affine change of either image's intensities (``a I + b``,
+``a > 0``), so DRR line integrals and min-max normalised X-rays can be compared directly.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+__all__ = ["grad_ncc", "grad_ncc_standard", "ncc", "multiscale_ncc", "sobel", "SIMILARITIES", "get_similarity"]
+
+
+def _pair(moving: torch.Tensor, target: torch.Tensor, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validate and bring both images to (B, H, W)."""
+    for label, x in (("moving", moving), ("target", target)):
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name}: {label} must be a torch tensor, got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise TypeError(f"{name}: {label} must be floating point, got {x.dtype}")
+    if moving.shape != target.shape:
+        raise ValueError(
+            f"{name}: moving {tuple(moving.shape)} and target {tuple(target.shape)} must have the same shape"
+        )
+    if moving.ndim == 4:
+        if moving.shape[1] != 1:
+            raise ValueError(f"{name}: 4-D images must be (B, 1, H, W), got {tuple(moving.shape)}")
+        moving, target = moving[:, 0], target[:, 0]
+    if moving.ndim != 3:
+        raise ValueError(f"{name}: images must be (B, H, W) or (B, 1, H, W), got {tuple(moving.shape)}")
+    if moving.shape[-1] < 3 or moving.shape[-2] < 3:
+        raise ValueError(f"{name}: images must be at least 3 x 3 pixels, got {tuple(moving.shape[-2:])}")
+    return moving, target
+
+
+def sobel(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sobel gradients (gx, gy) of (B, H, W) images, same size, zero padding outside the image.
+
+    Matches the authors' ``nn.Conv2d(1, 1, 3, padding=1)`` with kernels ``[[1, 0, -1], [2, 0, -2],
+    [1, 0, -1]]`` (x) and its transpose ``[[1, 2, 1], [0, 0, 0], [-1, -2, -1]]`` (y) applied as
+    cross-correlation: ``gx[i, j] = sum_k w_k (I[i+k, j-1] - I[i+k, j+1])``, i.e. the *negative* of
+    the derivative along columns (and rows for gy). The sign is irrelevant to every loss here because
+    both images get the same operator.
+    """
+    p = torch.nn.functional.pad(image, (1, 1, 1, 1))
+    # Row-smoothed column difference and column-smoothed row difference, written with slices.
+    left, right = p[:, :, :-2], p[:, :, 2:]
+    dx = left - right  # (B, H+2, W)
+    gx = dx[:, :-2] + 2 * dx[:, 1:-1] + dx[:, 2:]
+    up, down = p[:, :-2, :], p[:, 2:, :]
+    dy = up - down  # (B, H, W+2)
+    gy = dy[:, :, :-2] + 2 * dy[:, :, 1:-1] + dy[:, :, 2:]
+    return gx, gy
+
+
+def _authors_ncc(a: torch.Tensor, b: torch.Tensor, eps: float) -> torch.Tensor:
+    """The authors' ``cal_ncc`` per case: sum(a' b') / sum(sqrt(a'^2 b'^2 + eps)), a' = a - mean(a)."""
+    a = a - a.mean(dim=(-2, -1), keepdim=True)
+    b = b - b.mean(dim=(-2, -1), keepdim=True)
+    return (a * b).sum(dim=(-2, -1)) / torch.sqrt(a * a * (b * b) + eps).sum(dim=(-2, -1))
+
+
+def _pearson(a: torch.Tensor, b: torch.Tensor, eps: float) -> torch.Tensor:
+    """Textbook correlation per case over the last two axes; 0 where either image is constant."""
+    a = a - a.mean(dim=(-2, -1), keepdim=True)
+    b = b - b.mean(dim=(-2, -1), keepdim=True)
+    num = (a * b).sum(dim=(-2, -1))
+    den = torch.sqrt((a * a).sum(dim=(-2, -1)) * (b * b).sum(dim=(-2, -1)) + eps)
+    return num / den
+
+
+def grad_ncc(moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
+    """The authors' gradient-NCC loss, per case: ``1 - ncc(gx_m, gx_t)/2 - ncc(gy_m, gy_t)/2``.
+
+    Args:
+        moving, target: (B, H, W) or (B, 1, H, W) images (any intensity scale).
+        eps: added under the square root of each pixel's ``dI^2 dJ^2`` (the authors' 1e-10).
+
+    Returns:
+        (B,) loss in [0, 2]; 0 when the centred Sobel gradients of the two images agree in sign at
+        every pixel (in particular for identical images). See the module docstring for how this
+        differs from the textbook gradient correlation (:func:`grad_ncc_standard`).
+    """
+    moving, target = _pair(moving, target, "grad_ncc")
+    mx, my = sobel(moving)
+    tx, ty = sobel(target)
+    return 1 - 0.5 * _authors_ncc(mx, tx, eps) - 0.5 * _authors_ncc(my, ty, eps)
+
+
+def grad_ncc_standard(moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
+    """Textbook gradient-correlation loss (Penney et al. 1998), per case.
+
+    ``1 - (NCC(gx_m, gx_t) + NCC(gy_m, gy_t)) / 2`` with Sobel gradients and Pearson NCC
+    ``sum(a' b') / sqrt(sum a'^2 sum b'^2)``. (B,) in [0, 2]; 0 only when each gradient image is a
+    positive multiple of the other's (plus a constant).
+    """
+    moving, target = _pair(moving, target, "grad_ncc_standard")
+    mx, my = sobel(moving)
+    tx, ty = sobel(target)
+    return 1 - 0.5 * _pearson(mx, tx, eps) - 0.5 * _pearson(my, ty, eps)
+
+
+def ncc(moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
+    """``1 - `` Pearson correlation of the two images over all pixels, per case: (B,) in [0, 2]."""
+    moving, target = _pair(moving, target, "ncc")
+    return 1 - _pearson(moving, target, eps)
+
+
+def _local_ncc(moving: torch.Tensor, target: torch.Tensor, patch: int, eps: float) -> torch.Tensor:
+    """Mean over all ``patch x patch`` windows (stride 1, fully inside the image) of windowed NCC."""
+    pool = torch.nn.functional.avg_pool2d
+    m, t = moving[:, None], target[:, None]
+    mu_m, mu_t = pool(m, patch, stride=1), pool(t, patch, stride=1)
+    var_m = (pool(m * m, patch, stride=1) - mu_m * mu_m).clamp_min(0)
+    var_t = (pool(t * t, patch, stride=1) - mu_t * mu_t).clamp_min(0)
+    cov = pool(m * t, patch, stride=1) - mu_m * mu_t
+    return (cov / torch.sqrt(var_m * var_t + eps)).mean(dim=(1, 2, 3))
+
+
+def multiscale_ncc(
+    moving: torch.Tensor,
+    target: torch.Tensor,
+    patch_sizes: tuple = (None, 9),
+    weights: tuple = (0.5, 0.5),
+    eps: float = 1e-10,
+) -> torch.Tensor:
+    """Weighted mean of NCC losses at several scales, per case: (B,).
+
+    Args:
+        patch_sizes: ``None`` for the whole image (global :func:`ncc`) or an odd-or-even window size
+            in pixels for local NCC averaged over every window position that fits inside the image
+            (stride 1, no padding, so no pixel is dropped and none is invented).
+        weights: one non-negative weight per patch size; normalised to sum to 1.
+
+    Flat windows (zero variance in either image, e.g. air around the anatomy) contribute correlation 0,
+    as in DiffDRR.
+    """
+    moving, target = _pair(moving, target, "multiscale_ncc")
+    if len(patch_sizes) == 0 or len(patch_sizes) != len(weights):
+        raise ValueError(
+            f"multiscale_ncc: need one weight per patch size, got {len(patch_sizes)} sizes and {len(weights)} weights"
+        )
+    w = torch.tensor([float(x) for x in weights], dtype=moving.dtype, device=moving.device)
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or float(w.sum()) <= 0:
+        raise ValueError(f"multiscale_ncc: weights must be non-negative with a positive sum, got {weights}")
+    w = w / w.sum()
+    height, width = moving.shape[-2:]
+    total = 0
+    for weight, patch in zip(w, patch_sizes):
+        if patch is None:
+            corr = _pearson(moving, target, eps)
+        else:
+            if not isinstance(patch, int) or patch < 2 or patch > min(height, width):
+                raise ValueError(
+                    f"multiscale_ncc: patch size must be an integer in [2, {min(height, width)}] for "
+                    f"{height} x {width} images, got {patch!r}"
+                )
+            corr = _local_ncc(moving, target, patch, eps)
+        total = total + weight * (1 - corr)
+    return total
+
+
+SIMILARITIES: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
+    "grad_ncc": grad_ncc,
+    "grad_ncc_standard": grad_ncc_standard,
+    "ncc": ncc,
+    "multiscale_ncc": multiscale_ncc,
+}
+
+
+def get_similarity(similarity) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """A loss function from its name in :data:`SIMILARITIES`, or a callable passed through unchanged."""
+    if callable(similarity):
+        return similarity
+    if similarity not in SIMILARITIES:
+        raise ValueError(f"unknown similarity {similarity!r}: choose one of {sorted(SIMILARITIES)} or pass a callable")
+    return SIMILARITIES[similarity]
