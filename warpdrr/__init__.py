@@ -16,12 +16,18 @@ from .geometry import (
     sample_poses,
 )
 from .render import ray_directions, render, render_reference
+from .io import load_ct
+from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
 from . import metrics, similarity
 from .register import register
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "load_ct",
+    "pelvis_phantom",
+    "TRAIN_SUBJECTS",
+    "TEST_SUBJECTS",
     "Geometry",
     "Volume",
     "render",
