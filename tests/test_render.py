@@ -305,3 +305,15 @@ def test_cuda_matches_cpu():
     (cuda_grad,) = torch.autograd.grad(cuda_image.sum(), cuda_pose)
     torch.testing.assert_close(cuda_image.cpu(), cpu_image, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(cuda_grad.cpu(), cpu_grad, rtol=1e-4, atol=1e-4)
+
+
+def test_texture_sampler(device):
+    """Software filtering on CPU is exact; CUDA's hardware filter keeps 8 fractional weight bits."""
+    volume = blob_volume(device)
+    pose = random_poses(3, seed=16, dtype=torch.float32, device=device)
+    exact = wd.render(volume, pose, GEOMETRY)
+    texture = wd.render(volume, pose, GEOMETRY, sampler="texture")
+    tolerance = 1e-6 if device == "cpu" else 5e-3
+    torch.testing.assert_close(texture, exact, rtol=tolerance, atol=tolerance * float(exact.max()))
+    with pytest.raises(ValueError, match="unknown sampler"):
+        wd.render(volume, pose, GEOMETRY, sampler="cubic")

@@ -69,10 +69,35 @@ class _Launcher:
             wp.launch_tiled(kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device)
 
 
+_texture_cache: dict = {}
+
+
+def _texture(values: torch.Tensor | None, wp_device: str):
+    """A zero-bordered, linearly filtered wp.Texture3D of ``values`` (cached until values change).
+
+    ``values=None`` gives a 1-voxel placeholder for launches that do not sample a texture.
+    """
+    key = (wp_device,) if values is None else (wp_device, values.data_ptr(), values._version, tuple(values.shape))
+    texture = _texture_cache.get(key)
+    if texture is None:
+        data = wp.zeros((1, 1, 1), dtype=wp.float32, device=wp_device) if values is None else wp.from_torch(values)
+        texture = wp.Texture3D(
+            data,
+            filter_mode=wp.TextureFilterMode.LINEAR,
+            address_mode=wp.TextureAddressMode.BORDER,
+            normalized_coords=False,
+            device=wp_device,
+        )
+        if len(_texture_cache) > 8:
+            _texture_cache.clear()
+        _texture_cache[key] = texture
+    return texture
+
+
 def _kernel_args(values, occupancy, cell, skip_empty, spacing_xyz, rotations, translations, geometry, launcher):
+    """Arguments shared by the forward and pose-adjoint kernels, after their volume arguments."""
     a = launcher.array
     return [
-        a(values),
         a(occupancy),
         float(cell),
         int(skip_empty),
@@ -90,7 +115,7 @@ class _WarpDRR(torch.autograd.Function):
     """Image (B, H, W) from values, R (B, 3, 3), t (B, 3). Backward: hand-written Warp adjoints."""
 
     @staticmethod
-    def forward(ctx, values, rotations, translations, occupancy, spacing, geometry, cell, skip_empty):
+    def forward(ctx, values, rotations, translations, occupancy, spacing, geometry, cell, skip_empty, sampler):
         device = values.device
         dtype = rotations.dtype
         values_c = values.detach().contiguous()
@@ -101,7 +126,12 @@ class _WarpDRR(torch.autograd.Function):
         image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
         with _Launcher(device) as launcher:
             args = _kernel_args(values_c, occupancy, cell, skip_empty, spacing_xyz, rot32, trans32, geometry, launcher)
-            launcher.launch(kernels.drr_forward, (batch, geometry.height, geometry.width), args + [launcher.array(image)])
+            use_texture = sampler == "texture"
+            texture = _texture(values_c if use_texture else None, launcher.wp_device)
+            volume_args = [launcher.array(values_c), texture, int(use_texture)]
+            launcher.launch(
+                kernels.drr_forward, (batch, geometry.height, geometry.width), volume_args + args + [launcher.array(image)]
+            )
         ctx.save_for_backward(values_c, rot32, trans32, occupancy)
         ctx.settings = (spacing_xyz, geometry, cell, skip_empty, dtype)
         return image
@@ -126,7 +156,7 @@ class _WarpDRR(torch.autograd.Function):
                 launcher.launch(
                     kernels.drr_pose_adjoint,
                     (batch, blocks),
-                    args + [launcher.array(grad_image), launcher.array(partials)],
+                    [launcher.array(values_c)] + args + [launcher.array(grad_image), launcher.array(partials)],
                     block_dim=block,
                 )
                 # Deterministic: a fixed-order sum over blocks, no float atomics.
@@ -152,7 +182,7 @@ class _WarpDRR(torch.autograd.Function):
                         a(grad_values),
                     ],
                 )
-        return grad_values, grad_rot, grad_trans, None, None, None, None, None
+        return grad_values, grad_rot, grad_trans, None, None, None, None, None, None
 
 
 def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> None:
@@ -175,6 +205,7 @@ def render(
     backend: str = "warp",
     skip_empty: bool = True,
     cell: int = DEFAULT_CELL,
+    sampler: str = "exact",
 ) -> torch.Tensor:
     """Render DRRs of ``volume`` at ``pose`` under ``geometry``.
 
@@ -188,6 +219,10 @@ def render(
         skip_empty: skip occupancy cells whose voxels are all zero (exact; warp backend only, and
             only when the volume's values do not require grad).
         cell: occupancy cell size in voxels.
+        sampler: ``"exact"`` (trilinear from 8 loads, the function the gradients differentiate) or
+            ``"texture"`` (forward reads a wp.Texture3D: hardware filtering on CUDA, faster, images
+            within ~1e-3 relative of exact because the hardware keeps 8 fractional weight bits;
+            gradients stay those of the exact interpolant). Warp backend only.
 
     Returns:
         (B, H, W) float32 line integrals sum(mu * step) (dimensionless), row 0 at the detector's
@@ -199,12 +234,16 @@ def render(
         return render_reference(volume, pose, geometry)
     if backend != "warp":
         raise ValueError(f"unknown backend {backend!r}: choose 'warp' or 'torch'")
+    if sampler not in ("exact", "texture"):
+        raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
     if not isinstance(cell, int) or cell < 1:
         raise ValueError(f"cell must be a positive number of voxels, got {cell!r}")
     rotations, translations = pose_to_rt(pose)
     skip = bool(skip_empty) and not volume.values.requires_grad
     occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
-    return _WarpDRR.apply(volume.values, rotations, translations, occupancy, volume.spacing, geometry, cell, skip)
+    return _WarpDRR.apply(
+        volume.values, rotations, translations, occupancy, volume.spacing, geometry, cell, skip, sampler
+    )
 
 
 def ray_directions(geometry: Geometry, dtype=torch.float32, device=None) -> torch.Tensor:

@@ -14,7 +14,10 @@ u = R^T (p - t) / spacing + centre, with u = (x, y, z) = (axis 2, axis 1, axis 0
 Gradients are hand-written adjoints rather than Warp tape replays: a tape through a dynamic ray loop
 is several times slower and needs float atomics for the pose. The pose adjoint reduces each pixel's
 12 numbers (dI/dR, dI/dt) per pose with block-wide tile sums (deterministic); only the volume adjoint
-scatters with atomics. Empty-space skipping (an occupancy grid of cells of C voxels) is exact for the
+scatters with atomics. The forward kernel can read the volume through a wp.Texture3D instead
+(hardware trilinear filtering on CUDA: several times faster, but the hardware keeps only 8 fractional
+bits of the interpolation weights, so images differ from the exact interpolant by ~1e-3 relative;
+on CPU Warp filters in software, exactly). Empty-space skipping (an occupancy grid of cells of C voxels) is exact for the
 image and the pose gradient, because a sample in an empty cell has all 8 trilinear neighbours zero.
 """
 
@@ -175,6 +178,8 @@ def ray_in_index_space(rot: wp.mat33, trans: wp.vec3, direction: wp.vec3, sid: f
 @wp.kernel
 def drr_forward(
     values: wp.array3d(dtype=wp.float32),
+    texture: wp.Texture3D,
+    use_texture: int,
     occupancy: wp.array3d(dtype=wp.uint8),
     cell: float,
     skip_empty: int,
@@ -204,7 +209,11 @@ def drr_forward(
         if skip_empty != 0 and cell_is_empty(occupancy, u, cell):
             k = wp.max(k + 1, int(wp.ceil(cell_exit(u0, du, u, cell) / step - 0.5)))
         else:
-            total += trilinear(values, u)
+            if use_texture != 0:
+                # Texel n is centred at n + 0.5 in unnormalised texture coordinates.
+                total += wp.texture_sample(texture, u + wp.vec3(0.5, 0.5, 0.5), dtype=float)
+            else:
+                total += trilinear(values, u)
             k += 1
     image[b, i, j] = total * step
 
