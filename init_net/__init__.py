@@ -1,0 +1,61 @@
+"""init_net: the paper's regression initializer, a ResNet-18 that predicts a coarse pose from a DRR.
+
+    >>> import init_net, warpdrr
+    >>> net = init_net.pretrained("1", "gao")                     # shipped checkpoint, CPU, eval mode
+    >>> theta0 = net.predict(warpdrr.render(volume, pose, net.geometry))   # (B, 6) deg, mm
+
+Variants: ``"1"`` (target only), ``"2pe"`` (target + zero-pose DRR + positional encoding),
+``"2peac"`` (plus absolute pixel coordinates); see :mod:`init_net.encoding`. Training:
+``init-net train`` (:mod:`init_net.train`). Checkpoint format: :mod:`init_net.checkpoint`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from warpdrr import POSE_RANGES
+
+from .encoding import VARIANTS, absolute_coordinates, channel_count, normalize_drr, positional_encoding
+from .model import Initializer
+
+__all__ = [
+    "Initializer",
+    "pretrained",
+    "checkpoint_path",
+    "VARIANTS",
+    "channel_count",
+    "normalize_drr",
+    "positional_encoding",
+    "absolute_coordinates",
+    "CHECKPOINT_DIR",
+]
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+
+def checkpoint_path(variant: str = "1", pose_range: str = "gao") -> Path:
+    """Where the shipped checkpoint of ``variant`` / ``pose_range`` lives (it may not exist)."""
+    from .train import checkpoint_name
+
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown initializer variant {variant!r}: choose one of {sorted(VARIANTS)}")
+    if pose_range not in POSE_RANGES:
+        raise ValueError(f"unknown pose range {pose_range!r}: choose one of {sorted(POSE_RANGES)}")
+    return CHECKPOINT_DIR / checkpoint_name(variant, pose_range)
+
+
+def pretrained(variant: str = "1", pose_range: str = "gao", device="cpu") -> Initializer:
+    """Load the shipped checkpoint of ``variant`` trained on ``pose_range`` ("gao" or "extended").
+
+    Raises FileNotFoundError naming the command that trains it when it is not shipped.
+    """
+    path = checkpoint_path(variant, pose_range)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no shipped initializer checkpoint {path.name} in {CHECKPOINT_DIR} (weights that do not fit the "
+            f"repository's size budget are not shipped). Make it on a GPU with:\n"
+            f"  init-net train --variant {variant} --range {pose_range} --epochs 1000 --time-budget 200 "
+            f"--fresh-every 10 --out {CHECKPOINT_DIR}\n"
+            f"then load it with init_net.Initializer.load(path) or init_net.pretrained()"
+        )
+    return Initializer.load(path, device=device)
