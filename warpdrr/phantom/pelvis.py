@@ -52,10 +52,10 @@ MU_FAT = 0.0175  # ~-90 HU
 # Uniform ranges of the subject parameters: (low, high). "asym_*" are per-side deviations (left gets
 # +value, right -value), drawn independently of the shared parameters.
 PARAMETER_RANGES = {
-    "size": (0.92, 1.08),  # overall scale factor (all lengths)
-    "width": (0.93, 1.07),  # extra scale of left-right lengths (pelvic width)
-    "height": (0.93, 1.07),  # extra scale of superior-inferior lengths (pelvic height)
-    "flare": (-0.08, 0.08),  # iliac flare: fractional change of the wings' half-width at the crest
+    "size": (0.94, 1.06),  # overall scale factor (all lengths)
+    "width": (0.95, 1.05),  # extra scale of left-right lengths (pelvic width)
+    "height": (0.95, 1.05),  # extra scale of superior-inferior lengths (pelvic height)
+    "flare": (-0.06, 0.06),  # iliac flare: fractional change of the wings' half-width at the crest
     "sacral_tilt": (-8.0, 8.0),  # deg about the left-right axis through S1, + tips the top posteriorly
     "head_dx": (-4.0, 4.0),  # mm, femoral heads (hip centres) moved laterally (+) or medially
     "head_dy": (-4.0, 4.0),  # mm, hip centres moved inferiorly (+) or superiorly
@@ -138,7 +138,7 @@ def pelvis_phantom(subject: int, shape: int = 128, *, soft_tissue: bool = False)
     trabecular bone 0.025 /mm with a +-10 % smooth texture; both times the subject's ``density``.
 
     Variation across subjects (uniform; see :data:`PARAMETER_RANGES` and :func:`pelvis_parameters`):
-    overall size x0.92-1.08; pelvic width and height x0.93-1.07; iliac flare +-8 % of the crest's
+    overall size x0.94-1.06; pelvic width and height x0.95-1.05; iliac flare +-6 % of the crest's
     half-width; sacral tilt +-8 deg; hip centres +-4 mm laterally and vertically; femoral head radius
     x0.92-1.08 (mean 19 mm); neck-shaft angle 122-138 deg; anteversion 5-20 deg; femoral abduction
     -3..6 deg and flexion +-5 deg; bone density x0.85-1.15. Left and right differ by up to 2 % in
@@ -247,10 +247,10 @@ def _femur(u, y, z, side: dict) -> tuple[torch.Tensor, torch.Tensor]:
     # From the head centre to the neck base: lateral, inferior and (anteversion) posterior.
     direction = np.array([lateral * math.cos(av), down, lateral * math.sin(av)])
     direction /= np.linalg.norm(direction)
-    base = np.array(hip) + 40.0 * direction
+    base = np.array(hip) + 34.0 * direction
     head = sdf.sphere(uu, yy, zz, hip, side["head_r"])
     neck = sdf.capsule(uu, yy, zz, hip, tuple(base), 12.5, 14.5)
-    greater = sdf.ellipsoid(uu, yy, zz, tuple(base + [12.0, -9.0, 6.0]), (12.0, 17.0, 14.0))
+    greater = sdf.ellipsoid(uu, yy, zz, tuple(base + [9.0, -9.0, 6.0]), (11.0, 17.0, 14.0))
     inter = sdf.ellipsoid(uu, yy, zz, tuple(base + [3.0, 8.0, 2.0]), (16.0, 17.0, 15.0))
     lesser = sdf.ellipsoid(uu, yy, zz, tuple(base + [-10.0, 30.0, 9.0]), (7.0, 9.0, 7.0))
     shaft_top = tuple(base + [4.0, 6.0, 0.0])
@@ -341,8 +341,6 @@ def _build(subject: int, shape: int, soft_tissue: bool) -> np.ndarray:
         size = p["size"]
         density = p["density"]
         texture = 1.0 + 0.10 * (0.7 * _texture(shape, gen, 9.0) + 0.3 * _texture(shape, gen, 4.0)).clamp(-3, 3)
-        mu_bone = torch.zeros((shape, shape, shape))
-        bone_occ = torch.zeros((shape, shape, shape))
         # Canonical (mean-subject) coordinates: undo the subject's scales; distances scale back by size.
         yc = yw / (size * p["height"])
         zc = zw / size
@@ -350,7 +348,7 @@ def _build(subject: int, shape: int, soft_tissue: bool) -> np.ndarray:
         # Sacrum and L5 straddle the midline: one evaluation on the whole grid.
         d = _sacrum_l5(xc, yc, zc, p["sacral_tilt"]) * size
         mu, occ = _shell(d, 1.5, voxel, MU_CORTICAL * density, MU_TRABECULAR * density * texture)
-        mu_bone, bone_occ = mu_bone + mu, bone_occ + occ
+        mu_bone, bone_occ = mu, occ
         # Each side on its half of the grid (x >= 0 is the patient's left), with its own parameters.
         for sign in (1.0, -1.0):
             cols = (ticks + GRID_CENTRE[0] >= 0) if sign > 0 else (ticks + GRID_CENTRE[0] < 0)
@@ -367,10 +365,10 @@ def _build(subject: int, shape: int, soft_tissue: bool) -> np.ndarray:
             canal = sdf.occupancy(d_canal, voxel)
             inner = (MU_TRABECULAR * tex * (1.0 - canal) + MU_MARROW * canal) * density
             mu_f, occ_f = _shell(d_fem, cortex, voxel, MU_CORTICAL * density, inner)
-            # Bones do not overlap (joint spaces), so attenuation and occupancy add.
-            mu_bone[..., cols] += mu_h + mu_f
-            bone_occ[..., cols] += occ_h + occ_f
-        bone_occ = bone_occ.clamp(0.0, 1.0)
+            # Where bones touch (sacroiliac joints, trochanters against the ischium in abduction) the
+            # tissue is bone once: the maximum, not the sum, so no voxel exceeds cortical density.
+            mu_bone[..., cols] = torch.maximum(mu_bone[..., cols], torch.maximum(mu_h, mu_f))
+            bone_occ[..., cols] = torch.maximum(bone_occ[..., cols], torch.maximum(occ_h, occ_f))
         values = mu_bone
         if soft_tissue:
             r = torch.sqrt((xw / (122.0 * size * p["width"])) ** 2 + ((zw - 8.0) / (92.0 * size)) ** 2)
