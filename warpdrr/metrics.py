@@ -140,7 +140,7 @@ def summarize(errors: dict, threshold_mm: float = SUCCESS_THRESHOLD_MM) -> dict:
     if "trans_abs" in errors:
         out["trans_rmse_pooled"] = float(errors["trans_abs"].double().square().mean().sqrt())
     if "mtre" in errors:
-        out["mtre_median"] = float(errors["mtre"].double().median())
+        out["mtre_median"] = float(torch.quantile(errors["mtre"].double(), 0.5))  # mean of the middle two
         out["success_rate"] = float(success(errors["mtre"], threshold_mm).double().mean())
     return out
 

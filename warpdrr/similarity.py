@@ -19,8 +19,11 @@ so a case gives the same value alone or inside a batch.
 * :func:`multiscale_ncc` -- weighted mean of global NCC and local (patch) NCC losses, the way DiffDRR's
   ``MultiscaleNormalizedCrossCorrelation2d`` combines them.
 
-All of them are invariant to a positive affine change of either image's intensities (``a I + b``,
-``a > 0``), so DRR line integrals and min-max normalised X-rays can be compared directly.
+All of them are invariant to a positive scaling of either image (``a I``, ``a > 0``), so DRR line
+integrals and normalised X-rays can be compared directly. :func:`ncc` and :func:`multiscale_ncc` are
+also invariant to an offset (``a I + b``). The gradient losses are offset-invariant only with
+``padding="replicate"``: with the authors' zero padding (the default, ``padding="zeros"``) a constant
+offset turns the image border into an edge. DRRs have a zero background, where the two agree.
 """
 
 from __future__ import annotations
@@ -54,8 +57,14 @@ def _pair(moving: torch.Tensor, target: torch.Tensor, name: str) -> tuple[torch.
     return moving, target
 
 
-def sobel(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sobel gradients (gx, gy) of (B, H, W) images, same size, zero padding outside the image.
+_PADDING = ("zeros", "replicate")
+
+
+def sobel(image: torch.Tensor, padding: str = "zeros") -> tuple[torch.Tensor, torch.Tensor]:
+    """Sobel gradients (gx, gy) of (B, H, W) images, same size.
+
+    ``padding="zeros"`` (the authors') treats pixels outside the image as 0; ``"replicate"`` repeats
+    the border pixels, so a constant image has zero gradient everywhere.
 
     Matches the authors' ``nn.Conv2d(1, 1, 3, padding=1)`` with kernels ``[[1, 0, -1], [2, 0, -2],
     [1, 0, -1]]`` (x) and its transpose ``[[1, 2, 1], [0, 0, 0], [-1, -2, -1]]`` (y) applied as
@@ -63,7 +72,12 @@ def sobel(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     the derivative along columns (and rows for gy). The sign is irrelevant to every loss here because
     both images get the same operator.
     """
-    p = torch.nn.functional.pad(image, (1, 1, 1, 1))
+    if padding not in _PADDING:
+        raise ValueError(f"unknown padding {padding!r}: choose one of {_PADDING}")
+    if padding == "zeros":
+        p = torch.nn.functional.pad(image, (1, 1, 1, 1))
+    else:
+        p = torch.nn.functional.pad(image[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
     # Row-smoothed column difference and column-smoothed row difference, written with slices.
     left, right = p[:, :, :-2], p[:, :, 2:]
     dx = left - right  # (B, H+2, W)
@@ -90,12 +104,15 @@ def _pearson(a: torch.Tensor, b: torch.Tensor, eps: float) -> torch.Tensor:
     return num / den
 
 
-def grad_ncc(moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
+def grad_ncc(
+    moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10, padding: str = "zeros"
+) -> torch.Tensor:
     """The authors' gradient-NCC loss, per case: ``1 - ncc(gx_m, gx_t)/2 - ncc(gy_m, gy_t)/2``.
 
     Args:
         moving, target: (B, H, W) or (B, 1, H, W) images (any intensity scale).
         eps: added under the square root of each pixel's ``dI^2 dJ^2`` (the authors' 1e-10).
+        padding: Sobel border handling, "zeros" (the authors') or "replicate" (see :func:`sobel`).
 
     Returns:
         (B,) loss in [0, 2]; 0 when the centred Sobel gradients of the two images agree in sign at
@@ -103,12 +120,14 @@ def grad_ncc(moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> 
         differs from the textbook gradient correlation (:func:`grad_ncc_standard`).
     """
     moving, target = _pair(moving, target, "grad_ncc")
-    mx, my = sobel(moving)
-    tx, ty = sobel(target)
+    mx, my = sobel(moving, padding)
+    tx, ty = sobel(target, padding)
     return 1 - 0.5 * _authors_ncc(mx, tx, eps) - 0.5 * _authors_ncc(my, ty, eps)
 
 
-def grad_ncc_standard(moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch.Tensor:
+def grad_ncc_standard(
+    moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10, padding: str = "zeros"
+) -> torch.Tensor:
     """Textbook gradient-correlation loss (Penney et al. 1998), per case.
 
     ``1 - (NCC(gx_m, gx_t) + NCC(gy_m, gy_t)) / 2`` with Sobel gradients and Pearson NCC
@@ -116,8 +135,8 @@ def grad_ncc_standard(moving: torch.Tensor, target: torch.Tensor, eps: float = 1
     positive multiple of the other's (plus a constant).
     """
     moving, target = _pair(moving, target, "grad_ncc_standard")
-    mx, my = sobel(moving)
-    tx, ty = sobel(target)
+    mx, my = sobel(moving, padding)
+    tx, ty = sobel(target, padding)
     return 1 - 0.5 * _pearson(mx, tx, eps) - 0.5 * _pearson(my, ty, eps)
 
 
@@ -130,6 +149,9 @@ def ncc(moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10) -> torch
 def _local_ncc(moving: torch.Tensor, target: torch.Tensor, patch: int, eps: float) -> torch.Tensor:
     """Mean over all ``patch x patch`` windows (stride 1, fully inside the image) of windowed NCC."""
     pool = torch.nn.functional.avg_pool2d
+    # Centre each image first: local NCC is unchanged, and E[x^2] - E[x]^2 loses less to cancellation.
+    moving = moving - moving.mean(dim=(-2, -1), keepdim=True)
+    target = target - target.mean(dim=(-2, -1), keepdim=True)
     m, t = moving[:, None], target[:, None]
     mu_m, mu_t = pool(m, patch, stride=1), pool(t, patch, stride=1)
     var_m = (pool(m * m, patch, stride=1) - mu_m * mu_m).clamp_min(0)

@@ -37,12 +37,15 @@ __all__ = [
 OPTIMIZERS = ("sgd", "adam")
 
 # Default (lr_rot, lr_trans) per optimiser for the "increment" rotation parameterisation (radians, mm)
-# and the authors' grad_ncc. Chosen from bench/lr_sweep.py on training phantoms; the table and the
-# reasoning are in bench/results/learning_rates.md. The authors' SGD lr 0.002 on (angle-axis rad,
-# t / 149.25 mm) corresponds to lr_rot = 0.002, lr_trans = 0.002 * 149.25**2 = 44.6 here.
+# and the authors' grad_ncc, chosen with bench/lr_sweep.py on training phantoms (table and command in
+# bench/results/learning_rates.md). The authors' SGD lr 0.002 on (angle-axis rad, t / 149.25 mm) is
+# lr_rot = 0.002, lr_trans = 0.002 * 149.25**2 = 44.6 in these units; keeping their translation rate and
+# a 4x larger rotation rate (0.008) gave the lowest rotation and translation errors at the same success
+# rate in the CPU-sized sweep, because out-of-plane rotations barely move grad_ncc and stalled at 0.002.
+# Adam did worse than SGD at every rate tried; its default is the best of those.
 DEFAULT_LEARNING_RATES = {
-    "sgd": (0.002, 44.6),
-    "adam": (0.01, 1.0),
+    "sgd": (0.008, 44.6),
+    "adam": (0.005, 0.5),
 }
 
 

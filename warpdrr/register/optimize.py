@@ -212,7 +212,7 @@ def run_stages(stages: list[Stage], param: Parameterisation, tracer=None, progre
                     stage_iters[b, s] = done
             bar.update(1)
             if progress:
-                bar.set_postfix(stage=stage.name, active=int(active.sum()), loss=f"{float(loss_cpu.mean()):.4f}")
+                bar.set_postfix(stage=stage.name, active=int(active.sum()), loss=f"{float(loss_cpu.mean()):.4f}", refresh=False)
         for b in active.nonzero().flatten().tolist():
             stage_iters[b, s] = stage.max_iters
             converged[b] = False

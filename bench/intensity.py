@@ -1,0 +1,168 @@
+"""Intensity registration (DRR + the authors' gradient NCC) on the built-in pelvis phantoms.
+
+Targets are DRRs of a phantom at poses drawn uniformly from a pose range (the paper's Gao range by
+default: rotations in [-20, 20] deg, translations in [-30, 30] mm per parameter). Two starts:
+
+* ``identity``: the zero pose, the paper's "(Original)" initialisation;
+* ``near``: the truth plus an independent uniform offset per parameter within +-5 deg / +-10 mm.
+
+Reported per start: mean iterations, rotation / translation RMSE and MAE (per-axis Euler errors, as
+the paper), the authors' summed-component "MAE", geodesic rotation error, mTRE over bone voxels of
+the phantom and the success rate (mTRE < 10 mm). All cases of a subject run as one batch.
+
+    python -m bench.intensity --device cuda --cases 40                      # 200 cases per start
+    python -m bench.intensity --device cpu --cases 2 --detector 48 --shape 64  # a CPU-sized check
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import warpdrr
+from warpdrr.metrics import bone_points, pose_errors, summarize
+
+STARTS = ("identity", "near")
+NEAR_ROT_DEG, NEAR_TRANS_MM = 5.0, 10.0
+
+
+def make_cases(subjects, per_subject: int, start: str, seed: int, pose_range: str = "gao"):
+    """{subject: (truth (n, 6), init (n, 6))}, reproducible from ``seed``; independent of the device."""
+    if start not in STARTS:
+        raise ValueError(f"unknown start {start!r}: choose one of {STARTS}")
+    cases = {}
+    for subject in subjects:
+        g = torch.Generator().manual_seed(seed * 1000 + int(subject))
+        truth = warpdrr.sample_poses(per_subject, pose_range, generator=g)
+        if start == "identity":
+            init = torch.zeros_like(truth)
+        else:
+            half = torch.tensor([NEAR_ROT_DEG] * 3 + [NEAR_TRANS_MM] * 3)
+            init = truth + (torch.rand(truth.shape, generator=g) * 2 - 1) * half
+        cases[int(subject)] = (truth, init)
+    return cases
+
+
+def run_cases(cases, geometry, device, shape: int, **register_kwargs):
+    """Register every case; returns (errors dict concatenated over subjects, iterations, wall seconds)."""
+    all_errors, iterations, wall = [], [], 0.0
+    for subject, (truth, init) in cases.items():
+        volume = warpdrr.pelvis_phantom(subject, shape=shape).to(device)
+        truth_d, init_d = truth.to(device), init.to(device)
+        with torch.no_grad():
+            target = warpdrr.render(volume, truth_d, geometry)
+        t0 = time.perf_counter()
+        result = warpdrr.register(volume, target, geometry, init_d, **register_kwargs)
+        wall += time.perf_counter() - t0
+        points = bone_points(volume)
+        all_errors.append(pose_errors(result.pose, truth_d, points))
+        iterations.append(result.iterations.double())
+    errors = {k: torch.cat([e[k].cpu() for e in all_errors]) for k in all_errors[0]}
+    return errors, torch.cat(iterations), wall
+
+
+def row(errors, iterations) -> dict:
+    s = summarize(errors)
+    s["iterations"] = float(iterations.mean())
+    return s
+
+
+COLUMNS = [
+    ("cases", "cases", "{:d}"),
+    ("iterations", "mean iters", "{:.1f}"),
+    ("rot_rmse", "rot RMSE (deg)", "{:.2f}"),
+    ("trans_rmse", "trans RMSE (mm)", "{:.2f}"),
+    ("rot_mae", "rot MAE (deg)", "{:.2f}"),
+    ("xy_mae", "xy MAE (mm)", "{:.2f}"),
+    ("z_mae", "z MAE (mm)", "{:.2f}"),
+    ("authors_rot_mae_sum", "authors' rot sum (deg)", "{:.2f}"),
+    ("authors_trans_mae_sum", "authors' trans sum (mm)", "{:.2f}"),
+    ("geodesic_deg", "geodesic (deg)", "{:.2f}"),
+    ("mtre_median", "median mTRE (mm)", "{:.2f}"),
+    ("success_rate", "success (mTRE<10 mm)", "{:.0%}"),
+]
+
+
+def markdown_table(rows: list[tuple[str, dict]], first: str) -> str:
+    head = "| " + " | ".join([first] + [c[1] for c in COLUMNS]) + " |"
+    sep = "| " + " | ".join(["---"] * (len(COLUMNS) + 1)) + " |"
+    lines = [head, sep]
+    for name, r in rows:
+        lines.append("| " + " | ".join([name] + [fmt.format(r[key]) for key, _, fmt in COLUMNS]) + " |")
+    return "\n".join(lines)
+
+
+def machine() -> str:
+    dev = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
+    if torch.cuda.is_available():
+        dev += f", {torch.cuda.get_device_name(0)}"
+    return dev
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--cases", type=int, default=40, help="cases per test subject and start")
+    p.add_argument("--detector", type=int, default=128, help="detector pixels per side (same field of view)")
+    p.add_argument("--shape", type=int, default=128, help="phantom voxels per side")
+    p.add_argument("--step", type=float, default=1.0, help="ray sampling step, mm")
+    p.add_argument("--subjects", type=int, nargs="+", default=list(warpdrr.phantom.TEST_SUBJECTS))
+    p.add_argument("--starts", nargs="+", default=list(STARTS), choices=STARTS)
+    p.add_argument("--range", default="gao", choices=sorted(warpdrr.POSE_RANGES))
+    p.add_argument("--max-iters", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="bench/results/intensity.md")
+    p.add_argument("--note", default="", help="a line added under the title (e.g. 'CPU-sized run')")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.cases < 1:
+        sys.exit("error: --cases must be at least 1")
+    device = torch.device(args.device)
+    geometry = warpdrr.Geometry.paper(step=args.step).with_detector(args.detector)
+    rows = []
+    for start in args.starts:
+        cases = make_cases(args.subjects, args.cases, start, args.seed, args.range)
+        errors, iterations, wall = run_cases(cases, geometry, device, args.shape, max_iters=args.max_iters)
+        r = row(errors, iterations)
+        r["wall"] = wall
+        rows.append((start, r))
+        print(f"{start}: {r['cases']} cases, {r['iterations']:.1f} iters, success {r['success_rate']:.0%}, "
+              f"{wall:.1f} s", flush=True)
+    command = "python -m bench.intensity " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = [
+        "# Intensity registration on the test phantoms",
+        "",
+        args.note,
+        "",
+        f"- date: {datetime.date.today().isoformat()}; machine: {machine()}; device: {device}",
+        f"- command: `{command.strip()}`",
+        f"- subjects {args.subjects}, pose range {args.range!r}, {args.cases} cases per subject and start, "
+        f"detector {args.detector}^2 (field of view of Geometry.paper()), phantom {args.shape}^3, step {args.step} mm",
+        "- estimator: warpdrr.register defaults (authors' grad_ncc, SGD momentum 0.9, default learning rates, "
+        f"'increment' rotation parameterisation, max {args.max_iters} iterations, std(last 10) < 1e-4 from iteration 10)",
+        "- near start: truth + uniform offset within +-5 deg / +-10 mm per parameter; errors are per-axis Euler "
+        "(paper), RMSE averaged per case; mTRE over bone voxels of the phantom",
+        "",
+        markdown_table(rows, "start"),
+        "",
+        "Registration wall time (all subjects, batched per subject): "
+        + ", ".join(f"{name} {r['wall']:.1f} s" for name, r in rows),
+        "",
+    ]
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(text))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
