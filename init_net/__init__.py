@@ -54,8 +54,9 @@ def pretrained(variant: str = "1", pose_range: str = "gao", device="cpu") -> Ini
         raise FileNotFoundError(
             f"no shipped initializer checkpoint {path.name} in {CHECKPOINT_DIR} (weights that do not fit the "
             f"repository's size budget are not shipped). Make it on a GPU with:\n"
-            f"  init-net train --variant {variant} --range {pose_range} --epochs 1000 --time-budget 200 "
-            f"--fresh-every 10 --out {CHECKPOINT_DIR}\n"
+            f"  init-net train --variant {variant} --range {pose_range} --time-budget 170 --out {CHECKPOINT_DIR}\n"
+            f"(paper settings by default: 8,800 DRRs of subjects 0-17, Adam 1e-4, up to 1000 epochs; "
+            f"--time-budget stops it cleanly after that many seconds)\n"
             f"then load it with init_net.Initializer.load(path) or init_net.pretrained()"
         )
     return Initializer.load(path, device=device)

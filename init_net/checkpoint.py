@@ -172,8 +172,11 @@ def int8_weights(model):
         for name, p in model.named_parameters():
             if _quantisable(name, p):
                 saved[name] = p.detach().clone()
-                q, scale = quantize_int8(p)
-                p.copy_(q.to(p.device, torch.float32) * scale.to(p.device).view(-1, *[1] * (p.ndim - 1)))
+                # The same values as quantize_int8's q * scale, computed in place in float32 (fewer
+                # kernels per step than building the int8 tensor).
+                peak = p.abs().amax(dim=tuple(range(1, p.ndim)), keepdim=True)
+                scale = torch.where(peak > 0, peak / 127.0, torch.ones_like(peak))
+                p.div_(scale).round_().clamp_(-127, 127).mul_(scale)
     try:
         yield model
     finally:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import sys
 
@@ -108,6 +109,8 @@ def main(argv=None) -> int:
     if a.command == "train":
         cfg = _config(a)
         model = train(cfg)
+        if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 wrote the file
+            return 0
         m = model.metadata
         s = m["storage"]
         print(

@@ -193,7 +193,9 @@ def train(cfg: TrainConfig, volumes: dict[int, Volume] | None = None) -> Initial
     """
     start = time.perf_counter()
     cfg.check()
+    owns_group = not dist.is_initialized()
     world, rank, local = _distributed()
+    owns_group = owns_group and dist.is_initialized()
     device = torch.device(cfg.device)
     if device.type == "cuda":
         device = torch.device("cuda", local if world > 1 else (device.index or 0))
@@ -406,4 +408,6 @@ def train(cfg: TrainConfig, volumes: dict[int, Volume] | None = None) -> Initial
         out.with_suffix(".json").write_text(json.dumps(model.metadata, indent=1, sort_keys=True) + "\n")
     if world > 1:
         dist.barrier()
+        if owns_group:
+            dist.destroy_process_group()
     return model

@@ -316,3 +316,20 @@ def test_resume_continues_and_checks_settings(trained, volumes, capsys):
     assert cli_main(["info", str(cfg.out_path)]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["epochs"] == 5 and "history" not in info
+
+
+@pytest.mark.cuda
+def test_cuda_training_bf16_channels_last(volumes, tmp_path):
+    cfg = TrainConfig(
+        variant="2peac", train_subjects=[0, 1], val_subjects=[2], geometry=GEO.to_dict(), samples=64,
+        val_samples=16, epochs=3, batch_size=32, lr=1e-3, device="cuda", out_dir=str(tmp_path), progress=False,
+        qat_fraction=0.34,
+    )
+    model = train(cfg, volumes=volumes)
+    assert model.metadata["amp_bf16"] and model.metadata["storage"]["bound_met"]
+    loaded = Initializer.load(cfg.out_path, device="cuda")
+    vol = volumes[2].to("cuda")
+    target = render(vol, sample_poses(4, "gao").cuda(), GEO)
+    out = loaded.predict(target, volume=vol)
+    assert out.device.type == "cuda" and out.shape == (4, 6)
+    assert (out - model.predict(target, volume=vol)).abs().max() < 0.1
