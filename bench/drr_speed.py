@@ -1,0 +1,914 @@
+"""DRR throughput benchmark: warpdrr against DiffDRR 0.6.1 and nanodrr 0.1.7 on one device, one run.
+
+What it measures, per renderer, detector size (square, pixels) and batch of poses:
+
+* forward: DRRs per second of ``image = renderer(pose)`` under ``torch.no_grad``;
+* forward+backward: DRRs per second of ``image = renderer(pose); (image * g).sum().backward()`` with the
+  pose (B, 6) requiring grad, i.e. the gradient registration needs (a fixed random ``g`` so that no
+  pixel's adjoint is trivially zero);
+* peak memory: on CUDA ``torch.cuda.max_memory_allocated`` during the config minus what was allocated
+  before it (the scene: volume, rays), reset per config. Every renderer here allocates through torch
+  (warpdrr's outputs and scratch are torch tensors that Warp wraps with ``wp.from_torch``), so the counter
+  sees all of them. On CPU: "n/a" (RSS cannot be reset per config).
+
+The scene is the same for every renderer: a 128^3 float32 bone-masked pelvis volume (``warpdrr.pelvis_phantom``
+when the package has it, else the procedural stand-in :func:`synthetic_pelvis`), the paper's C-arm
+(sdd 1020 mm, sid 800 mm, 128 x 128 pixels of 2.176 mm; 200 x 200 covers the same field of view),
+the same random poses (``sample_poses(B, "gao")``, seeded), and matched samples per ray: nanodrr takes
+``--samples`` samples on each ray's chord through the volume's support, DiffDRR's trilinear renderer gets
+the same count on the same per-ray chord (its ``alphamin``/``alphamax`` arguments), and warpdrr's fixed
+step (``Geometry.step``) is chosen so that the mean number of samples per ray over the rays that meet the
+support equals ``--samples`` (printed as "achieved"). DiffDRR's Siddon renderer visits every voxel
+boundary plane (3 (n + 1) - 1 lookups per ray), which is not configurable. Every renderer converts the
+pose with the same differentiable ``warpdrr.pose_to_rt``, so the pose gradient crosses identical glue.
+Before timing, each renderer's identity-pose and random-pose images are compared with warpdrr's
+(relative L2 difference) so the comparison is between renderers computing the same image.
+
+Timing: warm-up calls first (Warp and Triton compile kernels on first launch, torch.compile traces;
+``--warmup`` calls, one if a call is slower than ``--min-time``), then repeated calls until ``--min-time``
+seconds and ``--repeats`` calls are reached (whichever is later, at most ``--max-repeats``, and no more
+calls once ``--max-config-time`` is spent); the median per-call time is reported. CUDA is timed with CUDA events
+after ``torch.cuda.synchronize``. A config that fails (out of memory, an error in a peer) is reported
+with its error instead of stopping the run; ``--time-budget`` skips the remaining configs once spent.
+
+Peers run unmodified through their public APIs. On a machine without torchio (the GPU machine), put a
+folder made by ``--make-peers DIR`` on PYTHONPATH: it holds nanodrr, DiffDRR and their pure-Python
+dependencies copied from this install, plus a stand-in ``torchio`` module. Both peers import torchio
+only for file loaders and annotations: nanodrr's ``Subject`` is built here from tensors, and DiffDRR's
+``DRR`` reads exactly four attributes of its subject (``reorient``, ``volume.affine``, ``density.data``,
+``mask``), which :func:`diffdrr_subject` provides.
+
+    python -m bench.drr_speed --device cpu --sizes 128 --batches 1 4 --out bench/results/drr_speed.md
+    python -m bench.drr_speed --device cuda --sizes 128 200 --batches 1 16 256 --out drr_speed_gpu.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import platform
+import shutil
+import statistics
+import sys
+import time
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import warpdrr
+from warpdrr import Geometry, Volume, pose_to_rt, ray_directions, render, sample_poses
+
+ALL_RENDERERS = (
+    "warpdrr",
+    "warpdrr-noskip",
+    "warpdrr-texture",
+    "warpdrr-texture-noskip",
+    "nanodrr",
+    "nanodrr-bf16-compile",
+    "diffdrr-siddon",
+    "diffdrr-trilinear",
+)
+DEFAULT_RENDERERS = ("warpdrr", "warpdrr-noskip", "nanodrr", "diffdrr-siddon", "diffdrr-trilinear")
+
+# Packages copied by --make-peers (pure Python; their site-packages folder names).
+PEER_PACKAGES = ("nanodrr", "roma", "platformdirs", "jaxtyping", "wadler_lindig", "diffdrr", "fastcore", "einops")
+TORCHIO_STANDIN = '''"""Stand-in for torchio on machines without it (see bench/drr_speed.py).
+
+nanodrr imports LabelMap and ScalarImage for its file loaders, DiffDRR imports Subject for annotations.
+The benchmark builds both peers' subjects from tensors, so none of these is ever instantiated.
+"""
+
+
+class _Missing:
+    def __init__(self, *args, **kwargs):
+        raise ImportError(f"torchio.{type(self).__name__} is a stand-in: install torchio to load files")
+
+
+class LabelMap(_Missing):
+    pass
+
+
+class ScalarImage(_Missing):
+    pass
+
+
+class Subject(_Missing):
+    pass
+'''
+
+
+# ----------------------------------------------------------------------------------------------- scene
+
+
+def synthetic_pelvis(size: int = 128, spacing: float = 2.0) -> Volume:
+    """A fixed procedural stand-in for a bone-masked pelvis CT: attenuation (1/mm) on bone, 0 in air.
+
+    Iliac wings, sacrum, femoral heads and pubic rami as ellipsoids with a dense cortical rim
+    (0.045 /mm) around cancellous bone (0.022 /mm) with a smooth deterministic texture, everything else
+    exactly 0 (as after the paper's bone segmentation), so most of the grid is empty space: 4.3 % of the
+    voxels and 10 % of the 8^3-voxel occupancy cells are non-zero, close to the bone mask (hips, sacrum,
+    L5, femurs) of the real CT in ``../shared/data/pelvis-ct`` cropped into a 128^3 grid (4.5 %, 12 %),
+    so empty-space skipping gains here what it would gain on a real pelvis.
+    Stored as :class:`warpdrr.Volume` documents: axis 0 anterior -> posterior, axis 1 superior -> inferior,
+    axis 2 patient's right -> left. Used only when ``warpdrr.pelvis_phantom`` is not available.
+    """
+    c = (np.arange(size, dtype=np.float32) - (size - 1) / 2) * spacing
+    z, y, x = np.meshgrid(c, c, c, indexing="ij")  # z: axis 0 (AP), y: axis 1 (SI), x: axis 2 (RL)
+    mu = np.zeros((size, size, size), np.float32)
+
+    def ellipsoid(cx, cy, cz, rx, ry, rz, tilt=0.0):
+        # tilt rotates the x-z plane: iliac wings flare outwards and backwards.
+        ct, st = math.cos(tilt), math.sin(tilt)
+        dx, dy, dz = x - cx, y - cy, z - cz
+        u, w = ct * dx + st * dz, -st * dx + ct * dz
+        r = np.sqrt((u / rx) ** 2 + (dy / ry) ** 2 + (w / rz) ** 2)
+        inside = r <= 1.0
+        rim = inside & (r > 1.0 - 4.0 / min(rx, ry, rz))
+        return inside, rim
+
+    parts = [
+        (-62, -45, 5, 46, 52, 14, 0.5),  # right iliac wing (patient's right = low axis-2 index)
+        (62, -45, 5, 46, 52, 14, -0.5),  # left iliac wing
+        (0, -35, 45, 30, 52, 22, 0.0),  # sacrum
+        (-80, 30, -5, 25, 25, 25, 0.0),  # right femoral head
+        (80, 30, -5, 25, 25, 25, 0.0),  # left femoral head
+        (-82, 85, -5, 15, 40, 15, 0.0),  # right proximal femur
+        (82, 85, -5, 15, 40, 15, 0.0),  # left proximal femur
+        (-32, 58, -40, 32, 12, 12, -0.35),  # right pubic ramus
+        (32, 58, -40, 32, 12, 12, 0.35),  # left pubic ramus
+        (-50, 62, -10, 15, 22, 25, 0.0),  # right ischium
+        (50, 62, -10, 15, 22, 25, 0.0),  # left ischium
+    ]
+    texture = 1.0 + 0.25 * np.sin(x / 7.0) * np.sin(y / 9.0) * np.sin(z / 5.0)
+    for part in parts:
+        inside, rim = ellipsoid(*part)
+        mu = np.where(inside, np.maximum(mu, 0.022 * texture), mu)
+        mu = np.where(rim, 0.045, mu)
+    return Volume(mu.astype(np.float32), (spacing, spacing, spacing))
+
+
+def benchmark_volume() -> tuple[Volume, str]:
+    """The scene's volume and a sentence saying which it is."""
+    phantom = getattr(warpdrr, "pelvis_phantom", None)
+    if phantom is not None:
+        made = phantom(20)
+        volume = made if isinstance(made, Volume) else getattr(made, "volume", None)
+        if isinstance(volume, Volume):
+            if volume.shape != (128, 128, 128):
+                raise ValueError(f"warpdrr.pelvis_phantom(20) has shape {volume.shape}, the benchmark expects 128^3")
+            return volume, f"warpdrr.pelvis_phantom(20), spacing {volume.spacing} mm"
+        raise TypeError(f"warpdrr.pelvis_phantom(20) returned {type(made).__name__}, not a warpdrr.Volume")
+    volume = synthetic_pelvis()
+    return volume, (
+        f"procedural bone-masked pelvis stand-in (bench.drr_speed.synthetic_pelvis; warpdrr.pelvis_phantom "
+        f"was not available), spacing {volume.spacing} mm"
+    )
+
+
+def support_chords(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distances (mm from the source) where each ray enters and leaves the volume's support, (B, H, W).
+
+    The same slab test as the kernels and ``render_reference`` (support = voxel box grown by one voxel);
+    near > far where a ray misses. Float64 so the counts below are exact.
+    """
+    dtype = torch.float64
+    grid = torch.tensor(volume.shape[::-1], dtype=dtype)
+    spacing = torch.tensor(volume.spacing[::-1], dtype=dtype)
+    centre = (grid - 1) / 2
+    rotations, translations = pose_to_rt(pose.detach().cpu().to(dtype))
+    directions = ray_directions(geometry, dtype)  # (H, W, 3)
+    source = torch.tensor([0.0, 0.0, -geometry.sid], dtype=dtype)
+    u0 = torch.einsum("bji,bj->bi", rotations, source - translations) / spacing + centre  # R^T (s - t)
+    du = torch.einsum("hwj,bji->bhwi", directions, rotations) / spacing
+    safe = torch.where(du.abs() > 1e-12, du, torch.full_like(du, 1e-12))
+    s0 = (-1 - u0[:, None, None]) / safe
+    s1 = (grid - u0[:, None, None]) / safe
+    return torch.minimum(s0, s1).amax(-1), torch.maximum(s0, s1).amin(-1)
+
+
+def warp_samples_per_ray(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
+    """Exact number of samples warpdrr's dense march takes on each ray (B, H, W) (the kernels' lattice)."""
+    near, far = support_chords(volume, pose, geometry)
+    first = torch.ceil(near / geometry.step - 0.5)
+    last = torch.floor(far / geometry.step - 0.5)
+    return (last - first + 1).clamp_min(0)
+
+
+def matched_step(volume: Volume, pose: torch.Tensor, geometry: Geometry, samples: int) -> float:
+    """warpdrr step (mm) giving ``samples`` samples per ray on average over rays that meet the support."""
+    near, far = support_chords(volume, pose, geometry)
+    hit = far > near
+    return float((far - near)[hit].mean()) / samples
+
+
+def skip_statistics(volume: Volume, pose: torch.Tensor, geometry: Geometry, cell: int) -> dict:
+    """What empty-space skipping saves on these rays, simulated in torch with the kernels' rules.
+
+    Returns the mean dense samples per hit ray, the mean samples warpdrr evaluates in occupied cells,
+    and the mean number of empty cells it enters (one occupancy probe each), per hit ray.
+    """
+    dense = warp_samples_per_ray(volume, pose, geometry)
+    near, far = support_chords(volume, pose, geometry)
+    hit = far > near
+    occupancy = volume.occupancy(cell).cpu()
+    rotations, translations = pose_to_rt(pose.detach().cpu().to(torch.float64))
+    grid = torch.tensor(volume.shape[::-1], dtype=torch.float64)
+    spacing = torch.tensor(volume.spacing[::-1], dtype=torch.float64)
+    centre = (grid - 1) / 2
+    directions = ray_directions(geometry, torch.float64).reshape(-1, 3)
+    source = torch.tensor([0.0, 0.0, -geometry.sid], dtype=torch.float64)
+    evaluated, probes = [], []
+    n = int(dense.max())
+    for b in range(pose.shape[0]):
+        u0 = rotations[b].T @ (source - translations[b]) / spacing + centre
+        du = directions @ rotations[b] / spacing
+        first = torch.ceil(near[b].reshape(-1) / geometry.step - 0.5)
+        k = first[:, None] + torch.arange(n, dtype=torch.float64)
+        valid = torch.arange(n)[None] < dense[b].reshape(-1, 1)
+        u = u0 + ((k + 0.5) * geometry.step)[..., None] * du[:, None]
+        cells = torch.floor((u + 1) / cell).long()
+        for a, size in enumerate(occupancy.shape[::-1]):
+            cells[..., a] = cells[..., a].clamp(0, size - 1)
+        flat = (cells[..., 2] * occupancy.shape[1] + cells[..., 1]) * occupancy.shape[2] + cells[..., 0]
+        occupied = occupancy.reshape(-1)[flat].bool() & valid
+        empty = ~occupancy.reshape(-1)[flat].bool() & valid
+        # One probe per run of consecutive samples in the same empty cell (the kernel jumps to its exit).
+        new_cell = torch.ones_like(empty)
+        new_cell[:, 1:] = flat[:, 1:] != flat[:, :-1]
+        evaluated.append(occupied.sum(1).double())
+        probes.append((empty & new_cell).sum(1).double())
+    hit_flat = hit.reshape(pose.shape[0], -1)
+    evaluated = torch.stack(evaluated)[hit_flat]
+    probes = torch.stack(probes)[hit_flat]
+    return {
+        "dense_samples_per_ray": float(dense[hit].double().mean()),
+        "evaluated_samples_per_ray": float(evaluated.mean()),
+        "empty_cell_probes_per_ray": float(probes.mean()),
+        "occupied_cells_fraction": float(occupancy.double().mean()),
+        "rays_hitting_support_fraction": float(hit.double().mean()),
+    }
+
+
+def camera_to_volume(pose: torch.Tensor, sid: float, flip_xy: bool = False) -> torch.Tensor:
+    """(B, 4, 4) map from a peer's camera frame (source at its origin, beam +z) to warpdrr's volume frame.
+
+    warpdrr: p_cam = R p_vol + t with the source at (0, 0, -sid), so a point c of a source-centred camera
+    frame is p_vol = R^T (c - (0, 0, sid) - t). DiffDRR's detector (with reverse_x_axis, its radiological
+    default) runs x and y the other way round than ours: flip_xy composes the 180 degree turn about z.
+    Differentiable in ``pose`` through warpdrr.pose_to_rt, the same glue for every renderer.
+    """
+    rotations, translations = pose_to_rt(pose)
+    rt = rotations.transpose(-1, -2)
+    shift = translations + torch.tensor([0.0, 0.0, sid], dtype=pose.dtype, device=pose.device)
+    linear = rt
+    if flip_xy:
+        linear = rt * torch.tensor([-1.0, -1.0, 1.0], dtype=pose.dtype, device=pose.device)  # rt @ diag(-1,-1,1)
+    top = torch.cat([linear, -(rt @ shift[..., None])], -1)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=pose.dtype, device=pose.device).expand(pose.shape[0], 1, 4)
+    return torch.cat([top, bottom], -2)
+
+
+def voxel_to_volume_affine(volume: Volume) -> torch.Tensor:
+    """(4, 4) float64: voxel index (x = axis 2, y = axis 1, z = axis 0) -> warpdrr volume frame (mm)."""
+    spacing = torch.tensor(volume.spacing[::-1], dtype=torch.float64)
+    centre = (torch.tensor(volume.shape[::-1], dtype=torch.float64) - 1) / 2
+    affine = torch.eye(4, dtype=torch.float64)
+    affine[:3, :3] = torch.diag(spacing)
+    affine[:3, 3] = -centre * spacing
+    return affine
+
+
+def diffdrr_subject(volume: Volume) -> types.SimpleNamespace:
+    """The four attributes DiffDRR 0.6.1's ``DRR.__init__`` reads from a torchio Subject.
+
+    DiffDRR indexes its density as density[i, j, k] with (i, j, k) = voxel (x, y, z) and maps indices to
+    world mm with ``volume.affine``; ``reorient`` (identity here) is composed with every pose.
+    """
+    return types.SimpleNamespace(
+        reorient=torch.eye(4),
+        volume=types.SimpleNamespace(affine=voxel_to_volume_affine(volume).numpy()),
+        density=types.SimpleNamespace(data=volume.values.detach().permute(2, 1, 0).contiguous()),
+        mask=None,
+    )
+
+
+# ------------------------------------------------------------------------------------------- renderers
+
+
+class Unavailable(Exception):
+    """A renderer cannot run here (peer not importable, wrong device); the reason goes in the report."""
+
+
+@dataclass
+class Renderer:
+    name: str
+    note: str
+    fn: object  # pose (B, 6) -> image (B, H, W)
+    samples_per_ray: str
+
+    def __call__(self, pose: torch.Tensor) -> torch.Tensor:
+        return self.fn(pose)
+
+
+def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, device: torch.device) -> Renderer:
+    """Build renderer ``name`` for this scene, or raise :class:`Unavailable` with the reason."""
+    if name.startswith("warpdrr"):
+        skip = not name.endswith("-noskip")
+        options = {"skip_empty": skip}
+        if "-texture" in name:
+            import inspect
+
+            if "sampler" not in inspect.signature(render).parameters:
+                raise Unavailable("this warpdrr.render has no sampler argument")
+            # Forward through a wp.Texture3D (hardware trilinear filter on CUDA); backward stays exact.
+            options["sampler"] = "texture"
+        described = ", ".join(f"{k}={v!r}" for k, v in options.items())
+        return Renderer(
+            name,
+            f"warpdrr.render(backend='warp', {described}), step {geometry.step:.4f} mm",
+            lambda pose: render(volume, pose, geometry, **options),
+            f"{samples} mean (fixed step)",
+        )
+    if name.startswith("nanodrr"):
+        try:
+            from nanodrr.data import Subject
+            from nanodrr.drr import DRR as NanoDRR
+        except Exception as error:  # noqa: BLE001  # any import failure is reported, not raised
+            raise Unavailable(f"nanodrr not importable ({type(error).__name__}: {error})") from None
+        fast = device.type == "cuda"
+        half = name == "nanodrr-bf16-compile"
+        if half and not fast:
+            raise Unavailable("bf16 + torch.compile mode is for the Triton backend (CUDA only)")
+        values = volume.values.detach().to(torch.bfloat16 if half else torch.float32)
+        affine = voxel_to_volume_affine(volume)
+        subject = Subject(
+            values[None, None].contiguous(),
+            torch.zeros((1, 1, 1, 1, 1), device=device),  # single class: the label is never read
+            affine.float(),
+            affine.inverse().float(),
+            Subject._make_voxel_to_grid(values[None, None].shape),
+            torch.zeros(3),
+            max_label=0,
+            convert_to_mu=False,
+        ).to(device)
+        drr = NanoDRR.from_carm_intrinsics(
+            geometry.sdd,
+            geometry.pixel_size,
+            geometry.pixel_size,
+            0.0,
+            0.0,
+            geometry.height,
+            geometry.width,
+            dtype=torch.float32,
+            device=device,
+        )
+        backend = "triton" if fast else "torch"
+
+        def nano(pose):
+            image = drr(subject, camera_to_volume(pose, geometry.sid), n_samples=samples, backend=backend)
+            return image[:, 0].float()
+
+        note = f"nanodrr.DRR, backend '{backend}', n_samples={samples}"
+        if half:
+            nano = torch.compile(nano, mode="reduce-overhead", fullgraph=True)
+            note += ", bfloat16 volume, torch.compile(mode='reduce-overhead', fullgraph=True) (its README's fastest)"
+        return Renderer(name, note, nano, f"{samples} per ray (on its chord)")
+    if name.startswith("diffdrr"):
+        try:
+            from diffdrr.drr import DRR
+            from diffdrr.renderers import _get_alpha_minmax
+        except Exception as error:  # noqa: BLE001
+            raise Unavailable(f"diffdrr not importable ({type(error).__name__}: {error})") from None
+        from diffdrr.pose import RigidTransform
+
+        kind = name.split("-", 1)[1]
+        drr = DRR(
+            diffdrr_subject(volume),
+            sdd=geometry.sdd,
+            height=geometry.height,
+            width=geometry.width,
+            delx=geometry.pixel_size,
+            renderer=kind,
+        ).to(device)
+        if kind == "siddon":
+            lookups = 3 * (volume.shape[0] + 1) - 1  # cubic volume: all voxel planes, midpoints between
+            return Renderer(
+                name,
+                "diffdrr.DRR(renderer='siddon') (exact voxel intersections, nearest lookup)",
+                lambda pose: drr(RigidTransform(camera_to_volume(pose, geometry.sid, flip_xy=True)))[:, 0],
+                f"{lookups} lookups (all voxel planes)",
+            )
+
+        def trilinear(pose):
+            transform = RigidTransform(camera_to_volume(pose, geometry.sid, flip_xy=True))
+            # Per-ray chords (DiffDRR's own helper) so every ray gets n_points samples inside the volume,
+            # as nanodrr and warpdrr do; its default spreads them over the batch's widest chord instead.
+            source, target = drr.detector(transform, None)
+            alphamin, alphamax = _get_alpha_minmax(
+                drr.affine_inverse(source),
+                drr.affine_inverse(target),
+                drr.renderer.dims(drr.density),
+                drr.renderer.voxel_shift,
+                drr.renderer.eps,
+            )
+            return drr(transform, n_points=samples, alphamin=alphamin, alphamax=alphamax)[:, 0]
+
+        return Renderer(
+            name,
+            f"diffdrr.DRR(renderer='trilinear'), n_points={samples} on each ray's chord (alphamin/alphamax)",
+            trilinear,
+            f"{samples} per ray (on its chord)",
+        )
+    raise ValueError(f"unknown renderer {name!r}: choose from {', '.join(ALL_RENDERERS)}")
+
+
+# ---------------------------------------------------------------------------------------------- timing
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@dataclass
+class Measurement:
+    seconds: float | None = None  # median per call
+    calls: int = 0
+    peak_mb: float | None = None
+    error: str | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def measure(step, device: torch.device, args) -> Measurement:
+    """Median seconds per ``step()`` after warm-up, and peak extra CUDA memory (MB)."""
+    result = Measurement()
+    try:
+        for _ in range(args.warmup):
+            begin = time.perf_counter()
+            step()
+            synchronize(device)
+            if time.perf_counter() - begin > args.min_time:
+                break  # slow configs: one warm-up call has compiled everything there is to compile
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+            base = torch.cuda.memory_allocated(device)
+            torch.cuda.reset_peak_memory_stats(device)
+        times = []
+        started = time.perf_counter()
+        while len(times) < args.max_repeats and (
+            len(times) < args.repeats or time.perf_counter() - started < args.min_time
+        ):
+            if times and time.perf_counter() - started > args.max_config_time:
+                break  # a slow peer config: fewer calls rather than minutes on one cell
+            if device.type == "cuda":
+                begin, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                begin.record()
+                step()
+                end.record()
+                end.synchronize()
+                times.append(begin.elapsed_time(end) / 1e3)
+            else:
+                begin = time.perf_counter()
+                step()
+                times.append(time.perf_counter() - begin)
+        result.seconds = statistics.median(times)
+        result.extra["fastest_s"] = min(times)
+        result.calls = len(times)
+        if device.type == "cuda":
+            result.peak_mb = (torch.cuda.max_memory_allocated(device) - base) / 2**20
+    except torch.cuda.OutOfMemoryError:
+        result.error = "out of memory"
+    except Exception as error:  # noqa: BLE001  # a failing peer config is reported, the run goes on
+        result.error = f"{type(error).__name__}: {str(error).splitlines()[0][:120] if str(error) else ''}"
+    finally:
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    return result
+
+
+def forward_step(renderer: Renderer, pose: torch.Tensor):
+    def step():
+        with torch.no_grad():
+            renderer(pose)
+
+    return step
+
+
+def backward_step(renderer: Renderer, pose: torch.Tensor, weights: torch.Tensor):
+    leaf = pose.detach().clone().requires_grad_(True)
+
+    def step():
+        image = renderer(leaf)
+        (image.float() * weights).sum().backward()
+        leaf.grad = None
+
+    return step
+
+
+# --------------------------------------------------------------------------------------------- report
+
+
+_LOAD_AT_START = None
+
+
+def machine_description(device: torch.device) -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    text = f"CPU {cpu}, {os.cpu_count()} logical cores visible, torch intra-op threads {torch.get_num_threads()}"
+    if device.type == "cpu" and hasattr(os, "getloadavg"):
+        # Shared machines: other jobs' load shows up in CPU timings, so say how busy it was.
+        start = f"{_LOAD_AT_START:.1f} at the start, " if _LOAD_AT_START is not None else ""
+        text += f", 1-min load average {start}{os.getloadavg()[0]:.1f} at the end"
+    if device.type == "cuda":
+        props = torch.cuda.get_device_properties(device)
+        text = f"GPU {props.name} ({props.total_memory / 2**30:.0f} GiB, {props.multi_processor_count} SMs); " + text
+    return text
+
+
+def versions() -> str:
+    import warp as wp
+
+    parts = [f"python {platform.python_version()}", f"torch {torch.__version__}", f"warp {wp.__version__}"]
+    parts.append(f"warpdrr {warpdrr.__version__}")
+    for package in ("nanodrr", "diffdrr", "triton"):
+        try:
+            from importlib.metadata import version
+
+            parts.append(f"{package} {version(package)}")
+        except Exception:  # noqa: BLE001  # not installed as a distribution (e.g. carried on PYTHONPATH)
+            try:
+                module = __import__(package)
+                parts.append(f"{package} {getattr(module, '__version__', '(version unknown)')}")
+            except Exception:  # noqa: BLE001
+                parts.append(f"{package} not importable")
+    return ", ".join(parts)
+
+
+def rate(m: Measurement, batch: int) -> float | None:
+    return batch / m.seconds if m.seconds else None
+
+
+def fmt_rate(m: Measurement | None, batch: int) -> str:
+    if m is None:
+        return "-"
+    if m.error:
+        return m.error
+    return f"{rate(m, batch):,.1f}" if rate(m, batch) < 100 else f"{rate(m, batch):,.0f}"
+
+
+def fmt_mb(m: Measurement | None) -> str:
+    if m is None or m.error or m.peak_mb is None:
+        return "n/a"
+    return f"{m.peak_mb:,.0f}"
+
+
+def write_report(args, results, notes, agreement, scene, stats, unavailable, elapsed, device) -> str:
+    lines = [
+        f"## {'GPU' if device.type == 'cuda' else 'CPU'}, {', '.join(f'{s} x {s}' for s in args.sizes)}: "
+        f"{datetime.date.today().isoformat()}",
+        "",
+        f"- Machine: {machine_description(device)}."
+        + (" Warp CPU kernels run on one thread; torch (nanodrr, DiffDRR) uses the intra-op threads above."
+           if device.type == "cpu" else ""),
+        f"- Versions: {versions()}.",
+        f"- Command: `{' '.join(['python -m bench.drr_speed'] + sys.argv[1:])}` ({elapsed:.0f} s).",
+        f"- Scene: {scene}; poses `sample_poses(B, 'gao')` (seed {args.seed}); sdd {args.sdd:g} mm, sid "
+        f"{args.sid:g} mm, 128 x 128 pixels of 2.176 mm at 128 (other sizes cover the same field of view).",
+        f"- Samples per ray: {args.samples} requested; warpdrr's step and the statistics below are taken over "
+        "the rays of the identity pose and the first 7 benchmark poses.",
+    ]
+    for size, st in stats.items():
+        lines.append(
+            f"  - {size} x {size}: warpdrr step {st['step']:.4f} mm gives {st['dense_samples_per_ray']:.1f} "
+            f"samples per ray on average over the {100 * st['rays_hitting_support_fraction']:.0f} % of rays "
+            f"that meet the volume; with empty-space skipping (cells of {st['cell']} voxels, "
+            f"{100 * st['occupied_cells_fraction']:.0f} % occupied) it evaluates "
+            f"{st['evaluated_samples_per_ray']:.1f} of them plus {st['empty_cell_probes_per_ray']:.1f} "
+            "empty-cell probes per ray."
+        )
+    lines += ["", "Renderers:", ""]
+    for name, note in notes.items():
+        lines.append(f"- `{name}`: {note}")
+    for name, reason in unavailable.items():
+        lines.append(f"- `{name}`: not run: {reason}")
+    lines += [
+        "",
+        f"Agreement with warpdrr's dense march (`render(..., skip_empty=False)`) before timing, at "
+        f"{args.sizes[0]} x {args.sizes[0]}: relative L2 image difference ||I - I_warpdrr|| / ||I_warpdrr||; "
+        "offset of the image centroid of an off-centre 5^3-voxel marker (a flipped or rescaled frame would move "
+        "it by tens of pixels); cosine between the pose gradients (rx, ry, rz, tx, ty, tz) of sum(w * I), w a "
+        "fixed random image:",
+        "",
+    ]
+    for name, text in agreement.items():
+        lines.append(f"- `{name}`: {text}")
+    names = [n for n in args.renderers if n in notes]
+    for mode, label in (("fwd", "forward"), ("bwd", "forward+backward (pose gradient)")):
+        lines += ["", f"### {label}: DRRs per second (peak extra memory, MB)", ""]
+        header = "| renderer | " + " | ".join(f"{s}x{s} B={b}" for s in args.sizes for b in args.batches) + " |"
+        lines += [header, "|" + " --- |" * (1 + len(args.sizes) * len(args.batches))]
+        for name in names:
+            cells = []
+            for size in args.sizes:
+                for batch in args.batches:
+                    m = results.get((name, size, batch, mode))
+                    cell = fmt_rate(m, batch)
+                    if m is not None and not m.error and device.type == "cuda":
+                        cell += f" ({fmt_mb(m)})"
+                    cells.append(cell)
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    peers = [n for n in names if not n.startswith("warpdrr")]
+    if "warpdrr" in names and peers:
+        lines += ["", "### Ratios: warpdrr's DRR/s divided by each peer's (same config; rows without a tag are "
+                  "`warpdrr`, skip_empty=True)", ""]
+        header = "| peer | mode | " + " | ".join(f"{s}x{s} B={b}" for s in args.sizes for b in args.batches) + " |"
+        lines += [header, "|" + " --- |" * (2 + len(args.sizes) * len(args.batches))]
+        nano = [n for n in peers if n.startswith("nanodrr")]
+        rows = [(p, [p]) for p in peers] + ([("nanodrr best", nano)] if len(nano) > 1 else [])
+        for ours in [n for n in names if n.startswith("warpdrr")]:
+            for label, group in rows:
+                for mode in ("fwd", "bwd"):
+                    cells = []
+                    for size in args.sizes:
+                        for batch in args.batches:
+                            mine = results.get((ours, size, batch, mode))
+                            theirs = [results.get((p, size, batch, mode)) for p in group]
+                            theirs = [rate(t, batch) for t in theirs if t is not None and not t.error]
+                            if mine is None or mine.error or not theirs:
+                                cells.append("-")
+                            else:
+                                cells.append(f"{rate(mine, batch) / max(theirs):.1f}x")
+                    tag = "" if ours == "warpdrr" else f" ({ours})"
+                    lines.append(f"| {label}{tag} | {mode} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def limits_summary(data: dict, peak_samples: float, bandwidth: float) -> str:
+    """How close warpdrr's measured throughput is to the device's sampling and bandwidth limits.
+
+    Dense-equivalent samples/s = samples per ray * rays * DRR/s (what a march without skipping would
+    have to do at that speed); evaluated samples/s counts only the samples warpdrr actually interpolates
+    (skipping); bytes/s assumes 8 float32 corner loads per trilinear sample (32 B, an upper bound on
+    cache traffic; neighbouring samples share lines, and a 128^3 float32 volume (8 MB) stays in L2).
+    """
+    lines = ["| renderer | config | mode | DRR/s | dense-equiv. G samples/s | evaluated G samples/s | "
+             "% of texture peak (evaluated) | TB/s at 32 B/sample | % of bandwidth |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for row in data["results"]:
+        if not row["renderer"].startswith("warpdrr") or row.get("error") or not row.get("drr_per_s"):
+            continue
+        st = data["sample_stats"][str(row["size"])]
+        rays = row["size"] ** 2 * st["rays_hitting_support_fraction"]
+        dense = st["dense_samples_per_ray"] * rays * row["drr_per_s"]
+        skip = not row["renderer"].endswith("-noskip")
+        per_ray = st["evaluated_samples_per_ray"] if skip else st["dense_samples_per_ray"]
+        evaluated = per_ray * rays * row["drr_per_s"]
+        lines.append(
+            f"| {row['renderer']} | {row['size']}x{row['size']} B={row['batch']} | {row['mode']} | "
+            f"{row['drr_per_s']:,.0f} | {dense / 1e9:,.1f} | {evaluated / 1e9:,.1f} | "
+            f"{100 * evaluated / peak_samples:.0f} % | {evaluated * 32 / 1e12:.2f} | "
+            f"{100 * evaluated * 32 / bandwidth:.0f} % |"
+        )
+    return "\n".join(lines)
+
+
+def marker_volume(volume: Volume) -> Volume:
+    """Zeros with one bright 5^3-voxel block off-centre on all three axes: its image locates the projection
+    of a known point, so a flipped or rescaled peer frame shows up as a centroid offset."""
+    values = torch.zeros_like(volume.values)
+    d, h, w = volume.shape
+    values[d // 2 - 20 : d // 2 - 15, h // 4 : h // 4 + 5, 3 * w // 4 : 3 * w // 4 + 5] = 0.05
+    return Volume(values, volume.spacing)
+
+
+def image_centroid(image: torch.Tensor) -> torch.Tensor:
+    """(B, 2) intensity-weighted (row, column) centroid of (B, H, W) images, pixels."""
+    rows = torch.arange(image.shape[1], dtype=image.dtype, device=image.device)
+    cols = torch.arange(image.shape[2], dtype=image.dtype, device=image.device)
+    mass = image.sum((1, 2))
+    return torch.stack([(image.sum(2) * rows).sum(1) / mass, (image.sum(1) * cols).sum(1) / mass], -1)
+
+
+def agreement_check(volume, geometry, names, renderers, samples, poses) -> dict:
+    """Per renderer, a sentence comparing it with warpdrr (dense march) on the same rays:
+    relative L2 image difference on the scene, centroid offset (pixels) of the marker's image at the same
+    poses, and the cosine between pose gradients of sum(w * I) at one random pose."""
+    device = volume.device
+    poses = poses.to(device)
+    marker = marker_volume(volume)
+    out = {}
+    with torch.no_grad():
+        reference = render(volume, poses, geometry, skip_empty=False).float()
+        marker_reference = image_centroid(render(marker, poses, geometry, skip_empty=False).float())
+    weights = torch.rand((1,) + reference.shape[1:], generator=torch.Generator().manual_seed(7)).to(device)
+
+    def pose_gradient(fn):
+        leaf = poses[1:2].clone().requires_grad_(True)
+        (fn(leaf).float() * weights).sum().backward()
+        return leaf.grad[0]
+
+    grad_reference = pose_gradient(lambda p: render(volume, p, geometry, skip_empty=False))
+    for name in names:
+        try:
+            with torch.no_grad():
+                image = renderers[name](poses).float()
+                on_marker = make_renderer(name, marker, geometry, samples, device)
+                offset = (image_centroid(on_marker(poses).float()) - marker_reference).norm(dim=-1)
+            diff = (image - reference).flatten(1).norm(dim=1) / reference.flatten(1).norm(dim=1)
+            grad = pose_gradient(renderers[name])
+            cosine = float(torch.nn.functional.cosine_similarity(grad, grad_reference, dim=0))
+            # Rotations (deg) and translations (mm) have different units: compare them separately too.
+            cos_r = float(torch.nn.functional.cosine_similarity(grad[:3], grad_reference[:3], dim=0))
+            cos_t = float(torch.nn.functional.cosine_similarity(grad[3:], grad_reference[3:], dim=0))
+            ratio = float(grad.norm() / grad_reference.norm())
+            out[name] = (
+                f"image {100 * diff[0]:.2f} % at identity, {100 * diff[1:].mean():.2f} % mean over 4 random poses "
+                f"(max {100 * diff.max():.2f} %); marker centroid off by {offset.max():.3f} px at most; "
+                f"pose gradient cosine {cosine:.4f} (rotation {cos_r:.4f}, translation {cos_t:.4f}), "
+                f"norm ratio {ratio:.3f}"
+            )
+        except Exception as error:  # noqa: BLE001  # report, keep going
+            out[name] = f"failed: {type(error).__name__}: {error}"
+        print(f"agreement {name}: {out[name]}", flush=True)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ main
+
+
+def make_peers(target: Path) -> None:
+    """Copy the peers' pure-Python packages from this install into ``target`` plus a torchio stand-in."""
+    import importlib.util
+
+    target.mkdir(parents=True, exist_ok=True)
+    for package in PEER_PACKAGES:
+        spec = importlib.util.find_spec(package)
+        if spec is None or spec.submodule_search_locations is None:
+            raise SystemExit(f"--make-peers: package {package!r} is not installed here (pip install --no-deps {package})")
+        source = Path(list(spec.submodule_search_locations)[0])
+        destination = target / package
+        if destination.exists():
+            shutil.rmtree(destination)
+        # DiffDRR ships a 34 MB example CT under diffdrr/data; the benchmark never loads it.
+        ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.nii.gz", "*.nii", "*.h5")
+        shutil.copytree(source, destination, ignore=ignore)
+    standin = target / "torchio"
+    if standin.exists():
+        shutil.rmtree(standin)
+    standin.mkdir()
+    (standin / "__init__.py").write_text(TORCHIO_STANDIN)
+    size = sum(f.stat().st_size for f in target.rglob("*") if f.is_file())
+    print(f"wrote {target} ({size / 2**20:.1f} MiB): {', '.join(PEER_PACKAGES)} and a torchio stand-in")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--sizes", type=int, nargs="+", default=[128, 200], help="square detector sizes, pixels")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256], help="poses per call")
+    p.add_argument("--samples", type=int, default=256, help="samples per ray, matched across renderers")
+    p.add_argument("--renderers", default=",".join(DEFAULT_RENDERERS), help=f"comma list from {','.join(ALL_RENDERERS)}")
+    p.add_argument("--modes", default="fwd,bwd", help="fwd (forward) and/or bwd (forward+backward)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed calls per config")
+    p.add_argument("--repeats", type=int, default=3, help="at least this many timed calls per config")
+    p.add_argument("--max-repeats", type=int, default=50)
+    p.add_argument("--min-time", type=float, default=0.3, help="time each config for at least this many seconds")
+    p.add_argument("--max-config-time", type=float, default=20.0, help="stop timing one config after this many s")
+    p.add_argument("--time-budget", type=float, default=None, help="skip remaining configs after this many seconds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sdd", type=float, default=1020.0)
+    p.add_argument("--sid", type=float, default=800.0)
+    p.add_argument("--no-check", action="store_true", help="skip the image agreement check")
+    p.add_argument("--out", type=Path, default=None, help="write the markdown section here")
+    p.add_argument("--append", action="store_true", help="append to --out instead of overwriting it")
+    p.add_argument("--json", type=Path, default=None, help="also write raw numbers (for limits_summary)")
+    p.add_argument("--make-peers", type=Path, default=None, metavar="DIR", help="only build the peers folder")
+    args = p.parse_args(argv)
+    args.renderers = [r.strip() for r in args.renderers.split(",") if r.strip()]
+    unknown = [r for r in args.renderers if r not in ALL_RENDERERS]
+    if unknown:
+        p.error(f"unknown renderer(s) {unknown}: choose from {', '.join(ALL_RENDERERS)}")
+    args.modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not set(args.modes) <= {"fwd", "bwd"} or not args.modes:
+        p.error(f"--modes takes fwd and/or bwd, got {args.modes}")
+    for name in ("sizes", "batches"):
+        if any(v < 1 for v in getattr(args, name)):
+            p.error(f"--{name} must be positive, got {getattr(args, name)}")
+    if args.samples < 2:
+        p.error("--samples must be at least 2")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.make_peers is not None:
+        make_peers(args.make_peers)
+        return
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda but torch sees no CUDA device")
+    started = time.perf_counter()
+    global _LOAD_AT_START
+    _LOAD_AT_START = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    volume_cpu, scene = benchmark_volume()
+    volume = volume_cpu.to(device)
+    print(f"scene: {scene}", flush=True)
+
+    generator = torch.Generator().manual_seed(args.seed)
+    # Rows are drawn in order, so batch B always gets the same first B poses whatever --batches says.
+    pose_pool = sample_poses(max(max(args.batches), 8), "gao", generator=generator)
+    weights_gen = torch.Generator().manual_seed(args.seed + 1)
+    stats_poses = torch.cat([torch.zeros(1, 6), pose_pool[:7]])
+
+    results: dict = {}
+    notes: dict = {}
+    agreement: dict = {}
+    unavailable: dict = {}
+    stats: dict = {}
+    budget_hit = False
+    base = Geometry(sdd=args.sdd, sid=args.sid, height=128, width=128, pixel_size=2.176)
+    from warpdrr.render import DEFAULT_CELL
+
+    for size in args.sizes:
+        geometry = base.with_detector(size, size)
+        step = matched_step(volume_cpu, stats_poses, geometry, args.samples)
+        geometry = Geometry(**{**geometry.to_dict(), "step": step})
+        st = skip_statistics(volume_cpu, stats_poses, geometry, DEFAULT_CELL)
+        stats[size] = {"step": step, "cell": DEFAULT_CELL, **st}
+        print(f"{size}x{size}: step {step:.4f} mm, {st}", flush=True)
+        renderers = {}
+        for name in args.renderers:
+            try:
+                renderers[name] = make_renderer(name, volume, geometry, args.samples, device)
+                notes[name] = renderers[name].note
+            except Unavailable as why:
+                unavailable[name] = str(why)
+                print(f"skip {name}: {why}", flush=True)
+        if not args.no_check and size == args.sizes[0] and renderers:
+            check_poses = torch.cat([torch.zeros(1, 6), pose_pool[:4]])
+            agreement.update(agreement_check(volume, geometry, list(renderers), renderers, args.samples, check_poses))
+        for batch in args.batches:
+            pose = pose_pool[:batch].to(device)
+            weights = torch.rand((batch, size, size), generator=weights_gen).to(device)
+            for name, renderer in renderers.items():
+                for mode in args.modes:
+                    if args.time_budget is not None and time.perf_counter() - started > args.time_budget:
+                        results[(name, size, batch, mode)] = Measurement(error="skipped (time budget)")
+                        budget_hit = True
+                        continue
+                    step_fn = forward_step(renderer, pose) if mode == "fwd" else backward_step(renderer, pose, weights)
+                    m = measure(step_fn, device, args)
+                    results[(name, size, batch, mode)] = m
+                    print(
+                        f"{name:22s} {size}x{size} B={batch:<4d} {mode}: "
+                        + (m.error if m.error else f"{rate(m, batch):10.1f} DRR/s ({m.calls} calls"
+                           + (f", peak {m.peak_mb:.0f} MB)" if m.peak_mb is not None else ")")),
+                        flush=True,
+                    )
+    elapsed = time.perf_counter() - started
+    report = write_report(args, results, notes, agreement, scene, stats, unavailable, elapsed, device)
+    if budget_hit:
+        report += f"\nSome configs were skipped: the --time-budget of {args.time_budget:g} s ran out.\n"
+    data = {
+        "device": machine_description(device),
+        "versions": versions(),
+        "date": datetime.date.today().isoformat(),
+        "samples": args.samples,
+        "sample_stats": {str(k): v for k, v in stats.items()},
+        "results": [
+            {"renderer": n, "size": s, "batch": b, "mode": mo, "drr_per_s": rate(m, b) if m.seconds else None,
+             "peak_mb": m.peak_mb, "error": m.error, "calls": m.calls, **m.extra}
+            for (n, s, b, mo), m in results.items()
+        ],
+    }
+    if device.type == "cuda":
+        report += "\n### How close to the limit (warpdrr rows)\n\n" + limits_summary(data, 500e9, 3.35e12) + "\n"
+        report += (
+            "\nReference limits: about 500 G trilinear texture samples/s (H100 texture units) and 3.35 TB/s "
+            "HBM3; the 8 MB volume stays in the 50 MB L2, so the bytes column is the load traffic a "
+            "hand-written trilinear (8 float32 loads per sample) asks of L1/L2, an upper bound.\n"
+        )
+    print(report)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        with open(args.out, "a" if args.append else "w") as f:
+            f.write(report)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(data, indent=1))
+
+
+if __name__ == "__main__":
+    main()
