@@ -340,7 +340,10 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             from nanodrr.data import Subject
             from nanodrr.drr import DRR as NanoDRR
         except Exception as error:  # noqa: BLE001  # any import failure is reported, not raised
-            raise Unavailable(f"nanodrr not importable ({type(error).__name__}: {error})") from None
+            raise Unavailable(
+                f"nanodrr not importable ({type(error).__name__}: {error}); without torchio, put a folder "
+                "made by --make-peers on PYTHONPATH"
+            ) from None
         fast = device.type == "cuda"
         half = name == "nanodrr-bf16-compile"
         if half and not fast:
@@ -384,7 +387,10 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             from diffdrr.drr import DRR
             from diffdrr.renderers import _get_alpha_minmax
         except Exception as error:  # noqa: BLE001
-            raise Unavailable(f"diffdrr not importable ({type(error).__name__}: {error})") from None
+            raise Unavailable(
+                f"diffdrr not importable ({type(error).__name__}: {error}); without torchio, put a folder "
+                "made by --make-peers on PYTHONPATH"
+            ) from None
         from diffdrr.pose import RigidTransform
 
         kind = name.split("-", 1)[1]
