@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import platform
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -137,7 +138,7 @@ def main(argv=None) -> None:
         rows.append((start, r))
         print(f"{start}: {r['cases']} cases, {r['iterations']:.1f} iters, success {r['success_rate']:.0%}, "
               f"{wall:.1f} s", flush=True)
-    command = "python -m bench.intensity " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m bench.intensity " + shlex.join(argv if argv is not None else sys.argv[1:])
     text = [
         "# Intensity registration on the test phantoms",
         "",

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import shlex
 import sys
 from pathlib import Path
 
@@ -80,7 +81,7 @@ def main(argv=None) -> None:
             print(f"[{start}] {label}: iters {r['iterations']:.0f}, rot RMSE {r['rot_rmse']:.2f}, "
                   f"trans RMSE {r['trans_rmse']:.2f}, success {r['success_rate']:.0%} ({wall:.0f} s)", flush=True)
         sections += [f"## start: {start}", "", markdown_table(rows, "optimizer, rotation, lr_rot (rad) / lr_trans (mm)"), ""]
-    command = "python -m bench.lr_sweep " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m bench.lr_sweep " + shlex.join(argv if argv is not None else sys.argv[1:])
     text = [
         "# Learning rates and pose parameterisation (training phantoms)",
         "",
