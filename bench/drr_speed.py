@@ -7,9 +7,11 @@ What it measures, per renderer, detector size (square, pixels) and batch of pose
   pose (B, 6) requiring grad, i.e. the gradient registration needs (a fixed random ``g`` so that no
   pixel's adjoint is trivially zero);
 * peak memory: on CUDA ``torch.cuda.max_memory_allocated`` during the config minus what was allocated
-  before it (the scene: volume, rays), reset per config. Every renderer here allocates through torch
-  (warpdrr's outputs and scratch are torch tensors that Warp wraps with ``wp.from_torch``), so the counter
-  sees all of them. On CPU: "n/a" (RSS cannot be reset per config).
+  before it (the scene: volume, rays), reset per config. The renderers allocate their working memory
+  through torch (warpdrr's outputs and scratch are torch tensors that Warp wraps with ``wp.from_torch``),
+  so the counter sees it; the one exception is the ``warpdrr-texture`` rows' wp.Texture3D, a cached
+  volume-sized copy (8 MB at 128^3 float32) that Warp allocates itself, part of the scene like the
+  volume. On CPU: "n/a" (RSS cannot be reset per config).
 
 The scene is the same for every renderer: a 128^3 float32 bone-masked pelvis volume (``warpdrr.pelvis_phantom``
 when the package has it, else the procedural stand-in :func:`synthetic_pelvis`), the paper's C-arm
