@@ -333,3 +333,21 @@ def test_cuda_training_bf16_channels_last(volumes, tmp_path):
     out = loaded.predict(target, volume=vol)
     assert out.device.type == "cuda" and out.shape == (4, 6)
     assert (out - model.predict(target, volume=vol)).abs().max() < 0.1
+
+
+def test_time_budget_stops_cleanly(volumes, tmp_path, monkeypatch):
+    import init_net.train as train_module
+
+    # A fake clock one second further on at every reading: the run must stop by the budget, not by
+    # --epochs, and record it; the int8-aware phase starts at 80 % of the budget.
+    ticks = iter(range(10**6))
+    monkeypatch.setattr(train_module.time, "perf_counter", lambda: float(next(ticks)))
+    cfg = TrainConfig(
+        variant="1", train_subjects=[0], val_subjects=[2], geometry=GEO.to_dict(), samples=8, val_samples=4,
+        epochs=50, batch_size=8, device="cpu", out_dir=str(tmp_path), progress=False, time_budget=12.0,
+    )
+    m = train(cfg, volumes=volumes).metadata
+    assert m["stopped_by_time_budget"] and 1 <= m["epochs"] < 50 and m["epochs_requested"] == 50
+    assert m["storage"]["quantization_aware_epochs"] >= 1 and m["storage"]["bound_met"]
+    with pytest.raises(RuntimeError, match="no epoch was trained"):
+        train(TrainConfig(**{**cfg.__dict__, "time_budget": 0.5}), volumes=volumes)
