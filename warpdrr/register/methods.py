@@ -37,14 +37,16 @@ __all__ = [
 OPTIMIZERS = ("sgd", "adam")
 
 # Default (lr_rot, lr_trans) per optimiser for the "increment" rotation parameterisation (radians, mm)
-# and the authors' grad_ncc, chosen with bench/lr_sweep.py on training phantoms (table and command in
-# bench/results/learning_rates.md). The authors' SGD lr 0.002 on (angle-axis rad, t / 149.25 mm) is
-# lr_rot = 0.002, lr_trans = 0.002 * 149.25**2 = 44.6 in these units; keeping their translation rate and
-# a 4x larger rotation rate (0.008) gave the lowest rotation and translation errors at the same success
-# rate in the CPU-sized sweep, because out-of-plane rotations barely move grad_ncc and stalled at 0.002.
-# Adam did worse than SGD at every rate tried; its default is the best of those.
+# and the authors' grad_ncc, chosen with bench/lr_sweep.py on training phantoms (table, command and
+# reading in bench/results/learning_rates.md). The authors' SGD lr 0.002 on (angle-axis rad,
+# t / 149.25 mm) is lr_rot = 0.002, lr_trans = 0.002 * 149.25**2 = 44.6 in these units. 4x their
+# rotation rate and 2x their translation rate gave, from the identity start, the highest success rate
+# (83 % vs 75 %), the lowest translation RMSE and the fewest iterations of the SGD settings tried, and
+# near-best errors from near starts: out-of-plane rotation and depth barely move grad_ncc and stall
+# at the authors' rates. Adam did worse than SGD from the identity start; its default is the best
+# Adam setting tried. The three rotation parameterisations agreed within noise in this range.
 DEFAULT_LEARNING_RATES = {
-    "sgd": (0.008, 44.6),
+    "sgd": (0.008, 89.1),
     "adam": (0.005, 0.5),
 }
 
