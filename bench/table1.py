@@ -1,0 +1,641 @@
+"""The paper's experiment end to end: Table 1 and Figures 2-3 (naive vs learned registration starts).
+
+For each pose range ("gao": +-20 deg / +-30 mm; "extended": +-45 deg / +-50 mm, uniform per parameter)
+the test cases are DRRs of the held-out phantoms ``warpdrr.phantom.TEST_SUBJECTS`` (20-24; case i
+belongs to subject ``TEST_SUBJECTS[i % 5]``) at poses from :func:`warpdrr.sample_poses`, seeded by
+``--seed`` and the range, and, reported separately, DRRs of the real CT in ``../shared/data/pelvis-ct/``
+(TotalSegmentator pelvis labels: sacrum, S1, L5, both femurs, both hips). Every start of a range sees
+the same targets, so per-case differences between starts are paired.
+
+Starts (theta0):
+
+* ``original``: the zero pose (the paper's naive "(Original)" start);
+* ``proposed1`` / ``proposed2pe`` / ``proposed2peac``: :meth:`init_net.Initializer.predict` of the
+  checkpoint ``initializer-<variant>-<range>.safetensors`` in ``--checkpoints`` (the shipped ones by
+  default), trained on the same range. A start whose checkpoint is missing, or was made for another
+  detector, is skipped with a note in the results.
+
+Estimators: names in ``warpdrr.register.METHODS`` (``intensity`` now; learned ones join when they are
+registered); an unknown name is skipped with a note. Registration: :func:`warpdrr.register` with its
+defaults (see the results file), ``--batch`` cases of one CT per call.
+
+Outputs in ``--out`` (at most 4 files): ``table1.md`` (tables beside the paper's numbers, paired
+one-tailed t-tests, a generated "Read it"), ``table1_cases.csv`` (every case), ``table1_fig2.png``
+(box plots of per-case RMSE differences Original - Proposed), ``table1_fig3.png`` (target, start,
+result and difference maps for two cases).
+
+    python -m bench.table1 --device cuda                                   # full run, ~minutes on an H100
+    python -m bench.table1 --device cpu --cases 4 --real-ct-cases 2 --detector 32 --shape 48 \\
+        --max-iters 30 --out /tmp/table1                                    # CPU smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import math
+import platform
+import shlex
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+import init_net
+import warpdrr
+from warpdrr.io import TOTALSEGMENTATOR_PELVIS
+from warpdrr.metrics import SUCCESS_THRESHOLD_MM, bone_points, pose_errors, summarize
+from warpdrr.register import DEFAULT_LEARNING_RATES, METHODS
+
+from ._table1_paper import PAPER
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CT = ROOT.parent / "shared" / "data" / "pelvis-ct" / "example_ct.nii.gz"
+DEFAULT_CT_LABELS = ROOT.parent / "shared" / "data" / "pelvis-ct" / "example_seg_fast_force_split.nii.gz"
+
+RANGES = ("gao", "extended")
+# start name -> initializer variant (None: the zero pose)
+STARTS = {"original": None, "proposed1": "1", "proposed2pe": "2pe", "proposed2peac": "2peac"}
+LABELS = {"original": "Original", "proposed1": "Proposed,1", "proposed2pe": "Proposed,2,PE",
+          "proposed2peac": "Proposed,2,PE,AC"}
+ESTIMATOR_LABELS = {"initializer": "Initializer", "intensity": "Intensity", "miccai": "MICCAI", "tmi": "TMI"}
+RANGE_TITLES = {"gao": "Gao et al. pose range (+-20 deg, +-30 mm)", "extended": "Extended pose range (+-45 deg, +-50 mm)"}
+SOURCES = {"phantom": "test phantoms (subjects 20-24)", "real_ct": "real CT (TotalSegmentator example, bone labels)"}
+# Seed offsets so that every (source, range) has its own stream of poses, independent of the others.
+_SEED_OFFSET = {("phantom", "gao"): 0, ("phantom", "extended"): 1, ("real_ct", "gao"): 2, ("real_ct", "extended"): 3}
+SIGNIFICANCE = 1e-4  # the paper's Figure 2 mark: * for p < 0.0001
+# The authors' SGD learning rate 0.002 on (angle-axis rad, t / 149.25 mm), as (rad, mm) for t in mm.
+AUTHORS_LR = (0.002, 0.002 * 149.25**2)
+
+# (key in the summary, header, format); the first six are the paper's columns.
+COLUMNS = [
+    ("iterations", "Mean Iters", "{:.1f}"),
+    ("rot_rmse", "Rot. RMSE (deg)", "{:.2f}"),
+    ("trans_rmse", "Trans. RMSE (mm)", "{:.2f}"),
+    ("rot_mae", "Rot. MAE (deg)", "{:.2f}"),
+    ("xy_mae", "xy-Trans. MAE (mm)", "{:.2f}"),
+    ("z_mae", "z-Trans. MAE (mm)", "{:.2f}"),
+    ("authors_rot_mae_sum", "authors' rot. sum (deg)", "{:.2f}"),
+    ("authors_trans_mae_sum", "authors' trans. sum (mm)", "{:.2f}"),
+    ("geodesic_deg", "geodesic rot. (deg)", "{:.2f}"),
+    ("geodesic_mm", "trans. dist. (mm)", "{:.2f}"),
+    ("mtre", "mTRE mean (mm)", "{:.2f}"),
+    ("mtre_median", "mTRE median (mm)", "{:.2f}"),
+    ("success_rate", "success (mTRE<10 mm)", "{:.1%}"),
+    ("wall_ms", "wall / case (ms)", "{:.1f}"),
+]
+N_PAPER_COLUMNS = 6
+ERROR_KEYS = ("rot_rmse", "trans_rmse", "rot_mae", "xy_mae", "z_mae", "authors_rot_mae_sum",
+              "authors_trans_mae_sum", "geodesic_deg", "geodesic_mm", "mtre")
+
+
+# ----------------------------------------------------------------------------------------- cases
+@dataclass
+class CaseSet:
+    """The test cases of one (source, range): same targets for every start and estimator.
+
+    ``truth`` (N, 6) CPU (deg, mm); ``targets`` (N, H, W) on the device; ``groups`` maps a volume
+    key ("phantom-20", "real-ct") to the case indices rendered from it; ``volumes`` and ``points``
+    (bone points for mTRE, volume-frame mm) by the same key.
+    """
+
+    source: str
+    pose_range: str
+    truth: torch.Tensor
+    targets: torch.Tensor
+    case_volume: list
+    groups: dict
+    volumes: dict
+    points: dict
+
+    def __len__(self) -> int:
+        return self.truth.shape[0]
+
+
+def make_cases(source: str, pose_range: str, n: int, seed: int, volumes: dict, geometry, device) -> CaseSet:
+    """``n`` cases of ``source`` ("phantom": TEST_SUBJECTS in turn; "real_ct": ``volumes["real-ct"]``)."""
+    gen = torch.Generator().manual_seed(seed * 10 + _SEED_OFFSET[(source, pose_range)])
+    truth = warpdrr.sample_poses(n, pose_range, generator=gen)
+    if source == "phantom":
+        subjects = list(warpdrr.phantom.TEST_SUBJECTS)
+        keys = [f"phantom-{subjects[i % len(subjects)]}" for i in range(n)]
+    else:
+        keys = ["real-ct"] * n
+    groups: dict[str, list[int]] = {}
+    for i, key in enumerate(keys):
+        groups.setdefault(key, []).append(i)
+    targets = None
+    with torch.no_grad():
+        for key, index in groups.items():
+            image = warpdrr.render(volumes[key], truth[index].to(device), geometry)
+            if targets is None:
+                targets = torch.empty((n, *image.shape[1:]), dtype=image.dtype, device=device)
+            targets[torch.tensor(index, device=device)] = image
+    points = {key: bone_points(volumes[key]) for key in groups}
+    return CaseSet(source, pose_range, truth, targets, keys, groups, {k: volumes[k] for k in groups}, points)
+
+
+# ---------------------------------------------------------------------------------------- starts
+def load_initializers(starts, ranges, directory: Path, geometry, device) -> tuple[dict, dict]:
+    """({(range, start): Initializer}, {(range, start): note why it is skipped})."""
+    models, notes = {}, {}
+    for pose_range in ranges:
+        for start in starts:
+            variant = STARTS[start]
+            if variant is None:
+                continue
+            path = directory / init_net.checkpoint_path(variant, pose_range).name
+            if not path.is_file():
+                notes[(pose_range, start)] = (
+                    f"no checkpoint `{path.name}` in `{directory}` (train it with `init-net train --variant {variant} "
+                    f"--range {pose_range}`)")
+                continue
+            model = init_net.Initializer.load(path, device=device)  # a corrupt file raises, naming it
+            if model.geometry.to_dict() != geometry.to_dict():
+                g = model.geometry
+                notes[(pose_range, start)] = (
+                    f"`{path.name}` was trained for a {g.height}x{g.width} detector of {g.pixel_size:.4g} mm pixels "
+                    f"(step {g.step} mm), this run uses {geometry.height}x{geometry.width} of "
+                    f"{geometry.pixel_size:.4g} mm (step {geometry.step} mm)")
+                continue
+            if model.pose_range != pose_range:
+                notes[(pose_range, start)] = f"`{path.name}` says it was trained on range {model.pose_range!r}"
+                continue
+            model.metadata["_path"] = str(path)
+            models[(pose_range, start)] = model
+    return models, notes
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def predict_starts(cases: CaseSet, model, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """theta0 (N, 6) CPU from ``model`` (None: zero pose) and the predict time per case (N,) seconds.
+
+    The "2" variants' moving image (the zero-pose DRR of the case's CT) is rendered once per CT
+    outside the timed part, as a deployed pipeline would cache it.
+    """
+    n = len(cases)
+    init = torch.zeros((n, 6))
+    seconds = torch.zeros(n, dtype=torch.float64)
+    if model is None:
+        return init, seconds
+    for key, index in cases.groups.items():
+        moving = None
+        if model.n_images == 2:
+            with torch.no_grad():
+                moving = warpdrr.render(cases.volumes[key], torch.zeros((1, 6), device=device), model.geometry)
+        for lo in range(0, len(index), batch):
+            idx = index[lo: lo + batch]
+            target = cases.targets[torch.tensor(idx, device=device)]
+            _sync(device)
+            t0 = time.perf_counter()
+            pred = model.predict(target, moving=moving)
+            _sync(device)
+            dt = time.perf_counter() - t0
+            init[idx] = pred.float().cpu()
+            seconds[idx] = dt / len(idx)
+    if not bool(torch.isfinite(init).all()):
+        raise ValueError(f"initializer {model.metadata.get('_path')} predicted non-finite poses")
+    return init, seconds
+
+
+# ---------------------------------------------------------------------------------- registration
+@dataclass
+class Run:
+    """Per-case outcome of one (source, range, estimator, start); estimator "initializer" = theta0 only."""
+
+    source: str
+    pose_range: str
+    estimator: str
+    start: str
+    init: torch.Tensor
+    pose: torch.Tensor
+    errors: dict
+    iterations: torch.Tensor | None
+    status: list
+    wall_s: torch.Tensor
+    extra: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        s = summarize(self.errors)
+        s["iterations"] = float(self.iterations.double().mean()) if self.iterations is not None else None
+        s["wall_ms"] = float(self.wall_s.mean()) * 1e3
+        return s
+
+
+def _errors(pose: torch.Tensor, cases: CaseSet) -> dict:
+    """pose_errors of ``pose`` (N, 6) against the truth, mTRE over each case's own CT's bone points."""
+    parts = {}
+    for key, index in cases.groups.items():
+        parts[key] = (index, pose_errors(pose[index].double(), cases.truth[index].double(), cases.points[key]))
+    n = len(cases)
+    out = {}
+    for name in next(iter(parts.values()))[1]:
+        sample = next(iter(parts.values()))[1][name]
+        full = torch.empty((n, *sample.shape[1:]), dtype=torch.float64)
+        for index, errs in parts.values():
+            full[index] = errs[name].double().cpu()
+        out[name] = full
+    return out
+
+
+def register_cases(cases: CaseSet, estimator: str, init: torch.Tensor, batch: int, device, geometry,
+                   max_iters: int, bar=None) -> tuple[torch.Tensor, torch.Tensor, list, torch.Tensor]:
+    """Register every case from ``init``; (pose (N, 6) CPU, iterations (N,), status, wall s per case (N,)).
+
+    Wall time per case is a call's wall time divided by its number of cases (batched cases share
+    the device; a call lasts until its slowest case stops).
+    """
+    n = len(cases)
+    pose = torch.zeros((n, 6))
+    iterations = torch.zeros(n, dtype=torch.int64)
+    status = [""] * n
+    wall = torch.zeros(n, dtype=torch.float64)
+    for key, index in cases.groups.items():
+        for lo in range(0, len(index), batch):
+            idx = index[lo: lo + batch]
+            idx_d = torch.tensor(idx, device=device)
+            result = warpdrr.register(cases.volumes[key], cases.targets[idx_d], geometry, init[idx].to(device),
+                                      method=estimator, max_iters=max_iters)
+            pose[idx] = result.pose.float().cpu()
+            iterations[idx] = result.iterations.cpu()
+            for j, s in zip(idx, result.status):
+                status[j] = s
+            wall[idx] = result.wall_time / len(idx)
+            if bar is not None:
+                bar.update(len(idx))
+    return pose, iterations, status, wall
+
+
+def warm_up(volume, geometry, estimators, models, device) -> None:
+    """Compile / load kernels and initialise cuDNN before anything is timed, so the first timed
+    start (Original) does not pay for them."""
+    pose = torch.zeros((2, 6), device=device)
+    with torch.no_grad():
+        target = warpdrr.render(volume, pose + torch.tensor([3.0, 0, 0, 5.0, 0, 0], device=device), geometry)
+    for estimator in estimators:
+        warpdrr.register(volume, target, geometry, pose, method=estimator, max_iters=12)
+    for model in models.values():
+        model.predict(target, volume=volume)
+    _sync(device)
+
+
+# ---------------------------------------------------------------------------------- statistics
+def paired_test(original: torch.Tensor, proposed: torch.Tensor) -> dict:
+    """One-tailed paired t-test of H1: mean(original - proposed) > 0 (scipy.stats.ttest_rel)."""
+    from scipy import stats
+
+    d = (original - proposed).double().numpy()
+    out = {"n": int(d.size), "mean_diff": float(d.mean()) if d.size else math.nan,
+           "median_diff": float(np.median(d)) if d.size else math.nan, "t": math.nan, "p": math.nan}
+    if d.size >= 2 and float(np.std(d)) > 0:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = stats.ttest_rel(original.double().numpy(), proposed.double().numpy(), alternative="greater")
+        out["t"], out["p"] = float(res.statistic), float(res.pvalue)
+    return out
+
+
+def tests_for(runs: dict) -> list[dict]:
+    """Paired tests Original - Proposed for every (source, range, estimator incl. initializer, start)."""
+    rows = []
+    for (source, pose_range, estimator, start), run in runs.items():
+        if start == "original":
+            continue
+        base = runs.get((source, pose_range, estimator, "original"))
+        if base is None:
+            continue
+        row = {"source": source, "range": pose_range, "estimator": estimator, "start": start}
+        for key in ("rot_rmse", "trans_rmse", "mtre"):
+            row[key] = paired_test(base.errors[key], run.errors[key])
+        if run.iterations is not None:
+            row["iterations"] = paired_test(base.iterations.double(), run.iterations.double())
+        rows.append(row)
+    return rows
+
+
+# -------------------------------------------------------------------------------------- output
+def _fmt(value, fmt: str) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "n/a"
+    return fmt.format(value)
+
+
+def _p(p: float) -> str:
+    if not math.isfinite(p):
+        return "n/a"
+    return f"{p:.1e}" + (" *" if p < SIGNIFICANCE else "")
+
+
+def table_rows(runs: dict, source: str, pose_range: str, estimators, starts, notes: dict) -> list[str]:
+    head = "| Method (Init. Method) | cases | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
+    lines = [head, "|---" * (len(COLUMNS) + 2) + "|"]
+    for estimator in ["initializer", *estimators]:
+        for start in starts:
+            label = f"{ESTIMATOR_LABELS.get(estimator, estimator)} ({LABELS[start]})"
+            paper = PAPER.get(pose_range, {}).get(estimator, {}).get(start)
+            run = runs.get((source, pose_range, estimator, start))
+            if run is None:
+                why = notes.get((pose_range, start), "not run")
+                short = "no checkpoint" if why.startswith("no checkpoint") else "unusable checkpoint"
+                paper_cells = [f"({_fmt(v, f)})" for v, (_, _, f) in zip(paper, COLUMNS)] if paper else []
+                cells = [f"skipped ({short}, see notes)"] + paper_cells + [""] * (len(COLUMNS) - len(paper_cells))
+                lines.append(f"| {label} | " + " | ".join(cells) + " |")
+                continue
+            s = run.summary()
+            cells = [str(s["cases"])]
+            for i, (key, _, f) in enumerate(COLUMNS):
+                ours = _fmt(s.get(key), f)
+                if paper is not None and i < N_PAPER_COLUMNS:
+                    ours += f" ({_fmt(paper[i], f)})"
+                cells.append(ours)
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def test_table(tests: list[dict]) -> list[str]:
+    lines = ["| cases | range | estimator | start | n | rot. RMSE diff mean / median (deg) | p rot. | "
+             "trans. RMSE diff mean / median (mm) | p trans. | mTRE diff mean (mm) | p mTRE | iters diff mean | p iters |",
+             "|---" * 13 + "|"]
+    for t in tests:
+        it = t.get("iterations")
+        lines.append(
+            f"| {t['source']} | {t['range']} | {ESTIMATOR_LABELS.get(t['estimator'], t['estimator'])} | "
+            f"{LABELS[t['start']]} | {t['rot_rmse']['n']} | "
+            f"{t['rot_rmse']['mean_diff']:.2f} / {t['rot_rmse']['median_diff']:.2f} | {_p(t['rot_rmse']['p'])} | "
+            f"{t['trans_rmse']['mean_diff']:.2f} / {t['trans_rmse']['median_diff']:.2f} | {_p(t['trans_rmse']['p'])} | "
+            f"{t['mtre']['mean_diff']:.2f} | {_p(t['mtre']['p'])} | "
+            + (f"{it['mean_diff']:.1f} | {_p(it['p'])} |" if it else "- | - |"))
+    return lines
+
+
+def write_csv(path: Path, runs: dict, cases_by: dict) -> None:
+    """One row per (source, range, estimator, start, case); estimator "initializer" rows score theta0."""
+    pose_cols = lambda p: [f"{p}_{a}" for a in ("rx", "ry", "rz", "tx", "ty", "tz")]  # noqa: E731
+    header = (["source", "range", "estimator", "start", "case", "volume", "status", "iterations", "wall_ms"]
+              + pose_cols("truth") + pose_cols("start") + pose_cols("estimate")
+              + [f"rot_abs_{a}" for a in "xyz"] + [f"trans_abs_{a}" for a in "xyz"] + list(ERROR_KEYS) + ["success"])
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for (source, pose_range, estimator, start), run in runs.items():
+            cases = cases_by[(source, pose_range)]
+            e = run.errors
+            for i in range(len(cases)):
+                g = lambda v: f"{float(v):.4g}"  # noqa: E731
+                row = [source, pose_range, estimator, start, i, cases.case_volume[i], run.status[i],
+                       "" if run.iterations is None else int(run.iterations[i]), g(run.wall_s[i] * 1e3)]
+                row += [g(v) for v in cases.truth[i]] + [g(v) for v in run.init[i]] + [g(v) for v in run.pose[i]]
+                row += [g(v) for v in e["rot_abs"][i]] + [g(v) for v in e["trans_abs"][i]]
+                row += [g(e[k][i]) for k in ERROR_KEYS] + [int(float(e["mtre"][i]) < SUCCESS_THRESHOLD_MM)]
+                w.writerow(row)
+
+
+def git_state() -> str:
+    """HEAD of this checkout with "-dirty" when warpdrr/, init_net/ or bench/ differ from it."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "warpdrr", "init_net", "bench"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (not a git checkout)"
+    return head + (" (dirty: uncommitted changes in warpdrr/, init_net/ or bench/)" if dirty else "")
+
+
+def machine(device: torch.device) -> str:
+    cpu = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)} (host CPU {cpu})"
+    return f"CPU only ({cpu})"
+
+
+def versions() -> str:
+    import matplotlib
+    import scipy
+    import warp
+
+    return (f"python {platform.python_version()}, torch {torch.__version__}, warp {warp.config.version}, "
+            f"warpdrr {warpdrr.__version__}, numpy {np.__version__}, scipy {scipy.__version__}, "
+            f"matplotlib {matplotlib.__version__}")
+
+
+# --------------------------------------------------------------------------------------- driver
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--ranges", nargs="+", default=list(RANGES), choices=RANGES)
+    p.add_argument("--starts", nargs="+", default=list(STARTS), choices=list(STARTS))
+    p.add_argument("--estimators", nargs="+", default=["intensity"],
+                   help="names in warpdrr.register.METHODS; unknown ones are skipped with a note")
+    p.add_argument("--cases", type=int, default=200, help="phantom test cases per range (paper: 2,200), over subjects 20-24")
+    p.add_argument("--real-ct-cases", type=int, default=100, help="real-CT test cases per range (0: none)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--detector", type=int, default=128, help="detector pixels per side; same field of view as Geometry.paper()")
+    p.add_argument("--shape", type=int, default=128, help="voxels per side of the phantoms and of the resampled real CT")
+    p.add_argument("--step", type=float, default=1.0, help="ray sampling step, mm")
+    p.add_argument("--max-iters", type=int, default=300, help="registration iteration cap (paper: 300)")
+    p.add_argument("--batch", type=int, default=512, help="cases of one CT registered together in one register call")
+    p.add_argument("--out", default=str(ROOT / "bench" / "results"), help="output folder")
+    p.add_argument("--checkpoints", default=str(init_net.CHECKPOINT_DIR), help="folder of initializer checkpoints")
+    p.add_argument("--ct", default=None, help=f"real CT (default {DEFAULT_CT}; if absent there, real-CT rows are skipped)")
+    p.add_argument("--ct-labels", default=None, help=f"its TotalSegmentator label map (default {DEFAULT_CT_LABELS})")
+    p.add_argument("--note", default="", help="a line under the title (e.g. 'CPU smoke run')")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    a = p.parse_args(argv)
+    for name in ("cases", "batch", "max_iters", "detector", "shape"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(a, name)}")
+    if a.real_ct_cases < 0:
+        p.error(f"--real-ct-cases must be >= 0, got {a.real_ct_cases}")
+    if not (math.isfinite(a.step) and a.step > 0):
+        p.error(f"--step must be a positive number of mm, got {a.step}")
+    if not Path(a.checkpoints).is_dir():
+        p.error(f"--checkpoints {a.checkpoints} is not a folder")
+    a.starts = list(dict.fromkeys(a.starts))
+    if "original" not in a.starts:
+        p.error("--starts must include 'original': every comparison and test is against it")
+    for path in (a.ct, a.ct_labels):
+        if path is not None and not Path(path).is_file():
+            p.error(f"{path} does not exist")
+    return a
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    t_start = time.perf_counter()
+    device = torch.device(a.device)
+    geometry = warpdrr.Geometry.paper(step=a.step).with_detector(a.detector)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    show = not a.no_progress
+    notes: list[str] = []
+
+    estimators = []
+    for name in dict.fromkeys(a.estimators):
+        if name in METHODS:
+            estimators.append(name)
+        else:
+            notes.append(f"estimator `{name}` skipped: not in warpdrr.register.METHODS (registered: {sorted(METHODS)})")
+    models, start_notes = load_initializers(a.starts, a.ranges, Path(a.checkpoints), geometry, device)
+    for (pose_range, start), why in start_notes.items():
+        notes.append(f"{LABELS[start]} start skipped in the {pose_range} range: {why}")
+
+    volumes = {f"phantom-{s}": warpdrr.pelvis_phantom(s, shape=a.shape).to(device) for s in warpdrr.phantom.TEST_SUBJECTS}
+    sources = ["phantom"]
+    ct_path = Path(a.ct) if a.ct else DEFAULT_CT
+    labels_path = Path(a.ct_labels) if a.ct_labels else (DEFAULT_CT_LABELS if a.ct is None else None)
+    if a.real_ct_cases > 0:
+        if ct_path.is_file() and (labels_path is None or labels_path.is_file()):
+            keep = TOTALSEGMENTATOR_PELVIS if labels_path is not None else None
+            volumes["real-ct"] = warpdrr.load_ct(ct_path, labels=labels_path, keep=keep, shape=a.shape).to(device)
+            sources.append("real_ct")
+        else:
+            notes.append(f"real-CT rows skipped: {ct_path} or {labels_path} not found")
+
+    if estimators:
+        warm_up(volumes[f"phantom-{warpdrr.phantom.TEST_SUBJECTS[0]}"], geometry, estimators, models, device)
+
+    cases_by: dict = {}
+    runs: dict = {}
+    plan = [(src, r) for src in sources for r in a.ranges]
+    n_of = {"phantom": a.cases, "real_ct": a.real_ct_cases}
+    total = sum(n_of[src] * len(estimators) * len([s for s in a.starts if s == "original" or (r, s) in models])
+                for src, r in plan)
+    bar = tqdm(total=total, desc="register", unit="case", disable=not show)
+    for source, pose_range in plan:
+        cases = make_cases(source, pose_range, n_of[source], a.seed, volumes, geometry, device)
+        cases_by[(source, pose_range)] = cases
+        for start in a.starts:
+            if start != "original" and (pose_range, start) not in models:
+                continue
+            init, init_s = predict_starts(cases, models.get((pose_range, start)), a.batch, device)
+            runs[(source, pose_range, "initializer", start)] = Run(
+                source, pose_range, "initializer", start, init, init, _errors(init, cases), None,
+                ["theta0"] * len(cases), init_s)
+            for estimator in estimators:
+                bar.set_postfix_str(f"{source} {pose_range} {estimator} {LABELS[start]}")
+                pose, iters, status, wall = register_cases(cases, estimator, init, a.batch, device, geometry,
+                                                           a.max_iters, bar)
+                runs[(source, pose_range, estimator, start)] = Run(
+                    source, pose_range, estimator, start, init, pose, _errors(pose, cases), iters, status,
+                    wall + init_s)
+    bar.close()
+    # Order runs: source, range, estimator (initializer first), start, for the CSV.
+    order = {k: i for i, k in enumerate(["initializer", *estimators])}
+    runs = dict(sorted(runs.items(), key=lambda kv: (sources.index(kv[0][0]), a.ranges.index(kv[0][1]),
+                                                       order[kv[0][2]], a.starts.index(kv[0][3]))))
+    tests = tests_for(runs)
+
+    from . import _table1_figures as figs
+    from ._table1_report import read_it
+
+    written = []
+    csv_path = out / "table1_cases.csv"
+    write_csv(csv_path, runs, cases_by)
+    written.append(csv_path)
+    fig2 = figs.figure2(runs, tests, sources, a.ranges, estimators, out / "table1_fig2.png")
+    fig3 = None
+    if estimators:
+        fig3 = figs.figure3(runs, cases_by, geometry, estimators[0], a.ranges, device, out / "table1_fig3.png")
+    for f in (fig2, fig3):
+        if f is not None:
+            written.append(f["path"])
+    elapsed = time.perf_counter() - t_start
+
+    reg_runs = [r for k, r in runs.items() if k[2] != "initializer"]
+    renders = int(sum(int(r.iterations.sum()) for r in reg_runs))
+    reg_wall = float(sum(float((r.wall_s - runs[(r.source, r.pose_range, 'initializer', r.start)].wall_s).sum())
+                         for r in reg_runs))
+    lr = DEFAULT_LEARNING_RATES["sgd"]
+    command = "python -m bench.table1 " + shlex.join(argv_list)
+    lines = [
+        "# Table 1 reproduction: naive vs learned registration starts",
+        "",
+        *([a.note, ""] if a.note else []),
+        f"- command: `{command.strip()}`",
+        f"- git commit: {git_state()}",
+        f"- machine: {machine(device)}; device `{device}`",
+        f"- versions: {versions()}",
+        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}; total run time {elapsed:.0f} s "
+        f"({renders:,} DRR forward+backward renders in {reg_wall:.0f} s of registration"
+        + (f", {renders / reg_wall:,.0f} per second" if reg_wall > 0 else "") + ")",
+        f"- test cases: {a.cases} per range of the test phantoms `warpdrr.pelvis_phantom(s, shape={a.shape})`, "
+        f"s = 20..24 in turn"
+        + (f"; {a.real_ct_cases} per range of the real CT `{ct_path.name}` (labels {list(TOTALSEGMENTATOR_PELVIS)}, "
+           f"resampled to {a.shape}^3)" if "real_ct" in sources else "")
+        + f"; poses uniform in the range, seed {a.seed}; the same targets for every start and estimator",
+        f"- geometry: Geometry.paper() (sdd 1020 mm, sid 800 mm, 128 px of 2.176 mm) at a {a.detector}x{a.detector} "
+        f"detector over the same field of view ({geometry.pixel_size:.4g} mm pixels), ray step {a.step} mm",
+        f"- registration: `warpdrr.register` defaults: authors' grad_ncc, SGD momentum 0.9, lr_rot {lr[0]} rad, "
+        f"lr_trans {lr[1]} mm (the authors' {AUTHORS_LR[0]} rad and {AUTHORS_LR[1]:.1f} mm), 'increment' rotation "
+        f"parameterisation, stop when std of the last 10 losses < 1e-4 from iteration 10, at most {a.max_iters} "
+        f"iterations; {a.batch} cases of one CT per call",
+        "- starts: Original = zero pose; Proposed = `Initializer.predict` of the checkpoint trained on the same range:",
+    ]
+    for (pose_range, start), model in sorted(models.items(), key=lambda kv: (kv[0][0], a.starts.index(kv[0][1]))):
+        m = model.metadata
+        unknown = lambda key: "unknown" if m.get(key) is None else m[key]  # noqa: E731
+        lines.append(f"  - {pose_range} {LABELS[start]}: `{Path(m['_path']).name}`, {unknown('epochs')} epochs of "
+                     f"{unknown('samples')} DRRs, ImageNet start: {'yes' if m.get('imagenet') else 'no'}, "
+                     f"validation MSE {unknown('val_loss')}, trained at commit {unknown('git_commit')} "
+                     f"on {unknown('device')}")
+    if notes:
+        lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
+    lines += [
+        "",
+        "Cells: ours (paper's Table 1) for the paper's six columns. Errors are per-axis Euler errors in degrees "
+        "and mm (`warpdrr.metrics.pose_errors`): RMSE = mean over cases of each case's sqrt(mean of its 3 squared "
+        "errors); MAE = mean absolute error per parameter (rot. over rx, ry, rz; xy over tx, ty; z = tz, the beam "
+        "axis). \"authors' sum\" columns are what the authors' code prints as MAE: the *sum* of the three absolute "
+        "components (rotation: of the difference of angle-axis vectors, degrees). geodesic rot. = angle of "
+        "R_est^T R_true; trans. dist. = ||t_est - t_true||; mTRE over up to 4,096 bone voxels of the case's CT; "
+        f"success = mTRE < {SUCCESS_THRESHOLD_MM:g} mm. Initializer rows score theta0 itself (no registration); "
+        "their wall time is the initializer's predict time. Registration wall time per case = the batched call's "
+        "wall time / its cases, plus the start's predict time.",
+    ]
+    for source in sources:
+        for pose_range in a.ranges:
+            lines += ["", f"## {RANGE_TITLES[pose_range]}: {SOURCES[source]}", ""]
+            lines += table_rows(runs, source, pose_range, estimators, a.starts, start_notes)
+    lines += ["", "## Paired one-tailed t-tests (Original minus Proposed > 0)", "",
+              "Per-case differences on the same targets, `scipy.stats.ttest_rel(original, proposed, "
+              f"alternative='greater')`; * marks p < {SIGNIFICANCE:g} (the paper's Figure 2 mark). "
+              "Positive differences mean the learned start helped.", ""]
+    lines += test_table(tests) if tests else ["(no Proposed start ran: nothing to test)"]
+    lines += ["", "## Figures", ""]
+    if fig2 is not None:
+        lines += [f"![Figure 2]({fig2['path'].name})", "", fig2["caption"], ""]
+    if fig3 is not None:
+        lines += [f"![Figure 3]({fig3['path'].name})", "", fig3["caption"], ""]
+    if fig2 is None and fig3 is None:
+        lines += ["(none: no Proposed start or no estimator ran)", ""]
+    lines += ["## Read it", "", read_it(runs, tests, sources, a.ranges, estimators, a.starts, models, a), ""]
+    md = out / "table1.md"
+    md.write_text("\n".join(lines))
+    written.insert(0, md)
+    for path in written:
+        size = path.stat().st_size
+        print(f"wrote {path} ({size / 1e6:.2f} MB)")
+        if size >= 16e6:  # the GPU machine returns files under 16 MB only
+            print(f"warning: {path.name} is {size / 1e6:.1f} MB, over 16 MB: rerun with fewer --cases", file=sys.stderr)
+    print(f"total {elapsed:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""bench.table1: a CPU smoke run of the paper's experiment at a tiny detector, plus its pieces
+(paired tests, case picking, option errors, the transcription of the paper's Table 1)."""
+
+import csv
+import math
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+import init_net
+import warpdrr
+from bench import table1
+from bench._table1_figures import pick_cases
+from bench._table1_paper import PAPER
+
+DETECTOR, SHAPE, MAX_ITERS, CASES = 16, 32, 15, 5
+PAPER_TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "regression-init-pelvis-registration.tex"
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One small run: gao + extended, Original + Proposed,1 + Proposed,2,PE + Proposed,2,PE,AC, with
+    untrained checkpoints made here (the test checks the plumbing, not the initializer's accuracy)."""
+    ck = tmp_path_factory.mktemp("checkpoints")
+    geometry = warpdrr.Geometry.paper().with_detector(DETECTOR)
+    for variant in ("1", "2pe"):
+        torch.manual_seed(0)
+        init_net.Initializer(variant, geometry=geometry, pose_range="gao").save(
+            ck / init_net.checkpoint_path(variant, "gao").name)
+    # A checkpoint for another detector: must be skipped with a note, not used, not an error.
+    init_net.Initializer("1", geometry=geometry.with_detector(24), pose_range="extended").save(
+        ck / init_net.checkpoint_path("1", "extended").name)
+    out = tmp_path_factory.mktemp("out")
+    real_ct = 1 if table1.DEFAULT_CT.is_file() and table1.DEFAULT_CT_LABELS.is_file() else 0
+    argv = ["--device", "cpu", "--cases", str(CASES), "--real-ct-cases", str(real_ct), "--detector", str(DETECTOR),
+            "--shape", str(SHAPE), "--max-iters", str(MAX_ITERS), "--batch", "4", "--checkpoints", str(ck),
+            "--out", str(out), "--estimators", "intensity", "no_such_estimator", "--no-progress",
+            "--note", "test smoke run"]
+    assert table1.main(argv) == 0
+    with open(out / "table1_cases.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {"out": out, "rows": rows, "md": (out / "table1.md").read_text(), "real_ct": real_ct}
+
+
+def test_outputs_exist_and_are_few(smoke):
+    files = sorted(p.name for p in smoke["out"].iterdir())
+    assert files == ["table1.md", "table1_cases.csv", "table1_fig2.png", "table1_fig3.png"]
+    for name in files:
+        size = (smoke["out"] / name).stat().st_size
+        assert 0 < size < 16e6
+    for name in ("table1_fig2.png", "table1_fig3.png"):
+        assert (smoke["out"] / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_csv_columns_and_rows(smoke):
+    rows = smoke["rows"]
+    for col in ("source", "range", "estimator", "start", "case", "iterations", "wall_ms", "truth_tz", "start_rx",
+                "estimate_ty", "rot_rmse", "trans_rmse", "rot_mae", "xy_mae", "z_mae", "authors_rot_mae_sum",
+                "authors_trans_mae_sum", "geodesic_deg", "mtre", "success"):
+        assert col in rows[0], col
+    combos = {(r["source"], r["range"], r["estimator"], r["start"]) for r in rows}
+    # gao: 3 starts (2peac has no checkpoint); extended: Original only (detector mismatch, no others);
+    # each for the initializer rows and the one available estimator.
+    expected = {("phantom", "gao", e, s) for e in ("initializer", "intensity")
+                for s in ("original", "proposed1", "proposed2pe")}
+    expected |= {("phantom", "extended", e, "original") for e in ("initializer", "intensity")}
+    if smoke["real_ct"]:
+        expected |= {("real_ct", r, e, s) for r, e, s in
+                     [(x[1], x[2], x[3]) for x in expected if x[0] == "phantom"]}
+    assert combos == expected
+    per = {}
+    for r in rows:
+        per.setdefault((r["source"], r["range"], r["estimator"], r["start"]), []).append(r)
+    for key, group in per.items():
+        assert len(group) == (CASES if key[0] == "phantom" else smoke["real_ct"]), key
+
+
+def test_numbers_finite_and_plausible(smoke):
+    for r in smoke["rows"]:
+        for key in ("rot_rmse", "trans_rmse", "rot_mae", "xy_mae", "z_mae", "geodesic_deg", "mtre", "wall_ms"):
+            v = float(r[key])
+            assert math.isfinite(v) and v >= 0, (key, r)
+        assert float(r["geodesic_deg"]) <= 180.0
+        assert r["success"] == str(int(float(r["mtre"]) < 10.0))
+        if r["estimator"] == "initializer":
+            assert r["iterations"] == "" and r["status"] == "theta0"
+            assert all(r[f"start_{a}"] == r[f"estimate_{a}"] for a in ("rx", "ry", "rz", "tx", "ty", "tz"))
+        else:
+            assert 1 <= int(r["iterations"]) <= MAX_ITERS
+            assert r["status"] in ("converged", "max_iters", "non_finite")
+        if r["start"] == "original":
+            assert all(float(r[f"start_{a}"]) == 0.0 for a in ("rx", "ry", "rz", "tx", "ty", "tz"))
+        rng = warpdrr.POSE_RANGES[r["range"]]
+        assert all(abs(float(r[f"truth_{a}"])) <= rng[0] for a in ("rx", "ry", "rz"))
+        assert all(abs(float(r[f"truth_{a}"])) <= rng[1] for a in ("tx", "ty", "tz"))
+    # The zero start's z error is |tz| of the truth.
+    for r in smoke["rows"]:
+        if r["estimator"] == "initializer" and r["start"] == "original":
+            assert float(r["z_mae"]) == pytest.approx(abs(float(r["truth_tz"])), rel=1e-3, abs=1e-3)
+
+
+def test_paired_targets(smoke):
+    """Every start and estimator of a (source, range) sees the same truth for the same case index."""
+    truth = {}
+    for r in smoke["rows"]:
+        key = (r["source"], r["range"], r["case"])
+        t = tuple(r[f"truth_{a}"] for a in ("rx", "ry", "rz", "tx", "ty", "tz"))
+        assert truth.setdefault(key, t) == t
+    # Registration actually moved the pose away from the start in most cases.
+    moved = [r for r in smoke["rows"] if r["estimator"] == "intensity"
+             and any(r[f"start_{a}"] != r[f"estimate_{a}"] for a in ("rx", "tx"))]
+    assert len(moved) >= len([r for r in smoke["rows"] if r["estimator"] == "intensity"]) // 2
+
+
+def test_markdown_records_run_and_notes(smoke):
+    md = smoke["md"]
+    for needle in ("- command: `python -m bench.table1 --device cpu", "- git commit:", "- machine: CPU only",
+                   "- versions: python", "- date: ", "test smoke run", "## Read it", "## Paired one-tailed t-tests",
+                   "![Figure 2](table1_fig2.png)", "![Figure 3](table1_fig3.png)"):
+        assert needle in md, needle
+    assert "estimator `no_such_estimator` skipped: not in warpdrr.register.METHODS" in md
+    assert "no checkpoint `initializer-2peac-gao.safetensors`" in md
+    assert "`initializer-1-extended.safetensors` was trained for a 24x24 detector" in md
+    # Ours beside the paper's: Intensity (Original), Gao range, paper rot. RMSE 9.41 and 211.04 iterations.
+    line = next(l for l in md.splitlines() if l.startswith("| Intensity (Original)"))
+    assert "(9.41)" in line and "(211.0)" in line
+    read = md.split("## Read it", 1)[1]
+    assert re.search(r"holds|does not hold", read)
+    assert "None" not in read and "nan" not in read.lower()
+
+
+def test_paired_test_direction_and_degenerate_cases():
+    g = torch.Generator().manual_seed(0)
+    orig = torch.rand(50, generator=g) * 10 + 5
+    better = orig - 3 + 0.1 * torch.randn(50, generator=g)
+    t = table1.paired_test(orig, better)
+    assert t["n"] == 50 and t["mean_diff"] == pytest.approx(3, abs=0.1) and t["p"] < 1e-10
+    worse = table1.paired_test(orig, orig + 3 + 0.1 * torch.randn(50, generator=g))
+    assert worse["p"] > 0.99
+    assert math.isnan(table1.paired_test(orig[:1], better[:1])["p"])  # n = 1: no test
+    assert math.isnan(table1.paired_test(orig, orig)["p"])  # all differences zero: no test
+
+
+def test_pick_cases():
+    orig = torch.tensor([30.0, 40.0, 5.0, 20.0, 12.0])
+    prop = torch.tensor([8.0, 35.0, 4.0, 2.0, 11.0])
+    picks = pick_cases(orig, prop)
+    assert picks[0][0] == 0 and "Original fails" in picks[0][1]  # 30 -> 8 (22) beats 20 -> 2 (18); 40 -> 35 not a success
+    assert picks[1][0] != picks[0][0] and len(picks) == 2
+    assert len(pick_cases(orig[:1], prop[:1])) == 1
+
+
+def test_cases_are_seeded_and_device_independent():
+    g = warpdrr.Geometry.paper().with_detector(8)
+    vols = {f"phantom-{s}": warpdrr.Volume(torch.rand(8, 8, 8) * 0.02, (32.0, 32.0, 32.0))
+            for s in warpdrr.phantom.TEST_SUBJECTS}
+    a = table1.make_cases("phantom", "gao", 7, 3, vols, g, torch.device("cpu"))
+    b = table1.make_cases("phantom", "gao", 7, 3, vols, g, torch.device("cpu"))
+    c = table1.make_cases("phantom", "extended", 7, 3, vols, g, torch.device("cpu"))
+    assert torch.equal(a.truth, b.truth) and torch.equal(a.targets, b.targets)
+    assert not torch.equal(a.truth, c.truth)  # each range has its own stream of poses
+    assert a.case_volume[:6] == ["phantom-20", "phantom-21", "phantom-22", "phantom-23", "phantom-24", "phantom-20"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--cases", "0"], "--cases must be at least 1"),
+    (["--starts", "proposed1"], "must include 'original'"),
+    (["--ranges", "huge"], "invalid choice"),
+    (["--checkpoints", "/no/such/folder"], "is not a folder"),
+    (["--ct", "/no/such/ct.nii.gz"], "does not exist"),
+    (["--step", "nan"], "--step must be a positive number"),
+])
+def test_bad_options(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        table1.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not PAPER_TEX.is_file(), reason="the paper's LaTeX is not next to the repository")
+def test_paper_numbers_match_the_latex():
+    text = PAPER_TEX.read_text()
+    body = text[text.index(r"\label{tab:average}"): text.index(r"\end{tabular}")]
+    gao, extended = body.split("Extended Pose Parameter Range")
+    starts = {"Original": "original", "Proposed,1": "proposed1", "Proposed,2,PE": "proposed2pe",
+              "Proposed,2,PE,AC": "proposed2peac"}
+    seen = 0
+    for pose_range, part in (("gao", gao), ("extended", extended)):
+        for line in part.splitlines():
+            m = re.match(r"\s*(Initializer|Intensity|MICCAI|TMI)\b.*?\((Original|Proposed[^)]*)\)\s*&(.*)\\\\", line)
+            if not m:
+                continue
+            cells = [re.sub(r"\\textbf\{([^}]*)\}", r"\1", c).strip() for c in m.group(3).split("&")]
+            values = tuple(None if c == "-" else float(c) for c in cells)
+            assert PAPER[pose_range][m.group(1).lower()][starts[m.group(2)]] == values, line
+            seen += 1
+    assert seen == 32
