@@ -194,7 +194,10 @@ def read_it(runs: dict, tests: list[dict], sources, ranges, estimators, starts, 
                       if m.metadata.get("epochs") is not None}, key=str)
     diff.append(
         "Known setup differences: the test volumes are procedural phantoms (bone only), not the paper's five "
-        "NMDID CTs, and the real CT is one TotalSegmentator example with a hip implant; our DRRs follow the "
+        "NMDID CTs"
+        + (", and the real CT is one TotalSegmentator example with a hip implant, seen by initializers trained "
+           "on phantoms" if "real_ct" in sources else "")
+        + "; our DRRs follow the "
         "paper's text geometry (sid 800 mm), not the authors' code (620 mm, 2.92 mm pixels); registration uses "
         f"lr_rot {lr[0]} rad ({lr[0] / AUTHORS_LR[0]:.3g}x the authors') and lr_trans {lr[1]} mm "
         f"({lr[1] / AUTHORS_LR[1]:.3g}x the authors') with the 'increment' rotation "

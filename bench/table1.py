@@ -67,7 +67,7 @@ LABELS = {"original": "Original", "proposed1": "Proposed,1", "proposed2pe": "Pro
           "proposed2peac": "Proposed,2,PE,AC"}
 ESTIMATOR_LABELS = {"initializer": "Initializer", "intensity": "Intensity", "miccai": "MICCAI", "tmi": "TMI"}
 RANGE_TITLES = {"gao": "Gao et al. pose range (+-20 deg, +-30 mm)", "extended": "Extended pose range (+-45 deg, +-50 mm)"}
-SOURCES = {"phantom": "test phantoms (subjects 20-24)", "real_ct": "real CT (TotalSegmentator example, bone labels)"}
+SOURCES = {"phantom": "test phantoms (subjects 20-24)", "real_ct": "real CT (TotalSegmentator example)"}
 # Seed offsets so that every (source, range) has its own stream of poses, independent of the others.
 _SEED_OFFSET = {("phantom", "gao"): 0, ("phantom", "extended"): 1, ("real_ct", "gao"): 2, ("real_ct", "extended"): 3}
 SIGNIFICANCE = 1e-4  # the paper's Figure 2 mark: * for p < 0.0001
@@ -452,7 +452,9 @@ def parse_args(argv=None):
     p.add_argument("--out", default=str(ROOT / "bench" / "results"), help="output folder")
     p.add_argument("--checkpoints", default=str(init_net.CHECKPOINT_DIR), help="folder of initializer checkpoints")
     p.add_argument("--ct", default=None, help=f"real CT (default {DEFAULT_CT}; if absent there, real-CT rows are skipped)")
-    p.add_argument("--ct-labels", default=None, help=f"its TotalSegmentator label map (default {DEFAULT_CT_LABELS})")
+    p.add_argument("--ct-labels", default=None,
+                   help=f"its TotalSegmentator label map; pelvis ids {list(TOTALSEGMENTATOR_PELVIS)} are kept (default "
+                        f"{DEFAULT_CT_LABELS} with the default --ct; none with --ct: the whole CT)")
     p.add_argument("--note", default="", help="a line under the title (e.g. 'CPU smoke run')")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
@@ -576,8 +578,10 @@ def main(argv=None) -> int:
         + (f", {renders / reg_wall:,.0f} per second" if reg_wall > 0 else "") + ")",
         f"- test cases: {a.cases} per range of the test phantoms `warpdrr.pelvis_phantom(s, shape={a.shape})`, "
         f"s = 20..24 in turn"
-        + (f"; {a.real_ct_cases} per range of the real CT `{ct_path.name}` (labels {list(TOTALSEGMENTATOR_PELVIS)}, "
-           f"resampled to {a.shape}^3)" if "real_ct" in sources else "")
+        + (f"; {a.real_ct_cases} per range of the real CT `{ct_path.name}` ("
+           + (f"TotalSegmentator labels {list(TOTALSEGMENTATOR_PELVIS)} of `{labels_path.name}`" if labels_path
+              else "no label map: the whole CT, soft tissue included")
+           + f", resampled to {a.shape}^3)" if "real_ct" in sources else "")
         + f"; poses uniform in the range, seed {a.seed}; the same targets for every start and estimator",
         f"- geometry: Geometry.paper() (sdd 1020 mm, sid 800 mm, 128 px of 2.176 mm) at a {a.detector}x{a.detector} "
         f"detector over the same field of view ({geometry.pixel_size:.4g} mm pixels), ray step {a.step} mm",

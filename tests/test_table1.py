@@ -11,6 +11,7 @@ import torch
 
 import init_net
 import warpdrr
+from warpdrr.metrics import pose_errors
 from bench import table1
 from bench._table1_figures import pick_cases
 from bench._table1_paper import PAPER
@@ -196,3 +197,49 @@ def test_paper_numbers_match_the_latex():
             assert PAPER[pose_range][m.group(1).lower()][starts[m.group(2)]] == values, line
             seen += 1
     assert seen == 32
+
+
+def _synthetic_runs(better: bool, n: int = 40):
+    """Runs whose Proposed,1 registration ends 4x closer (better=True) or 2x farther than Original."""
+    g = torch.Generator().manual_seed(1)
+    truth = warpdrr.sample_poses(n, "gao", generator=g)
+    points = torch.randn(64, 3, generator=g) * 40
+    noise = lambda scale: torch.randn(n, 6, generator=g) * scale  # noqa: E731
+    scale_orig, scale_prop = (8.0, 2.0) if better else (4.0, 8.0)
+    # z (tz) errors are made the largest translation errors in every row.
+    axis = torch.tensor([1.0, 1, 1, 1, 1, 3])
+    poses = {"original": truth + noise(scale_orig) * axis, "proposed1": truth + noise(scale_prop) * axis}
+    iters = {"original": torch.full((n,), 200), "proposed1": torch.full((n,), 100 if better else 250)}
+    iters["proposed1"] = iters["proposed1"] + torch.randint(-5, 6, (n,), generator=g)
+    runs = {}
+    for start in ("original", "proposed1"):
+        init = torch.zeros(n, 6) if start == "original" else truth + noise(scale_prop * 1.5)
+        runs[("phantom", "gao", "initializer", start)] = table1.Run(
+            "phantom", "gao", "initializer", start, init, init, pose_errors(init, truth, points), None,
+            ["theta0"] * n, torch.zeros(n, dtype=torch.float64))
+        runs[("phantom", "gao", "intensity", start)] = table1.Run(
+            "phantom", "gao", "intensity", start, init, poses[start], pose_errors(poses[start], truth, points),
+            iters[start], ["converged"] * n, torch.full((n,), 0.01, dtype=torch.float64))
+    return runs
+
+
+@pytest.mark.parametrize("better", [True, False])
+def test_read_it_follows_the_numbers(better):
+    from argparse import Namespace
+
+    from bench._table1_report import claim_counts, read_it
+
+    runs = _synthetic_runs(better)
+    tests = table1.tests_for(runs)
+    counts = claim_counts(runs, tests, "phantom")
+    assert counts["errors"][:2] == ((1, 1) if better else (0, 1))
+    assert counts["iterations"][:2] == ((1, 1) if better else (0, 1))
+    assert counts["significant"][:2] == ((1, 1) if better else (0, 1))
+    assert counts["z_hardest"][:2] == (2, 2)
+    args = Namespace(cases=40, detector=128, shape=128, max_iters=300)
+    text = read_it(runs, tests, ["phantom"], ["gao"], ["intensity"], ["original", "proposed1"], {}, args)
+    if better:
+        assert "reduces both rotation and translation RMSE holds (1 of 1)" in text
+    else:
+        assert "reduces both rotation and translation RMSE does not hold (0 of 1)" in text
+    assert "z-MAE above xy-MAE, holds (2 of 2)" in text
