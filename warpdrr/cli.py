@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", default=None, help="write a rerun recording (.rrd)")
     _add_registration(p)
 
-    p = sub.add_parser("demo", help="register a random Gao-range DRR of a test phantom from the zero start")
+    p = sub.add_parser("demo", help="register a random Gao-range DRR of a test phantom from the zero start and the learned start")
     p.add_argument("--subject", type=int, default=20, help="test phantom subject (default 20)")
     p.add_argument("--seed", type=int, default=None, help="seed of the random target pose (default: random)")
     p.add_argument("--shape", type=int, default=128)
@@ -268,10 +268,30 @@ def cmd_register(args) -> None:
         print(f"trace: {result.trace_path} (open with: rerun {result.trace_path})")
 
 
-def demo_starts(truth: torch.Tensor) -> list[tuple[str, torch.Tensor]]:
-    """The starts the demo compares. The zero pose is the paper's "(Original)" initialisation; a
-    learned initialiser adds its prediction here as another (name, pose) entry."""
-    return [("zero", torch.zeros(1, 6))]
+def demo_starts(volume, target: torch.Tensor, geometry) -> tuple[list[tuple[str, torch.Tensor]], list[str]]:
+    """The starts the demo compares, and notes on starts it had to leave out.
+
+    "zero" is the paper's "(Original)" start; "Proposed,1" is the shipped initializer's prediction
+    (init_net variant "1", Gao range) from the target alone, used when its checkpoint is shipped and
+    was trained for this geometry. The CLI is the application layer, so it may import init_net.
+    """
+    starts = [("zero", torch.zeros(1, 6))]
+    notes = []
+    try:
+        import init_net
+
+        net = init_net.pretrained("1", "gao", device=target.device)
+    except FileNotFoundError as exc:
+        notes.append(f"Proposed,1 start skipped: {str(exc).splitlines()[0]}")
+        return starts, notes
+    if net.geometry != geometry:
+        notes.append(
+            f"Proposed,1 start skipped: the shipped initializer was trained for {net.geometry}, "
+            f"the demo renders with {geometry}"
+        )
+        return starts, notes
+    starts.append(("Proposed,1", net.predict(target, volume=volume).cpu()))
+    return starts, notes
 
 
 def cmd_demo(args) -> None:
@@ -292,7 +312,9 @@ def cmd_demo(args) -> None:
         target = render(volume, truth.to(args.device), geometry)
     print(f"phantom {args.subject} ({args.shape}^3), detector {geometry.height}x{geometry.width}, seed {seed}")
     print(f"true pose (rx ry rz deg, tx ty tz mm): {_fmt_pose(truth[0].tolist())}")
-    starts = demo_starts(truth)
+    starts, notes = demo_starts(volume, target, geometry)
+    for note in notes:
+        print(note)
     result, rows = register_starts(volume, target, geometry, starts, truth=truth, trace=trace, **_registration_kwargs(args))
     for name, r in rows:
         print(f"{name} start -> pose {_fmt_pose(r['pose'])}")

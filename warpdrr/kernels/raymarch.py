@@ -23,7 +23,10 @@ image and the pose gradient, because a sample in an empty cell has all 8 triline
 
 import warp as wp
 
-wp.config.quiet = True
+# Warp's start-up banner and per-module load messages are noise in a library; warnings still show.
+wp.config.log_level = wp.LOG_WARNING
+# The adjoints below are hand-written, so Warp need not generate (and compile) its own.
+wp.set_module_options({"enable_backward": False})
 
 # Per-pose adjoint: 9 entries of dL/dR (row-major) then 3 of dL/dt.
 POSE_ADJOINT_SIZE = 12
