@@ -147,11 +147,13 @@ def read_it(runs: dict, tests: list[dict], sources, ranges, estimators, starts, 
 
     if not estimators:
         return "No estimator ran, so none of the paper's registration claims can be judged."
-    if not tests:
-        return ("Only the Original start ran (no initializer checkpoint was found for the requested starts), "
-                "so none of the paper's claims about learned starts can be judged here.")
     parts = []
-    for source in sources:
+    if not tests:
+        why = ("only the Original start was requested" if list(starts) == ["original"]
+               else "no usable initializer checkpoint was found for the requested learned starts (see the notes)")
+        parts.append(f"Only the Original start ran ({why}), so none of the paper's claims about learned starts "
+                     "can be judged here.")
+    for source in (sources if tests else []):
         c = claim_counts(runs, tests, source)
         where = "On the test phantoms" if source == "phantom" else "On the real CT (initializer trained on phantoms)"
         text = " ".join(_headline(runs, tests, source, ranges, estimators))
