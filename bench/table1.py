@@ -403,15 +403,19 @@ def write_csv(path: Path, runs: dict, cases_by: dict) -> None:
                 w.writerow(row)
 
 
-def git_state() -> str:
-    """HEAD of this checkout with "-dirty" when warpdrr/, init_net/ or bench/ differ from it."""
+def git_state(given: str | None = None) -> str:
+    """HEAD of this checkout with a dirty mark when warpdrr/, init_net/ or bench/ differ from it; where
+    there is no git checkout (a copied tree on a GPU machine), the commit ``given`` with --commit."""
+    fallback = f"{given} (given with --commit; no git checkout here)" if given else "unknown (not a git checkout)"
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--", "warpdrr", "init_net", "bench"], cwd=ROOT,
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        return "unknown (not a git checkout)"
+        return fallback
+    if given and not head.startswith(given):
+        head += f" (--commit said {given})"
     return head + (" (dirty: uncommitted changes in warpdrr/, init_net/ or bench/)" if dirty else "")
 
 
@@ -456,6 +460,7 @@ def parse_args(argv=None):
                    help=f"its TotalSegmentator label map; pelvis ids {list(TOTALSEGMENTATOR_PELVIS)} are kept (default "
                         f"{DEFAULT_CT_LABELS} with the default --ct; none with --ct: the whole CT)")
     p.add_argument("--note", default="", help="a line under the title (e.g. 'CPU smoke run')")
+    p.add_argument("--commit", default=None, help="commit to record where the tree is not a git checkout")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     for name in ("cases", "batch", "max_iters", "detector", "shape"):
@@ -570,7 +575,7 @@ def main(argv=None) -> int:
         "",
         *([a.note, ""] if a.note else []),
         f"- command: `{command.strip()}`",
-        f"- git commit: {git_state()}",
+        f"- git commit: {git_state(a.commit)}",
         f"- machine: {machine(device)}; device `{device}`",
         f"- versions: {versions()}",
         f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}; total run time {elapsed:.0f} s "
