@@ -51,7 +51,6 @@ import datetime
 import json
 import math
 import os
-import platform
 import shutil
 import statistics
 import sys
@@ -64,6 +63,7 @@ import numpy as np
 import torch
 
 import warpdrr
+from bench.environment import machine_description, versions
 from warpdrr import Geometry, Volume, pose_to_rt, ray_directions, render, sample_poses
 
 ALL_RENDERERS = (
@@ -79,6 +79,7 @@ ALL_RENDERERS = (
 DEFAULT_RENDERERS = ("warpdrr", "warpdrr-noskip", "nanodrr", "diffdrr-siddon", "diffdrr-trilinear")
 
 # Packages copied by --make-peers (pure Python; their site-packages folder names).
+PEER_VERSIONS = ("nanodrr", "diffdrr", "triton")
 PEER_PACKAGES = ("nanodrr", "roma", "platformdirs", "jaxtyping", "wadler_lindig", "diffdrr", "fastcore", "einops")
 TORCHIO_STANDIN = '''"""Stand-in for torchio on machines without it (see bench/drr_speed.py).
 
@@ -525,45 +526,6 @@ def backward_step(renderer: Renderer, pose: torch.Tensor, weights: torch.Tensor)
 _LOAD_AT_START = None
 
 
-def machine_description(device: torch.device) -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    text = f"CPU {cpu}, {os.cpu_count()} logical cores visible, torch intra-op threads {torch.get_num_threads()}"
-    if device.type == "cpu" and hasattr(os, "getloadavg"):
-        # Shared machines: other jobs' load shows up in CPU timings, so say how busy it was.
-        start = f"{_LOAD_AT_START:.1f} at the start, " if _LOAD_AT_START is not None else ""
-        text += f", 1-min load average {start}{os.getloadavg()[0]:.1f} at the end"
-    if device.type == "cuda":
-        props = torch.cuda.get_device_properties(device)
-        text = f"GPU {props.name} ({props.total_memory / 2**30:.0f} GiB, {props.multi_processor_count} SMs); " + text
-    return text
-
-
-def versions() -> str:
-    import warp as wp
-
-    parts = [f"python {platform.python_version()}", f"torch {torch.__version__}", f"warp {wp.__version__}"]
-    parts.append(f"warpdrr {warpdrr.__version__}")
-    for package in ("nanodrr", "diffdrr", "triton"):
-        try:
-            from importlib.metadata import version
-
-            parts.append(f"{package} {version(package)}")
-        except Exception:  # noqa: BLE001  # not installed as a distribution (e.g. carried on PYTHONPATH)
-            try:
-                module = __import__(package)
-                parts.append(f"{package} {getattr(module, '__version__', '(version unknown)')}")
-            except Exception:  # noqa: BLE001
-                parts.append(f"{package} not importable")
-    return ", ".join(parts)
-
-
 def rate(m: Measurement, batch: int) -> float | None:
     return batch / m.seconds if m.seconds else None
 
@@ -587,10 +549,10 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
         f"## {'GPU' if device.type == 'cuda' else 'CPU'}, {', '.join(f'{s} x {s}' for s in args.sizes)}: "
         f"{datetime.date.today().isoformat()}",
         "",
-        f"- Machine: {machine_description(device)}."
+        f"- Machine: {machine_description(device, _LOAD_AT_START)}."
         + (" Warp CPU kernels run on one thread; torch (nanodrr, DiffDRR) uses the intra-op threads above."
            if device.type == "cpu" else ""),
-        f"- Versions: {versions()}.",
+        f"- Versions: {versions(*PEER_VERSIONS)}.",
         f"- Command: `{' '.join(['python -m bench.drr_speed'] + sys.argv[1:])}` ({elapsed:.0f} s).",
         f"- Scene: {scene}; poses `sample_poses(B, 'gao')` (seed {args.seed}); sdd {args.sdd:g} mm, sid "
         f"{args.sid:g} mm, 128 x 128 pixels of 2.176 mm at 128 (other sizes cover the same field of view).",
@@ -890,8 +852,8 @@ def main(argv=None) -> None:
     if budget_hit:
         report += f"\nSome configs were skipped: the --time-budget of {args.time_budget:g} s ran out.\n"
     data = {
-        "device": machine_description(device),
-        "versions": versions(),
+        "device": machine_description(device, _LOAD_AT_START),
+        "versions": versions(*PEER_VERSIONS),
         "date": datetime.date.today().isoformat(),
         "samples": args.samples,
         "sample_stats": {str(k): v for k, v in stats.items()},

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import platform
 import statistics
 import sys
 import time
@@ -37,6 +36,8 @@ from init_net import Initializer
 from warpdrr import TEST_SUBJECTS, Geometry, pelvis_phantom, render, sample_poses
 from warpdrr.metrics import pose_errors, summarize
 from warpdrr.similarity import grad_ncc
+
+from bench.environment import machine_description
 
 COLUMNS = [("rot_rmse", "Rot. RMSE"), ("trans_rmse", "Trans. RMSE"), ("rot_mae", "Rot. MAE"),
            ("xy_mae", "xy-Trans. MAE"), ("z_mae", "z-Trans. MAE")]
@@ -159,7 +160,7 @@ def main(argv=None) -> int:
         results.append(r)
         print(f"{path.name}: {r['ours']}  init {r['init_ms']:.2f} ms, iteration {r['iter_ms']:.2f} ms", flush=True)
 
-    dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({platform.processor() or platform.machine()})"
+    dev_name = machine_description(device)
     lines = [
         "# Initializer-only errors on the test subjects",
         "",

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import platform
 import shlex
 import sys
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 import torch
 
 import warpdrr
+from bench.environment import machine_description
 from warpdrr.metrics import bone_points, pose_errors, summarize
 
 STARTS = ("identity", "near")
@@ -99,13 +99,6 @@ def markdown_table(rows: list[tuple[str, dict]], first: str) -> str:
     return "\n".join(lines)
 
 
-def machine() -> str:
-    dev = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
-    if torch.cuda.is_available():
-        dev += f", {torch.cuda.get_device_name(0)}"
-    return dev
-
-
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -144,7 +137,7 @@ def main(argv=None) -> None:
         "",
         args.note,
         "",
-        f"- date: {datetime.date.today().isoformat()}; machine: {machine()}; device: {device}",
+        f"- date: {datetime.date.today().isoformat()}; machine: {machine_description(device)}; device: {device}",
         f"- command: `{command.strip()}`",
         f"- subjects {args.subjects}, pose range {args.range!r}, {args.cases} cases per subject and start, "
         f"detector {args.detector}^2 (field of view of Geometry.paper()), phantom {args.shape}^3, step {args.step} mm",

@@ -20,7 +20,8 @@ from pathlib import Path
 import torch
 
 import warpdrr
-from bench.intensity import STARTS, machine, make_cases, markdown_table, row, run_cases
+from bench.environment import machine_description
+from bench.intensity import STARTS, make_cases, markdown_table, row, run_cases
 
 # (label, register kwargs). The authors' SGD lr 0.002 on (angle-axis rad, t / 149.25 mm) is
 # lr_rot 0.002, lr_trans 0.002 * 149.25**2 = 44.6 in our (rad, mm) units.
@@ -87,7 +88,7 @@ def main(argv=None) -> None:
         "",
         args.note,
         "",
-        f"- date: {datetime.date.today().isoformat()}; machine: {machine()}; device: {device}",
+        f"- date: {datetime.date.today().isoformat()}; machine: {machine_description(device)}; device: {device}",
         f"- command: `{command.strip()}`",
         f"- training subjects {args.subjects}, {args.cases} cases each, Gao range, detector {args.detector}^2 "
         f"(Geometry.paper() field of view), phantom {args.shape}^3, step {args.step} mm, max {args.max_iters} "

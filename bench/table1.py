@@ -35,7 +35,6 @@ import argparse
 import csv
 import datetime
 import math
-import platform
 import shlex
 import subprocess
 import sys
@@ -50,6 +49,7 @@ from tqdm.auto import tqdm
 
 import init_net
 import warpdrr
+from bench.environment import machine_description, versions
 from warpdrr.io import TOTALSEGMENTATOR_PELVIS
 from warpdrr.metrics import SUCCESS_THRESHOLD_MM, bone_points, pose_errors, summarize
 from warpdrr.register import DEFAULT_LEARNING_RATES, METHODS
@@ -419,23 +419,6 @@ def git_state(given: str | None = None) -> str:
     return head + (" (dirty: uncommitted changes in warpdrr/, init_net/ or bench/)" if dirty else "")
 
 
-def machine(device: torch.device) -> str:
-    cpu = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
-    if device.type == "cuda":
-        return f"{torch.cuda.get_device_name(device)} (host CPU {cpu})"
-    return f"CPU only ({cpu})"
-
-
-def versions() -> str:
-    import matplotlib
-    import scipy
-    import warp
-
-    return (f"python {platform.python_version()}, torch {torch.__version__}, warp {warp.config.version}, "
-            f"warpdrr {warpdrr.__version__}, numpy {np.__version__}, scipy {scipy.__version__}, "
-            f"matplotlib {matplotlib.__version__}")
-
-
 # --------------------------------------------------------------------------------------- driver
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -576,8 +559,8 @@ def main(argv=None) -> int:
         *([a.note, ""] if a.note else []),
         f"- command: `{command.strip()}`",
         f"- git commit: {git_state(a.commit)}",
-        f"- machine: {machine(device)}; device `{device}`",
-        f"- versions: {versions()}",
+        f"- machine: {machine_description(device)}; device `{device}`",
+        f"- versions: {versions('numpy', 'scipy', 'matplotlib')}",
         f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}; total run time {elapsed:.0f} s "
         f"({renders:,} DRR forward+backward renders in {reg_wall:.0f} s of registration"
         + (f", {renders / reg_wall:,.0f} per second" if reg_wall > 0 else "") + ")",

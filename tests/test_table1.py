@@ -117,7 +117,7 @@ def test_paired_targets(smoke):
 
 def test_markdown_records_run_and_notes(smoke):
     md = smoke["md"]
-    for needle in ("- command: `python -m bench.table1 --device cpu", "- git commit:", "- machine: CPU only",
+    for needle in ("- command: `python -m bench.table1 --device cpu", "- git commit:", "- machine: CPU ",
                    "- versions: python", "- date: ", "test smoke run", "## Read it", "## Paired one-tailed t-tests",
                    "![Figure 2](table1_fig2.png)", "![Figure 3](table1_fig3.png)"):
         assert needle in md, needle
