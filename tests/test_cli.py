@@ -77,7 +77,8 @@ def test_register_rejects_a_target_of_the_wrong_size(tmp_path, capsys):
 
 
 def test_format_table_has_one_row_per_start():
-    rows = [("zero", dict(iterations=12, converged=True, final_loss=0.01, rot_rmse=1.0, trans_rmse=2.0, geodesic_deg=1.5, mtre=3.0)),
+    rows = [("zero", dict(iterations=12, converged=True, final_loss=0.01, rot_rmse=1.0, trans_rmse=2.0, geodesic_deg=1.5, mtre=3.0, start_mtre=30.0)),
             ("learned", dict(iterations=5, converged=False, final_loss=0.02))]
     table = format_table(rows).splitlines()
     assert len(table) == 4 and table[2].startswith("zero") and table[3].startswith("learned")
+    assert "start mTRE" in table[0] and table[2].rstrip().endswith("30.00")

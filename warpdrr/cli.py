@@ -194,11 +194,15 @@ def cmd_render(args) -> None:
 def format_table(rows: list[tuple[str, dict]]) -> str:
     """A plain-text table of registration outcomes, one row per named start."""
     head = f"{'start':<14}{'iters':>7}{'conv':>6}{'loss':>10}{'rot RMSE':>10}{'trans RMSE':>12}{'geod deg':>10}{'mTRE mm':>9}"
+    with_truth = any("mtre" in r for _, r in rows)
+    if with_truth:
+        head += f"{'start mTRE':>12}"
     lines = [head, "-" * len(head)]
     for name, r in rows:
         line = f"{name:<14}{r['iterations']:>7d}{'yes' if r['converged'] else 'no':>6}{r['final_loss']:>10.5f}"
         if "mtre" in r:
             line += f"{r['rot_rmse']:>10.2f}{r['trans_rmse']:>12.2f}{r['geodesic_deg']:>10.2f}{r['mtre']:>9.2f}"
+            line += f"{r['start_mtre']:>12.2f}"
         lines.append(line)
     return "\n".join(lines)
 
@@ -222,6 +226,11 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
     target = target.reshape(1, *target.shape[-2:]).to(device).expand(n, -1, -1)
     truth_b = None if truth is None else truth.reshape(1, 6).float().to(device).expand(n, -1)
     result = register(volume, target, geometry, init, truth=truth_b, trace=trace, progress=progress, **kwargs)
+    start_errors = None
+    if truth_b is not None:
+        from .metrics import bone_points, pose_errors
+
+        start_errors = pose_errors(init, truth_b, points=bone_points(volume))
     rows = []
     for i, (name, _) in enumerate(starts):
         r = {
@@ -233,6 +242,7 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
         if result.errors is not None:
             for key in ("rot_rmse", "trans_rmse", "geodesic_deg", "mtre"):
                 r[key] = float(result.errors[key][i])
+            r["start_mtre"] = float(start_errors["mtre"][i])
         rows.append((name, r))
     return result, rows
 
