@@ -23,6 +23,7 @@ from .methods import (
     register_method,
 )
 from .optimize import ROTATIONS, Parameterisation, RegistrationResult, run_stages
+from . import learned_methods  # noqa: F401,E402  registers "miccai" and "tmi" (weights load lazily)
 
 __all__ = [
     "register",
