@@ -277,17 +277,23 @@ def register_cases(cases: CaseSet, estimator: str, init: torch.Tensor, batch: in
     return pose, iterations, status, wall
 
 
-def warm_up(volume, geometry, estimators, models, device) -> None:
+def warm_up(volume, geometry, estimators, models, device) -> dict[str, str]:
     """Compile / load kernels and initialise cuDNN before anything is timed, so the first timed
-    start (Original) does not pay for them."""
+    start (Original) does not pay for them. Returns {estimator: why} for estimators that cannot run
+    here because their trained weights are missing (learned similarities); the others ran."""
     pose = torch.zeros((2, 6), device=device)
     with torch.no_grad():
         target = warpdrr.render(volume, pose + torch.tensor([3.0, 0, 0, 5.0, 0, 0], device=device), geometry)
+    missing = {}
     for estimator in estimators:
-        warpdrr.register(volume, target, geometry, pose, method=estimator, max_iters=12)
+        try:
+            warpdrr.register(volume, target, geometry, pose, method=estimator, max_iters=12)
+        except FileNotFoundError as exc:
+            missing[estimator] = str(exc).splitlines()[0]
     for model in models.values():
         model.predict(target, volume=volume)
     _sync(device)
+    return missing
 
 
 # ---------------------------------------------------------------------------------- statistics
@@ -498,7 +504,10 @@ def main(argv=None) -> int:
             notes.append(f"real-CT rows skipped: {ct_path} or {labels_path} not found")
 
     if estimators:
-        warm_up(volumes[f"phantom-{warpdrr.phantom.TEST_SUBJECTS[0]}"], geometry, estimators, models, device)
+        missing = warm_up(volumes[f"phantom-{warpdrr.phantom.TEST_SUBJECTS[0]}"], geometry, estimators, models, device)
+        for name, why in missing.items():
+            notes.append(f"estimator `{name}` skipped: {why}")
+        estimators = [name for name in estimators if name not in missing]
 
     cases_by: dict = {}
     runs: dict = {}

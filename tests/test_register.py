@@ -181,8 +181,8 @@ def test_non_finite_loss_stops_only_that_case(volume):
 
 def test_bad_arguments_are_named(volume):
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
-    with pytest.raises(ValueError, match="unknown registration method 'miccai'"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), method="miccai")
+    with pytest.raises(ValueError, match="unknown registration method 'prost'"):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), method="prost")
     with pytest.raises(ValueError, match="unknown similarity"):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), similarity="mi")
     with pytest.raises(ValueError, match="unknown optimizer"):

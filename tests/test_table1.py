@@ -37,7 +37,7 @@ def smoke(tmp_path_factory):
     real_ct = 1 if table1.DEFAULT_CT.is_file() and table1.DEFAULT_CT_LABELS.is_file() else 0
     argv = ["--device", "cpu", "--cases", str(CASES), "--real-ct-cases", str(real_ct), "--detector", str(DETECTOR),
             "--shape", str(SHAPE), "--max-iters", str(MAX_ITERS), "--batch", "4", "--checkpoints", str(ck),
-            "--out", str(out), "--estimators", "intensity", "no_such_estimator", "--no-progress",
+            "--out", str(out), "--estimators", "intensity", "no_such_estimator", "miccai", "--no-progress",
             "--note", "test smoke run"]
     assert table1.main(argv) == 0
     with open(out / "table1_cases.csv", newline="") as f:
@@ -122,6 +122,9 @@ def test_markdown_records_run_and_notes(smoke):
                    "![Figure 2](table1_fig2.png)", "![Figure 3](table1_fig3.png)"):
         assert needle in md, needle
     assert "estimator `no_such_estimator` skipped: not in warpdrr.register.METHODS" in md
+    if not (Path(warpdrr.__file__).parent / "learned" / "checkpoints" / "miccai.safetensors").is_file():
+        # A learned estimator without trained weights is skipped with the reason, not an error.
+        assert "estimator `miccai` skipped:" in md
     assert "no checkpoint `initializer-2peac-gao.safetensors`" in md
     assert "`initializer-1-extended.safetensors` was trained for a 24x24 detector" in md
     # Ours beside the paper's: Intensity (Original), Gao range, paper rot. RMSE 9.41 and 211.04 iterations.
