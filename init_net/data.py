@@ -16,7 +16,7 @@ from warpdrr import Geometry, Volume, render, sample_poses
 
 from .encoding import normalize_drr
 
-__all__ = ["DrrSet", "load_subjects", "render_set", "parse_subjects"]
+__all__ = ["DrrSet", "render_set", "parse_subjects"]
 
 
 @dataclass
@@ -65,17 +65,6 @@ def parse_subjects(text: str) -> list[int]:
     if not out:
         raise ValueError(f"empty subject list {text!r}")
     return sorted(out)
-
-
-def load_subjects(subjects, shape: int = 128, device="cpu") -> dict[int, Volume]:
-    """Build the built-in cohort's phantoms ``warpdrr.pelvis_phantom(subject, shape)`` on ``device``."""
-    try:
-        from warpdrr import pelvis_phantom
-    except ImportError as exc:
-        raise ImportError(
-            "warpdrr.pelvis_phantom is not available in this warpdrr install; pass volumes explicitly"
-        ) from exc
-    return {int(s): pelvis_phantom(int(s), shape=shape).to(device) for s in subjects}
 
 
 def render_set(

@@ -41,7 +41,9 @@ from tqdm import tqdm
 from warpdrr import POSE_RANGES, Geometry, Volume
 
 from . import checkpoint as ckpt
-from .data import DrrSet, load_subjects, render_set
+from warpdrr.phantom import cohort
+
+from .data import DrrSet, render_set
 from .encoding import check_variant
 from .model import Initializer
 
@@ -204,13 +206,7 @@ def train(cfg: TrainConfig, volumes: dict[int, Volume] | None = None) -> Initial
     geometry = Geometry.from_dict(cfg.geometry)
 
     subjects = list(cfg.train_subjects) + list(cfg.val_subjects)
-    if volumes is None:
-        volumes = load_subjects(subjects, cfg.phantom_shape, device)
-    else:
-        missing = [s for s in subjects if s not in volumes]
-        if missing:
-            raise ValueError(f"volumes lacks subjects {missing}")
-        volumes = {s: volumes[s].to(device) for s in subjects}
+    volumes = cohort(subjects, cfg.phantom_shape, device, volumes)
     val = render_set(
         {s: volumes[s] for s in cfg.val_subjects}, cfg.val_samples, cfg.pose_range, geometry,
         _seeded(cfg.seed, 2), cfg.eight_bit,

@@ -31,6 +31,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..geometry import POSE_RANGES, Geometry, Volume, sample_poses
+from ..phantom import cohort
 from ..register.optimize import Parameterisation
 from ..render import render
 from .checkpoint import default_checkpoint, save_model
@@ -235,12 +236,6 @@ def evaluate(model: LearnedSimilarity, volumes: dict[int, Volume], cases: Cases,
     }
 
 
-def _load_volumes(subjects, shape: int, device) -> dict[int, Volume]:
-    from ..phantom import pelvis_phantom
-
-    return {int(s): pelvis_phantom(int(s), shape=shape).to(device) for s in subjects}
-
-
 def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[LearnedSimilarity, dict]:
     """Train one learned similarity as ``cfg`` says, save the best-validation weights to
     ``cfg.out_path`` (safetensors + a ``.json`` copy of the metadata) and return (model, metadata).
@@ -254,13 +249,7 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
     proj = projection_geometry(geometry, cfg.detector, cfg.projection_step)
     offset_range = cfg.offset_range or cfg.pose_range
     subjects = list(cfg.train_subjects) + list(cfg.val_subjects)
-    if volumes is None:
-        volumes = _load_volumes(subjects, cfg.phantom_shape, device)
-    else:
-        missing = [s for s in subjects if s not in volumes]
-        if missing:
-            raise ValueError(f"volumes lacks subjects {missing}")
-        volumes = {s: volumes[s].to(device) for s in subjects}
+    volumes = cohort(subjects, cfg.phantom_shape, device, volumes)
 
     torch.manual_seed(cfg.seed)
     config = dict(cfg.model_config)

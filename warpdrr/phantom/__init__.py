@@ -11,6 +11,7 @@ from .pelvis import (
 )
 
 __all__ = [
+    "cohort",
     "pelvis_phantom",
     "pelvis_parameters",
     "PARAMETER_RANGES",
@@ -19,3 +20,18 @@ __all__ = [
     "FIELD_MM",
     "GRID_CENTRE",
 ]
+
+
+def cohort(subjects, shape: int = 128, device="cpu", volumes: dict | None = None) -> dict:
+    """{subject id: Volume} on ``device`` for training and evaluation loops.
+
+    Builds ``pelvis_phantom(s, shape)`` for each subject, or, when ``volumes`` (subject id -> Volume,
+    e.g. another cohort of real CTs) is given, takes those and checks that every subject is there.
+    """
+    subjects = [int(s) for s in subjects]
+    if volumes is None:
+        return {s: pelvis_phantom(s, shape=shape).to(device) for s in subjects}
+    missing = [s for s in subjects if s not in volumes]
+    if missing:
+        raise ValueError(f"volumes lacks subjects {missing}")
+    return {s: volumes[s].to(device) for s in subjects}
