@@ -146,6 +146,15 @@ def read_checkpoint(path) -> tuple[dict[str, torch.Tensor], dict]:
     return tensors, metadata
 
 
+def describe_checkpoint(path, history: bool = False) -> str:
+    """A checkpoint's metadata as indented JSON (the ``info`` commands), without the per-epoch
+    history unless ``history``."""
+    _, meta = read_checkpoint(path)
+    if not history:
+        meta.pop("history", None)
+    return json.dumps(meta, indent=1, sort_keys=True)
+
+
 @contextmanager
 def _exact_fp32():
     """Disable TF32 so the fp32-vs-stored comparison measures storage, not TF32 rounding."""

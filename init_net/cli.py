@@ -9,7 +9,6 @@ Multi-GPU: ``torchrun --nproc-per-node 4 -m init_net.cli train ...`` (torch's DD
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import sys
@@ -123,12 +122,9 @@ def main(argv=None) -> int:
         )
         return 0
     if a.command == "info":
-        from .checkpoint import read_checkpoint
+        from .checkpoint import describe_checkpoint
 
-        _, meta = read_checkpoint(a.path)
-        if not a.history:
-            meta.pop("history", None)
-        print(json.dumps(meta, indent=1, sort_keys=True))
+        print(describe_checkpoint(a.path, history=a.history))
         return 0
     return 2
 

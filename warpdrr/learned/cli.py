@@ -117,12 +117,9 @@ def main(argv=None) -> int:
         )
         return 0
     if a.command == "info":
-        from init_net.checkpoint import read_checkpoint
+        from init_net.checkpoint import describe_checkpoint
 
-        _, meta = read_checkpoint(a.path)
-        if not a.history:
-            meta.pop("history", None)
-        print(json.dumps(meta, indent=1, sort_keys=True))
+        print(describe_checkpoint(a.path, history=a.history))
         return 0
     return 2
 
