@@ -6,7 +6,7 @@
 
 Variants: ``"1"`` (target only), ``"2pe"`` (target + zero-pose DRR + positional encoding),
 ``"2peac"`` (plus absolute pixel coordinates); see :mod:`init_net.encoding`. Training:
-``init-net train`` (:mod:`init_net.train`). Checkpoint format: :mod:`init_net.checkpoint`.
+``init-net train`` (:mod:`init_net.train`). Checkpoint format: :mod:`warpdrr.checkpoint`.
 """
 
 from __future__ import annotations

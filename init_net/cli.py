@@ -15,7 +15,7 @@ import sys
 
 from warpdrr import Geometry
 
-from .data import parse_subjects
+from warpdrr.phantom import parse_subjects
 from .encoding import VARIANTS
 from .train import TrainConfig, train
 
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
         )
         return 0
     if a.command == "info":
-        from .checkpoint import describe_checkpoint
+        from warpdrr.checkpoint import describe_checkpoint
 
         print(describe_checkpoint(a.path, history=a.history))
         return 0

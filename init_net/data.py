@@ -16,7 +16,7 @@ from warpdrr import Geometry, Volume, render, sample_poses
 
 from .encoding import normalize_drr
 
-__all__ = ["DrrSet", "render_set", "parse_subjects"]
+__all__ = ["DrrSet", "render_set"]
 
 
 @dataclass
@@ -42,29 +42,6 @@ class DrrSet:
 
     def moving_for(self, index: torch.Tensor) -> torch.Tensor:
         return self.moving[self.subject_index[index]]
-
-
-def parse_subjects(text: str) -> list[int]:
-    """"0-17" or "0,3,5-7" -> sorted unique ints; ValueError naming the bad piece."""
-    out: set[int] = set()
-    for piece in text.split(","):
-        piece = piece.strip()
-        if not piece:
-            continue
-        try:
-            if "-" in piece:
-                lo, hi = piece.split("-")
-                lo_i, hi_i = int(lo), int(hi)
-                if hi_i < lo_i:
-                    raise ValueError
-                out.update(range(lo_i, hi_i + 1))
-            else:
-                out.add(int(piece))
-        except ValueError:
-            raise ValueError(f"bad subject list piece {piece!r} in {text!r}: use e.g. '0-17' or '0,2,5-7'") from None
-    if not out:
-        raise ValueError(f"empty subject list {text!r}")
-    return sorted(out)
 
 
 def render_set(

@@ -21,7 +21,7 @@ from torch import nn
 
 from warpdrr import POSE_RANGES, Geometry, Volume, render
 
-from . import checkpoint as ckpt
+from warpdrr import checkpoint as ckpt
 from .encoding import (
     PE_CHANNELS,
     VARIANTS,
@@ -276,7 +276,7 @@ class Initializer(nn.Module):
     # ------------------------------------------------------------------------------------ checkpoints
     def save(self, path, storage: str = "int8") -> Path:
         """Write a checkpoint (safetensors + JSON metadata) with weights stored as ``storage``
-        ("int8", "fp16" or "fp32"; see :mod:`init_net.checkpoint`). Records the format in
+        ("int8", "fp16" or "fp32"; see :mod:`warpdrr.checkpoint`). Records the format in
         ``metadata["storage"]``, keeping a measurement already there only if it is of this format."""
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
         tensors = ckpt.quantize_state(state, storage)

@@ -26,7 +26,6 @@ import copy
 import json
 import math
 import os
-import subprocess
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
@@ -40,7 +39,8 @@ from tqdm import tqdm
 
 from warpdrr import POSE_RANGES, Geometry, Volume
 
-from . import checkpoint as ckpt
+from warpdrr import checkpoint as ckpt
+from warpdrr.checkpoint import git_commit
 from warpdrr.phantom import cohort
 
 from .data import DrrSet, render_set
@@ -55,22 +55,6 @@ def checkpoint_name(variant: str, pose_range: str) -> str:
     return f"initializer-{variant}-{pose_range}.safetensors"
 
 
-def git_commit() -> str | None:
-    """HEAD of the repository this package lives in, with "-dirty" if init_net/ or warpdrr/ differ."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "init_net", "warpdrr"],
-            cwd=root, capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head + ("-dirty" if dirty else "") if head else None
-
-
 @dataclass
 class TrainConfig:
     """Everything a training run depends on (stored in the checkpoint's metadata).
@@ -78,7 +62,7 @@ class TrainConfig:
     Units: ``lr`` per step; ``time_budget`` seconds of wall time from the start of :func:`train`
     (data included) after which no new epoch starts. ``qat_fraction``: with int8 storage, the last
     fraction of the epochs (or of the time budget, whichever comes first) trains with int8-rounded
-    weights (see :func:`init_net.checkpoint.int8_weights`).
+    weights (see :func:`warpdrr.checkpoint.int8_weights`).
     """
 
     variant: str = "1"

@@ -12,9 +12,10 @@ import torchvision
 
 import init_net
 from init_net import Initializer, channel_count, normalize_drr, positional_encoding, absolute_coordinates
-from init_net import checkpoint as ckpt
+from warpdrr import checkpoint as ckpt
 from init_net.cli import main as cli_main
-from init_net.data import parse_subjects, render_set
+from init_net.data import render_set
+from warpdrr.phantom import parse_subjects
 from init_net.encoding import IMAGE_MEAN, IMAGE_STD
 from init_net.train import TrainConfig, train
 from warpdrr import Geometry, Volume, render, sample_poses

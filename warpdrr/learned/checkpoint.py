@@ -1,5 +1,5 @@
 """Checkpoints of the learned similarities: the initializer's format (safetensors + JSON metadata in
-the header, :mod:`init_net.checkpoint`), so loading runs no code and int8 / fp16 / fp32 storage works
+the header, :mod:`warpdrr.checkpoint`), so loading runs no code and int8 / fp16 / fp32 storage works
 the same way. What marks a learned-similarity file is ``metadata["kind"] == KIND``; the metadata also
 holds the model config, the geometry it was trained for and how it was trained.
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from init_net import checkpoint as ckpt
+from .. import checkpoint as ckpt
 
 from ..geometry import Geometry
 from .models import LearnedSimilarity, build_model
@@ -38,7 +38,7 @@ def train_command(method: str) -> str:
 def save_model(model: LearnedSimilarity, path, metadata: dict, storage: str = "fp16") -> Path:
     """Write ``model`` and ``metadata`` (which must hold ``projection_geometry``) to ``path``.
 
-    ``storage``: "fp32", "fp16" or "int8" (see :mod:`init_net.checkpoint`). A ``.json`` copy of the
+    ``storage``: "fp32", "fp16" or "int8" (see :mod:`warpdrr.checkpoint`). A ``.json`` copy of the
     metadata is written beside the file and the full metadata is left in ``model.metadata``. Returns the path.
     """
     if "projection_geometry" not in metadata:

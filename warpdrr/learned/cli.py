@@ -22,7 +22,7 @@ GEOMETRIES = {"paper": Geometry.paper, "prost-code": Geometry.prost_code}
 
 
 def _subjects(text: str) -> list[int]:
-    from init_net.data import parse_subjects
+    from ..phantom import parse_subjects
 
     return parse_subjects(text)
 
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
         )
         return 0
     if a.command == "info":
-        from init_net.checkpoint import describe_checkpoint
+        from ..checkpoint import describe_checkpoint
 
         print(describe_checkpoint(a.path, history=a.history))
         return 0

@@ -107,7 +107,7 @@ class LearnConfig:
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
         if self.time_budget is not None and not self.time_budget > 0:
             raise ValueError(f"time_budget must be a positive number of seconds, got {self.time_budget}")
-        from init_net.checkpoint import STORAGE_FORMATS
+        from ..checkpoint import STORAGE_FORMATS
 
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"unknown storage {self.storage!r}: choose one of {STORAGE_FORMATS}")
@@ -323,14 +323,14 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
     model.load_state_dict(best_state)
     model.eval()
     final = evaluate(model, volumes, val, proj)
-    from init_net import checkpoint as ckpt
+    from .. import checkpoint as ckpt
 
     stored = copy.deepcopy(model)
     stored.load_state_dict(ckpt.dequantize_state(ckpt.quantize_state(
         {k: v.detach().cpu() for k, v in model.state_dict().items()}, cfg.storage)))
     stored_eval = evaluate(stored.to(device), volumes, val, proj)
     seconds = time.perf_counter() - t_start
-    from init_net.train import git_commit
+    from ..checkpoint import git_commit
 
     metadata = {
         "method": cfg.method,

@@ -12,6 +12,7 @@ from .pelvis import (
 
 __all__ = [
     "cohort",
+    "parse_subjects",
     "pelvis_phantom",
     "pelvis_parameters",
     "PARAMETER_RANGES",
@@ -35,3 +36,26 @@ def cohort(subjects, shape: int = 128, device="cpu", volumes: dict | None = None
     if missing:
         raise ValueError(f"volumes lacks subjects {missing}")
     return {s: volumes[s].to(device) for s in subjects}
+
+
+def parse_subjects(text: str) -> list[int]:
+    """"0-17" or "0,3,5-7" -> sorted unique ints; ValueError naming the bad piece."""
+    out: set[int] = set()
+    for piece in text.split(","):
+        piece = piece.strip()
+        if not piece:
+            continue
+        try:
+            if "-" in piece:
+                lo, hi = piece.split("-")
+                lo_i, hi_i = int(lo), int(hi)
+                if hi_i < lo_i:
+                    raise ValueError
+                out.update(range(lo_i, hi_i + 1))
+            else:
+                out.add(int(piece))
+        except ValueError:
+            raise ValueError(f"bad subject list piece {piece!r} in {text!r}: use e.g. '0-17' or '0,2,5-7'") from None
+    if not out:
+        raise ValueError(f"empty subject list {text!r}")
+    return sorted(out)

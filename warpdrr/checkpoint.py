@@ -1,4 +1,8 @@
-"""Checkpoint files: safetensors tensors + JSON metadata in the safetensors header; no code runs on load.
+"""Model checkpoint files, shared by init_net (the initializer) and warpdrr.learned (learned
+similarities): safetensors tensors + JSON metadata in the safetensors header; no code runs on load.
+
+The metadata key and format tag say "init_net" because the first shipped files were written under
+that name; they stay so that those files keep loading.
 
 Weight storage formats (``metadata["storage"]["format"]``):
 
@@ -21,6 +25,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import subprocess
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -39,6 +44,8 @@ __all__ = [
     "int8_weights",
     "measure_storage",
     "stored_bytes",
+    "describe_checkpoint",
+    "git_commit",
 ]
 
 STORAGE_FORMATS = ("int8", "fp16", "fp32")
@@ -232,3 +239,20 @@ def measure_storage(model, evaluate, storage: str = "int8", bound: tuple[float, 
         "bytes": stored_bytes(tensors),
         "n_images": int(reference.shape[0]),
     }
+
+
+def git_commit() -> str | None:
+    """HEAD of the repository this package lives in, with "-dirty" if init_net/ or warpdrr/ differ
+    (recorded in checkpoints' metadata)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "init_net", "warpdrr"],
+            cwd=root, capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("-dirty" if dirty else "") if head else None
