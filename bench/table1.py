@@ -19,14 +19,20 @@ Estimators: names in ``warpdrr.register.METHODS`` (``intensity`` now; learned on
 registered); an unknown name is skipped with a note. Registration: :func:`warpdrr.register` with its
 defaults (see the results file), ``--batch`` cases of one CT per call.
 
-Outputs in ``--out`` (at most 4 files): ``table1.md`` (tables beside the paper's numbers, paired
-one-tailed t-tests, a generated "Read it"), ``table1_cases.csv`` (every case), ``table1_fig2.png``
-(box plots of per-case RMSE differences Original - Proposed), ``table1_fig3.png`` (target, start,
-result and difference maps for two cases).
+Outputs in ``--out`` (at most 5 files): ``table1.md`` (tables beside the paper's numbers, paired
+one-tailed t-tests, a generated "Read it"), ``table1_cases.csv.gz`` (every case, rewritten after each
+finished run), ``table1_run.json`` (the settings and every invocation that contributed),
+``table1_fig2.png`` (box plots of per-case RMSE differences Original - Proposed), ``table1_fig3.png``
+(target, start, result and difference maps for two cases).
+
+Resuming: ``--resume`` takes the runs already in ``--out``'s CSV (from an earlier invocation with the
+same settings, e.g. one stopped by a time limit) instead of registering them again, after checking
+that their targets and starts are the ones this invocation makes; the report covers all runs.
 
     python -m bench.table1 --device cuda                                   # full run, ~minutes on an H100
     python -m bench.table1 --device cpu --cases 4 --real-ct-cases 2 --detector 32 --shape 48 \\
         --max-iters 30 --out /tmp/table1                                    # CPU smoke run
+    timeout 550 python -m bench.table1 --out /tmp/t1 --resume ...          # continue where it stopped
 """
 
 from __future__ import annotations
@@ -34,6 +40,9 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
+import gzip
+import json
+import os
 import math
 import shlex
 import subprocess
@@ -387,26 +396,80 @@ def test_table(tests: list[dict]) -> list[str]:
     return lines
 
 
+def _pose_columns(prefix: str) -> list[str]:
+    return [f"{prefix}_{a}" for a in ("rx", "ry", "rz", "tx", "ty", "tz")]
+
+
+CSV_NAME = "table1_cases.csv.gz"
+RUN_RECORD_NAME = "table1_run.json"
+
+
 def write_csv(path: Path, runs: dict, cases_by: dict) -> None:
-    """One row per (source, range, estimator, start, case); estimator "initializer" rows score theta0."""
-    pose_cols = lambda p: [f"{p}_{a}" for a in ("rx", "ry", "rz", "tx", "ty", "tz")]  # noqa: E731
+    """One row per (source, range, estimator, start, case); estimator "initializer" rows score theta0.
+
+    Gzipped (the full run is ~30,000 rows) and replaced atomically, so that a run stopped mid-write
+    leaves the previous complete file. Poses keep 7 significant digits (float32), so that ``--resume``
+    recomputes the same errors from them; errors keep 4.
+    """
     header = (["source", "range", "estimator", "start", "case", "volume", "status", "iterations", "wall_ms"]
-              + pose_cols("truth") + pose_cols("start") + pose_cols("estimate")
+              + _pose_columns("truth") + _pose_columns("start") + _pose_columns("estimate")
               + [f"rot_abs_{a}" for a in "xyz"] + [f"trans_abs_{a}" for a in "xyz"] + list(ERROR_KEYS) + ["success"])
-    with open(path, "w", newline="") as f:
+    g = lambda v: f"{float(v):.4g}"  # noqa: E731
+    exact = lambda v: f"{float(v):.7g}"  # noqa: E731
+    partial = path.with_name(path.name + ".partial")
+    with gzip.open(partial, "wt", newline="", compresslevel=6) as f:
         w = csv.writer(f)
         w.writerow(header)
         for (source, pose_range, estimator, start), run in runs.items():
             cases = cases_by[(source, pose_range)]
             e = run.errors
             for i in range(len(cases)):
-                g = lambda v: f"{float(v):.4g}"  # noqa: E731
                 row = [source, pose_range, estimator, start, i, cases.case_volume[i], run.status[i],
                        "" if run.iterations is None else int(run.iterations[i]), g(run.wall_s[i] * 1e3)]
-                row += [g(v) for v in cases.truth[i]] + [g(v) for v in run.init[i]] + [g(v) for v in run.pose[i]]
+                row += [exact(v) for v in cases.truth[i]] + [exact(v) for v in run.init[i]]
+                row += [exact(v) for v in run.pose[i]]
                 row += [g(v) for v in e["rot_abs"][i]] + [g(v) for v in e["trans_abs"][i]]
                 row += [g(e[k][i]) for k in ERROR_KEYS] + [int(float(e["mtre"][i]) < SUCCESS_THRESHOLD_MM)]
                 w.writerow(row)
+    os.replace(partial, path)
+
+
+def read_csv(path: Path) -> dict:
+    """Rows of a :func:`write_csv` file grouped by (source, range, estimator, start), in case order."""
+    try:
+        with gzip.open(path, "rt", newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, EOFError, csv.Error) as exc:
+        raise ValueError(f"cannot resume from {path}: {exc}") from None
+    grouped: dict = {}
+    for row in rows:
+        key = (row["source"], row["range"], row["estimator"], row["start"])
+        grouped.setdefault(key, []).append(row)
+    for key, group in grouped.items():
+        if [int(r["case"]) for r in group] != list(range(len(group))):
+            raise ValueError(f"cannot resume from {path}: the rows of {key} are not cases 0..{len(group) - 1} in order")
+    return grouped
+
+
+def resumed_run(rows: list, key: tuple, cases: CaseSet, init: torch.Tensor, path: Path) -> Run:
+    """The :class:`Run` of ``key`` from its CSV rows, after checking that they hold this invocation's
+    cases (same true poses) and starts (same theta0): otherwise the settings or a checkpoint changed."""
+    source, pose_range, estimator, start = key
+    if len(rows) != len(cases):
+        raise ValueError(f"cannot resume {key} from {path}: it has {len(rows)} cases, this run makes {len(cases)}")
+    table = lambda prefix: torch.tensor([[float(r[c]) for c in _pose_columns(prefix)] for r in rows])  # noqa: E731
+    for name, theirs, ours in (("true poses", table("truth"), cases.truth), ("starts", table("start"), init)):
+        if not torch.allclose(theirs, ours.float(), rtol=1e-5, atol=1e-4):
+            worst = float((theirs - ours.float()).abs().max())
+            raise ValueError(
+                f"cannot resume {key} from {path}: its {name} differ from this run's by up to {worst:.3g} "
+                f"(other settings, seed or checkpoint): rerun without --resume")
+    pose = table("estimate")
+    iterations = torch.tensor([int(r["iterations"]) for r in rows], dtype=torch.int64)
+    wall = torch.tensor([float(r["wall_ms"]) for r in rows], dtype=torch.float64) / 1e3
+    status = [r["status"] for r in rows]
+    return Run(source, pose_range, estimator, start, init, pose, _errors(pose, cases), iterations, status, wall,
+               extra={"resumed": True})
 
 
 def git_state(given: str | None = None) -> str:
@@ -451,6 +514,8 @@ def parse_args(argv=None):
     p.add_argument("--note", default="", help="a line under the title (e.g. 'CPU smoke run')")
     p.add_argument("--commit", default=None, help="commit to record where the tree is not a git checkout")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--resume", action="store_true",
+                   help=f"reuse the finished runs in --out's {CSV_NAME} (same settings) instead of redoing them")
     a = p.parse_args(argv)
     for name in ("cases", "batch", "max_iters", "detector", "shape"):
         if getattr(a, name) < 1:
@@ -470,6 +535,40 @@ def parse_args(argv=None):
     return a
 
 
+# Settings that change what a run computes; --resume requires them equal (estimators, starts, batch,
+# progress and output options do not change any case's result).
+RESULT_SETTINGS = ("cases", "real_ct_cases", "seed", "detector", "shape", "step", "max_iters", "ct", "ct_labels")
+
+
+def run_record(a, out: Path, command: str, device) -> dict:
+    """The settings and invocations of the run in ``out``: a fresh record, or with ``--resume`` the
+    earlier one (settings checked) with this invocation appended."""
+    settings = {k: getattr(a, k) for k in RESULT_SETTINGS}
+    path = out / RUN_RECORD_NAME
+    record = {"settings": settings, "invocations": []}
+    if a.resume and path.is_file():
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise SystemExit(f"table1: cannot resume: {path} is unreadable ({exc})") from None
+        differ = {k: (record.get("settings", {}).get(k), v) for k, v in settings.items()
+                  if record.get("settings", {}).get(k) != v}
+        if differ:
+            raise SystemExit(
+                "table1: cannot resume: settings differ from the earlier run in "
+                + ", ".join(f"{k} ({old!r} then, {new!r} now)" for k, (old, new) in differ.items()))
+    record["invocations"].append({
+        "command": command, "commit": git_state(a.commit), "machine": machine_description(device),
+        "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "seconds": None})
+    return record
+
+
+def save_record(record: dict, out: Path) -> None:
+    partial = out / (RUN_RECORD_NAME + ".partial")
+    partial.write_text(json.dumps(record, indent=1))
+    os.replace(partial, out / RUN_RECORD_NAME)
+
+
 def main(argv=None) -> int:
     a = parse_args(argv)
     argv_list = list(sys.argv[1:] if argv is None else argv)
@@ -480,6 +579,11 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     show = not a.no_progress
     notes: list[str] = []
+    command = "python -m bench.table1 " + shlex.join(argv_list)
+    record = run_record(a, out, command.strip(), device)
+    csv_path = out / CSV_NAME
+    earlier = read_csv(csv_path) if a.resume and csv_path.is_file() else {}
+    save_record(record, out)
 
     estimators = []
     for name in dict.fromkeys(a.estimators):
@@ -527,12 +631,17 @@ def main(argv=None) -> int:
                 source, pose_range, "initializer", start, init, init, _errors(init, cases), None,
                 ["theta0"] * len(cases), init_s)
             for estimator in estimators:
+                key = (source, pose_range, estimator, start)
+                if key in earlier:
+                    runs[key] = resumed_run(earlier[key], key, cases, init, csv_path)
+                    bar.update(len(cases))
+                    continue
                 bar.set_postfix_str(f"{source} {pose_range} {estimator} {LABELS[start]}")
                 pose, iters, status, wall = register_cases(cases, estimator, init, a.batch, device, geometry,
                                                            a.max_iters, bar)
-                runs[(source, pose_range, estimator, start)] = Run(
-                    source, pose_range, estimator, start, init, pose, _errors(pose, cases), iters, status,
-                    wall + init_s)
+                runs[key] = Run(source, pose_range, estimator, start, init, pose, _errors(pose, cases), iters, status,
+                                wall + init_s)
+                write_csv(csv_path, runs, cases_by)
     bar.close()
     # Order runs: source, range, estimator (initializer first), start, for the CSV.
     order = {k: i for i, k in enumerate(["initializer", *estimators])}
@@ -544,7 +653,6 @@ def main(argv=None) -> int:
     from ._table1_report import read_it
 
     written = []
-    csv_path = out / "table1_cases.csv"
     write_csv(csv_path, runs, cases_by)
     written.append(csv_path)
     fig2 = figs.figure2(runs, tests, sources, a.ranges, estimators, out / "table1_fig2.png")
@@ -556,22 +664,32 @@ def main(argv=None) -> int:
             written.append(f["path"])
     elapsed = time.perf_counter() - t_start
 
+    record["invocations"][-1]["seconds"] = round(elapsed, 1)
+    save_record(record, out)
     reg_runs = [r for k, r in runs.items() if k[2] != "initializer"]
     renders = int(sum(int(r.iterations.sum()) for r in reg_runs))
     reg_wall = float(sum(float((r.wall_s - runs[(r.source, r.pose_range, 'initializer', r.start)].wall_s).sum())
                          for r in reg_runs))
+    n_resumed = sum(1 for r in reg_runs if r.extra.get("resumed"))
     lr = DEFAULT_LEARNING_RATES["sgd"]
-    command = "python -m bench.table1 " + shlex.join(argv_list)
+    invocations = record["invocations"]
+    if len(invocations) == 1:
+        made_by = [f"- command: `{command.strip()}`", f"- git commit: {git_state(a.commit)}"]
+    else:
+        made_by = [f"- made by {len(invocations)} invocations with the same settings, each continuing the last "
+                   f"(`--resume`; {n_resumed} of {len(reg_runs)} registration runs came from earlier ones):"]
+        made_by += [f"  - `{inv['command']}` at commit {inv['commit']}, {inv['started']}, "
+                    + (f"{inv['seconds']:.0f} s" if inv.get("seconds") is not None else "stopped before it finished")
+                    for inv in invocations]
     lines = [
         "# Table 1 reproduction: naive vs learned registration starts",
         "",
         *([a.note, ""] if a.note else []),
-        f"- command: `{command.strip()}`",
-        f"- git commit: {git_state(a.commit)}",
+        *made_by,
         f"- machine: {machine_description(device)}; device `{device}`",
         f"- versions: {versions('numpy', 'scipy', 'matplotlib')}",
-        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}; total run time {elapsed:.0f} s "
-        f"({renders:,} DRR forward+backward renders in {reg_wall:.0f} s of registration"
+        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}; this invocation {elapsed:.0f} s "
+        f"({renders:,} DRR forward+backward renders in {reg_wall:.0f} s of registration over all invocations"
         + (f", {renders / reg_wall:,.0f} per second" if reg_wall > 0 else "") + ")",
         f"- test cases: {a.cases} per range of the test phantoms `warpdrr.pelvis_phantom(s, shape={a.shape})`, "
         f"s = 20..24 in turn"

@@ -2,6 +2,7 @@
 (paired tests, case picking, option errors, the transcription of the paper's Table 1)."""
 
 import csv
+import gzip
 import math
 import re
 from pathlib import Path
@@ -40,14 +41,14 @@ def smoke(tmp_path_factory):
             "--out", str(out), "--estimators", "intensity", "no_such_estimator", "miccai", "--no-progress",
             "--note", "test smoke run"]
     assert table1.main(argv) == 0
-    with open(out / "table1_cases.csv", newline="") as f:
+    with gzip.open(out / "table1_cases.csv.gz", "rt", newline="") as f:
         rows = list(csv.DictReader(f))
-    return {"out": out, "rows": rows, "md": (out / "table1.md").read_text(), "real_ct": real_ct}
+    return {"out": out, "rows": rows, "md": (out / "table1.md").read_text(), "real_ct": real_ct, "argv": argv}
 
 
 def test_outputs_exist_and_are_few(smoke):
     files = sorted(p.name for p in smoke["out"].iterdir())
-    assert files == ["table1.md", "table1_cases.csv", "table1_fig2.png", "table1_fig3.png"]
+    assert files == ["table1.md", "table1_cases.csv.gz", "table1_fig2.png", "table1_fig3.png", "table1_run.json"]
     for name in files:
         size = (smoke["out"] / name).stat().st_size
         assert 0 < size < 16e6
@@ -166,6 +167,68 @@ def test_cases_are_seeded_and_device_independent():
     assert torch.equal(a.truth, b.truth) and torch.equal(a.targets, b.targets)
     assert not torch.equal(a.truth, c.truth)  # each range has its own stream of poses
     assert a.case_volume[:6] == ["phantom-20", "phantom-21", "phantom-22", "phantom-23", "phantom-24", "phantom-20"]
+
+
+def _rewrite_csv(path, edit):
+    with gzip.open(path, "rt", newline="") as f:
+        rows = list(csv.DictReader(f))
+    edit(rows)
+    with gzip.open(path, "wt", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_resume_reuses_finished_runs_and_checks_them(smoke, tmp_path):
+    import shutil
+
+    out = tmp_path / "resumed"
+    shutil.copytree(smoke["out"], out)
+    argv = list(smoke["argv"])
+    argv[argv.index("--out") + 1] = str(out)
+    # Drop one registration run, as a time limit would have: only it is registered again.
+    dropped = ("phantom", "gao", "intensity", "proposed2pe")
+    _rewrite_csv(out / "table1_cases.csv.gz",
+                 lambda rows: rows.__setitem__(slice(None), [r for r in rows if (r["source"], r["range"], r["estimator"], r["start"]) != dropped]))
+    assert table1.main(argv + ["--resume"]) == 0
+    with gzip.open(out / "table1_cases.csv.gz", "rt", newline="") as f:
+        rows = list(csv.DictReader(f))
+    key = lambda r: (r["source"], r["range"], r["estimator"], r["start"], r["case"])  # noqa: E731
+    before = {key(r): r for r in smoke["rows"]}
+    assert set(before) == {key(r) for r in rows}
+    for r in rows:
+        if (r["estimator"] != "initializer" and (r["source"], r["range"], r["estimator"], r["start"]) != dropped):
+            assert r["estimate_rx"] == before[key(r)]["estimate_rx"] and r["wall_ms"] == before[key(r)]["wall_ms"]
+            assert r["mtre"] == before[key(r)]["mtre"]
+    # Registration is deterministic: the dropped run comes back the same (up to float32 printing).
+    redone = [r for r in rows if (r["source"], r["range"], r["estimator"], r["start"]) == dropped]
+    assert redone and all(math.isclose(float(r["estimate_tz"]), float(before[key(r)]["estimate_tz"]), abs_tol=1e-3)
+                          for r in redone)
+    md = (out / "table1.md").read_text()
+    assert "made by 2 invocations" in md
+    record = __import__("json").loads((out / "table1_run.json").read_text())
+    assert len(record["invocations"]) == 2 and all(inv["seconds"] is not None for inv in record["invocations"])
+
+
+def test_resume_refuses_other_settings_or_other_cases(smoke, tmp_path):
+    import shutil
+
+    out = tmp_path / "resumed"
+    shutil.copytree(smoke["out"], out)
+    argv = list(smoke["argv"])
+    argv[argv.index("--out") + 1] = str(out)
+    i = argv.index("--max-iters")
+    other = argv[:i + 1] + [str(int(argv[i + 1]) + 1)] + argv[i + 2:]
+    with pytest.raises(SystemExit, match="max_iters"):
+        table1.main(other + ["--resume"])
+
+    def shift_truth(rows):
+        for r in rows:
+            if r["range"] == "gao" and r["case"] == "0":
+                r["truth_tx"] = str(float(r["truth_tx"]) + 1.0)
+    _rewrite_csv(out / "table1_cases.csv.gz", shift_truth)
+    with pytest.raises(ValueError, match="true poses differ"):
+        table1.main(argv + ["--resume"])
 
 
 @pytest.mark.parametrize("argv, message", [
