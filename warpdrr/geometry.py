@@ -144,6 +144,7 @@ class Volume:
         self.values = values
         self.spacing = spacing
         self._occupancy_cache: dict = {}
+        self._padded_cache: tuple | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -185,6 +186,24 @@ class Volume:
             occ = occ.to(torch.uint8).contiguous()
         self._occupancy_cache = {key: occ}
         return occ
+
+    def _padded_values(self, margin: int) -> torch.Tensor:
+        """The values with ``margin`` zero voxels on every side, float32 contiguous, detached: what
+        the renderer's samplers read, so their 8 corner loads need no bounds checks.
+
+        Cached until ``values`` change: the key holds the tensor itself (so its memory cannot be
+        reused by another tensor with the same address), its version counter (bumped by every
+        in-place write) and its data pointer (changed by ``.data`` or ``set_`` swaps).
+        """
+        values = self.values
+        key = (margin, values._version, values.data_ptr())
+        cached = self._padded_cache
+        if cached is not None and cached[0] is values and cached[1] == key:
+            return cached[2]
+        with torch.no_grad():
+            padded = torch.nn.functional.pad(values.detach(), (margin,) * 6).contiguous()
+        self._padded_cache = (values, key, padded)
+        return padded
 
     def __repr__(self) -> str:
         return f"Volume(shape={self.shape}, spacing={self.spacing} mm, device={self.device})"
