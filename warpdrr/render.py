@@ -94,13 +94,12 @@ def _texture(values: torch.Tensor | None, wp_device: str):
     return texture
 
 
-def _kernel_args(values, occupancy, cell, skip_empty, spacing_xyz, rotations, translations, geometry, launcher):
+def _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher):
     """Arguments shared by the forward and pose-adjoint kernels, after their volume arguments."""
     a = launcher.array
     return [
         a(occupancy),
         float(cell),
-        int(skip_empty),
         wp.vec3(*spacing_xyz),
         a(rotations, wp.mat33),
         a(translations, wp.vec3),
@@ -112,10 +111,14 @@ def _kernel_args(values, occupancy, cell, skip_empty, spacing_xyz, rotations, tr
 
 
 class _WarpDRR(torch.autograd.Function):
-    """Image (B, H, W) from values, R (B, 3, 3), t (B, 3). Backward: hand-written Warp adjoints."""
+    """Image (B, H, W) from values, R (B, 3, 3), t (B, 3). Backward: hand-written Warp adjoints.
+
+    ``padded`` is ``values`` with ``kernels.VOLUME_PAD`` zero voxels on every side (the samplers read
+    it); gradients flow to ``values`` only.
+    """
 
     @staticmethod
-    def forward(ctx, values, rotations, translations, occupancy, spacing, geometry, cell, skip_empty, sampler):
+    def forward(ctx, values, padded, rotations, translations, occupancy, spacing, geometry, cell, skip_empty, sampler):
         device = values.device
         dtype = rotations.dtype
         values_c = values.detach().contiguous()
@@ -125,20 +128,21 @@ class _WarpDRR(torch.autograd.Function):
         batch = rot32.shape[0]
         image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
         with _Launcher(device) as launcher:
-            args = _kernel_args(values_c, occupancy, cell, skip_empty, spacing_xyz, rot32, trans32, geometry, launcher)
+            args = _kernel_args(occupancy, cell, spacing_xyz, rot32, trans32, geometry, launcher)
             use_texture = sampler == "texture"
             texture = _texture(values_c if use_texture else None, launcher.wp_device)
-            volume_args = [launcher.array(values_c), texture, int(use_texture)]
             launcher.launch(
-                kernels.drr_forward, (batch, geometry.height, geometry.width), volume_args + args + [launcher.array(image)]
+                kernels.forward_kernel(sampler, skip_empty),
+                (batch, geometry.height, geometry.width),
+                [launcher.array(padded), texture] + args + [launcher.array(image)],
             )
-        ctx.save_for_backward(values_c, rot32, trans32, occupancy)
+        ctx.save_for_backward(values_c, padded, rot32, trans32, occupancy)
         ctx.settings = (spacing_xyz, geometry, cell, skip_empty, dtype)
         return image
 
     @staticmethod
     def backward(ctx, grad_image):
-        values_c, rot32, trans32, occupancy = ctx.saved_tensors
+        values_c, padded, rot32, trans32, occupancy = ctx.saved_tensors
         spacing_xyz, geometry, cell, skip_empty, dtype = ctx.settings
         device = values_c.device
         # A fresh contiguous float32 copy: the kernels only read it, and no buffer outlives the call.
@@ -146,17 +150,15 @@ class _WarpDRR(torch.autograd.Function):
         batch, height, width = grad_image.shape
         grad_values = grad_rot = grad_trans = None
         with _Launcher(device) as launcher:
-            if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            if ctx.needs_input_grad[2] or ctx.needs_input_grad[3]:
                 block = _CUDA_BLOCK if device.type == "cuda" else 1
                 blocks = (height * width + block - 1) // block
                 partials = torch.zeros((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
-                args = _kernel_args(
-                    values_c, occupancy, cell, skip_empty, spacing_xyz, rot32, trans32, geometry, launcher
-                )
+                args = _kernel_args(occupancy, cell, spacing_xyz, rot32, trans32, geometry, launcher)
                 launcher.launch(
-                    kernels.drr_pose_adjoint,
+                    kernels.pose_adjoint_kernel(skip_empty),
                     (batch, blocks),
-                    [launcher.array(values_c)] + args + [launcher.array(grad_image), launcher.array(partials)],
+                    [launcher.array(padded)] + args + [launcher.array(grad_image), launcher.array(partials)],
                     block_dim=block,
                 )
                 # Deterministic: a fixed-order sum over blocks, no float atomics.
@@ -182,7 +184,7 @@ class _WarpDRR(torch.autograd.Function):
                         a(grad_values),
                     ],
                 )
-        return grad_values, grad_rot, grad_trans, None, None, None, None, None, None
+        return grad_values, None, grad_rot, grad_trans, None, None, None, None, None, None
 
 
 def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> None:
@@ -241,8 +243,9 @@ def render(
     rotations, translations = pose_to_rt(pose)
     skip = bool(skip_empty) and not volume.values.requires_grad
     occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
+    padded = volume._padded_values(kernels.VOLUME_PAD)
     return _WarpDRR.apply(
-        volume.values, rotations, translations, occupancy, volume.spacing, geometry, cell, skip, sampler
+        volume.values, padded, rotations, translations, occupancy, volume.spacing, geometry, cell, skip, sampler
     )
 
 

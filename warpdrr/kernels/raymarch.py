@@ -11,14 +11,29 @@ voxel, where trilinear interpolation with zero padding reaches zero), and the pi
 sum_k mu(q_k) * step. All volume-side work happens in continuous voxel-index space
 u = R^T (p - t) / spacing + centre, with u = (x, y, z) = (axis 2, axis 1, axis 0).
 
+The forward and pose-adjoint kernels read a copy of the volume with ``VOLUME_PAD`` zero voxels on
+every side, so a trilinear lookup loads its 8 corners without bounds checks. The support interval
+keeps u in (-1, grid) up to float rounding; the pad of 2 (not 1) plus a clamp of the low corner makes
+any u read exactly what zero padding gives (a sample a hair outside the support reads zeros, as the
+bounds-checked lookup did), so images are unchanged bit for bit.
+
 Gradients are hand-written adjoints rather than Warp tape replays: a tape through a dynamic ray loop
 is several times slower and needs float atomics for the pose. The pose adjoint reduces each pixel's
 12 numbers (dI/dR, dI/dt) per pose with block-wide tile sums (deterministic); only the volume adjoint
 scatters with atomics. The forward kernel can read the volume through a wp.Texture3D instead
 (hardware trilinear filtering on CUDA: several times faster, but the hardware keeps only 8 fractional
 bits of the interpolation weights, so images differ from the exact interpolant by ~1e-3 relative;
-on CPU Warp filters in software, exactly). Empty-space skipping (an occupancy grid of cells of C voxels) is exact for the
-image and the pose gradient, because a sample in an empty cell has all 8 trilinear neighbours zero.
+on CPU Warp filters in software, exactly).
+
+Empty-space skipping (an occupancy grid of cells of C voxels) marches the ray cell by cell: one
+occupancy probe where the ray enters a cell, then either a jump to the cell's exit (empty) or a dense
+loop over the samples inside it with no further probes (occupied). It is exact for the image and the
+pose gradient, because a sample in an empty cell has all 8 trilinear neighbours zero (value and
+gradient exactly 0), and the samples evaluated and their order are those of the dense march.
+
+Sampler (exact / texture) and skipping are compile-time choices: ``forward_kernel`` and
+``pose_adjoint_kernel`` return kernels specialised with ``wp.static``, so no per-sample branch on
+them remains in the generated code.
 """
 
 import warp as wp
@@ -32,69 +47,94 @@ wp.set_module_options({"enable_backward": False})
 POSE_ADJOINT_SIZE = 12
 vec12 = wp.types.vector(length=POSE_ADJOINT_SIZE, dtype=wp.float32)
 
-
-@wp.func
-def voxel(values: wp.array3d(dtype=wp.float32), ix: int, iy: int, iz: int):
-    """Voxel value with zero padding outside the grid (indices in x = axis 2, y = axis 1, z = axis 0)."""
-    inside = ix >= 0 and iy >= 0 and iz >= 0 and ix < values.shape[2] and iy < values.shape[1] and iz < values.shape[0]
-    result = float(0.0)
-    if inside:
-        result = values[iz, iy, ix]
-    return result
+# Zero voxels on each side of the padded volume the samplers read (see the module docstring).
+VOLUME_PAD = 2
+_PAD = wp.constant(VOLUME_PAD)
+_PAD_F = wp.constant(float(VOLUME_PAD))
 
 
 @wp.func
-def trilinear(values: wp.array3d(dtype=wp.float32), u: wp.vec3):
+def padded_base(x0: float, padded_size: int):
+    """Padded index of the low corner for floor(u) = x0.
+
+    Clamped so both corners stay in the array: beyond the clamp both corners are pad voxels, so the
+    lookup reads zeros exactly as an out-of-grid lookup with zero padding would.
+    """
+    return int(wp.clamp(x0, -_PAD_F, float(padded_size - 2) - _PAD_F)) + _PAD
+
+
+@wp.func
+def trilinear(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
+    """Trilinear interpolant with zero padding at u (indices of the unpadded grid)."""
     x0 = wp.floor(u[0])
     y0 = wp.floor(u[1])
     z0 = wp.floor(u[2])
     fx = u[0] - x0
     fy = u[1] - y0
     fz = u[2] - z0
-    ix = int(x0)
-    iy = int(y0)
-    iz = int(z0)
-    c00 = voxel(values, ix, iy, iz) * (1.0 - fx) + voxel(values, ix + 1, iy, iz) * fx
-    c10 = voxel(values, ix, iy + 1, iz) * (1.0 - fx) + voxel(values, ix + 1, iy + 1, iz) * fx
-    c01 = voxel(values, ix, iy, iz + 1) * (1.0 - fx) + voxel(values, ix + 1, iy, iz + 1) * fx
-    c11 = voxel(values, ix, iy + 1, iz + 1) * (1.0 - fx) + voxel(values, ix + 1, iy + 1, iz + 1) * fx
+    ix = padded_base(x0, padded.shape[2])
+    iy = padded_base(y0, padded.shape[1])
+    iz = padded_base(z0, padded.shape[0])
+    # Same expression order as the reference lerps, so the image is reproducible across versions.
+    c00 = padded[iz, iy, ix] * (1.0 - fx) + padded[iz, iy, ix + 1] * fx
+    c10 = padded[iz, iy + 1, ix] * (1.0 - fx) + padded[iz, iy + 1, ix + 1] * fx
+    c01 = padded[iz + 1, iy, ix] * (1.0 - fx) + padded[iz + 1, iy, ix + 1] * fx
+    c11 = padded[iz + 1, iy + 1, ix] * (1.0 - fx) + padded[iz + 1, iy + 1, ix + 1] * fx
     c0 = c00 * (1.0 - fy) + c10 * fy
     c1 = c01 * (1.0 - fy) + c11 * fy
     return c0 * (1.0 - fz) + c1 * fz
 
 
 @wp.func
-def trilinear_gradient(values: wp.array3d(dtype=wp.float32), u: wp.vec3):
-    """d mu / d u (per voxel-index unit) of the trilinear interpolant at u."""
+def texture_trilinear(padded: wp.array3d(dtype=wp.float32), texture: wp.Texture3D, u: wp.vec3):
+    # Texel n is centred at n + 0.5 in unnormalised texture coordinates.
+    return wp.texture_sample(texture, u + wp.vec3(0.5, 0.5, 0.5), dtype=float)
+
+
+@wp.func
+def exact_trilinear(padded: wp.array3d(dtype=wp.float32), texture: wp.Texture3D, u: wp.vec3):
+    return trilinear(padded, u)
+
+
+@wp.func
+def trilinear_gradient(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
+    """d mu / d u (per voxel-index unit) of the trilinear interpolant at u.
+
+    Factored through the four x-lerps a_yz (the interpolant is sum_yz w_y w_z a_yz), which shares
+    work between the three components: about half the arithmetic of the expanded form.
+    """
     x0 = wp.floor(u[0])
     y0 = wp.floor(u[1])
     z0 = wp.floor(u[2])
     fx = u[0] - x0
     fy = u[1] - y0
     fz = u[2] - z0
-    ix = int(x0)
-    iy = int(y0)
-    iz = int(z0)
-    v000 = voxel(values, ix, iy, iz)
-    v100 = voxel(values, ix + 1, iy, iz)
-    v010 = voxel(values, ix, iy + 1, iz)
-    v110 = voxel(values, ix + 1, iy + 1, iz)
-    v001 = voxel(values, ix, iy, iz + 1)
-    v101 = voxel(values, ix + 1, iy, iz + 1)
-    v011 = voxel(values, ix, iy + 1, iz + 1)
-    v111 = voxel(values, ix + 1, iy + 1, iz + 1)
-    gx = (1.0 - fy) * (1.0 - fz) * (v100 - v000) + fy * (1.0 - fz) * (v110 - v010)
-    gx += (1.0 - fy) * fz * (v101 - v001) + fy * fz * (v111 - v011)
-    gy = (1.0 - fx) * (1.0 - fz) * (v010 - v000) + fx * (1.0 - fz) * (v110 - v100)
-    gy += (1.0 - fx) * fz * (v011 - v001) + fx * fz * (v111 - v101)
-    gz = (1.0 - fx) * (1.0 - fy) * (v001 - v000) + fx * (1.0 - fy) * (v101 - v100)
-    gz += (1.0 - fx) * fy * (v011 - v010) + fx * fy * (v111 - v110)
+    ix = padded_base(x0, padded.shape[2])
+    iy = padded_base(y0, padded.shape[1])
+    iz = padded_base(z0, padded.shape[0])
+    v000 = padded[iz, iy, ix]
+    v100 = padded[iz, iy, ix + 1]
+    v010 = padded[iz, iy + 1, ix]
+    v110 = padded[iz, iy + 1, ix + 1]
+    v001 = padded[iz + 1, iy, ix]
+    v101 = padded[iz + 1, iy, ix + 1]
+    v011 = padded[iz + 1, iy + 1, ix]
+    v111 = padded[iz + 1, iy + 1, ix + 1]
+    gx = (1.0 - fz) * ((1.0 - fy) * (v100 - v000) + fy * (v110 - v010))
+    gx += fz * ((1.0 - fy) * (v101 - v001) + fy * (v111 - v011))
+    a00 = v000 + fx * (v100 - v000)
+    a10 = v010 + fx * (v110 - v010)
+    a01 = v001 + fx * (v101 - v001)
+    a11 = v011 + fx * (v111 - v011)
+    gy = (1.0 - fz) * (a10 - a00) + fz * (a11 - a01)
+    gz = (1.0 - fy) * (a01 - a00) + fy * (a11 - a10)
     return wp.vec3(gx, gy, gz)
 
 
 @wp.func
 def scatter_trilinear(grad_values: wp.array3d(dtype=wp.float32), u: wp.vec3, weight: float):
-    """Adjoint of trilinear(): add weight times each corner's interpolation weight into grad_values."""
+    """Adjoint of trilinear(): add weight times each corner's interpolation weight into grad_values
+    (unpadded: the bounds check also saves the atomics a padded gradient would waste on pad voxels)."""
     x0 = wp.floor(u[0])
     y0 = wp.floor(u[1])
     z0 = wp.floor(u[2])
@@ -146,24 +186,57 @@ def support_interval(u0: wp.vec3, du: wp.vec3, grid: wp.vec3):
 
 
 @wp.func
-def cell_exit(u0: wp.vec3, du: wp.vec3, u: wp.vec3, cell: float):
-    """Distance from the source at which the ray leaves the occupancy cell that holds point u."""
-    s_exit = float(1.0e30)
-    for a in range(3):
-        c = wp.floor((u[a] + 1.0) / cell)
-        if du[a] > 1.0e-12:
-            s_exit = wp.min(s_exit, ((c + 1.0) * cell - 1.0 - u0[a]) / du[a])
-        elif du[a] < -1.0e-12:
-            s_exit = wp.min(s_exit, (c * cell - 1.0 - u0[a]) / du[a])
-    return s_exit
+def sample_range(span: wp.vec2, step: float):
+    """Sample indices [k_first, k_end) whose distances (k + 0.5) * step lie in span; empty on a miss
+    (whose +-1e30 span would overflow the int conversion)."""
+    k_first = int(0)
+    k_end = int(0)
+    if span[0] <= span[1]:
+        k_first = int(wp.ceil(span[0] / step - 0.5))
+        k_end = int(wp.floor(span[1] / step - 0.5)) + 1
+    return k_first, k_end
 
 
 @wp.func
-def cell_is_empty(occupancy: wp.array3d(dtype=wp.uint8), u: wp.vec3, cell: float):
-    cx = wp.clamp(int(wp.floor((u[0] + 1.0) / cell)), 0, occupancy.shape[2] - 1)
-    cy = wp.clamp(int(wp.floor((u[1] + 1.0) / cell)), 0, occupancy.shape[1] - 1)
-    cz = wp.clamp(int(wp.floor((u[2] + 1.0) / cell)), 0, occupancy.shape[0] - 1)
-    return occupancy[cz, cy, cx] == wp.uint8(0)
+def sample_point(u0: wp.vec3, du: wp.vec3, k: int, step: float):
+    """Index-space position of sample k. Every march computes it this one way, so skipping and
+    dense marching evaluate bit-identical points."""
+    s = (float(k) + 0.5) * step
+    return u0 + s * du
+
+
+@wp.func
+def cell_segment(
+    occupancy: wp.array3d(dtype=wp.uint8),
+    u0: wp.vec3,
+    du: wp.vec3,
+    k: int,
+    k_end: int,
+    cell: float,
+    step: float,
+):
+    """Probe the occupancy cell that holds sample k; return (occupied, k_next).
+
+    Samples k .. k_next - 1 lie in that cell (k_next is the first sample past the cell's exit, at
+    least k + 1, at most k_end).
+    """
+    u = sample_point(u0, du, k, step)
+    cx = wp.floor((u[0] + 1.0) / cell)
+    cy = wp.floor((u[1] + 1.0) / cell)
+    cz = wp.floor((u[2] + 1.0) / cell)
+    c = wp.vec3(cx, cy, cz)
+    s_exit = float(1.0e30)
+    for a in range(3):
+        if du[a] > 1.0e-12:
+            s_exit = wp.min(s_exit, ((c[a] + 1.0) * cell - 1.0 - u0[a]) / du[a])
+        elif du[a] < -1.0e-12:
+            s_exit = wp.min(s_exit, (c[a] * cell - 1.0 - u0[a]) / du[a])
+    # Bound in float first: a nearly axis-parallel ray has an exit far beyond int range on that axis.
+    k_next = wp.max(k + 1, int(wp.min(wp.ceil(s_exit / step - 0.5), float(k_end))))
+    ix = wp.clamp(int(cx), 0, occupancy.shape[2] - 1)
+    iy = wp.clamp(int(cy), 0, occupancy.shape[1] - 1)
+    iz = wp.clamp(int(cz), 0, occupancy.shape[0] - 1)
+    return occupancy[iz, iy, ix] != wp.uint8(0), k_next
 
 
 @wp.func
@@ -178,110 +251,153 @@ def ray_in_index_space(rot: wp.mat33, trans: wp.vec3, direction: wp.vec3, sid: f
     return u0, du
 
 
-@wp.kernel
-def drr_forward(
-    values: wp.array3d(dtype=wp.float32),
-    texture: wp.Texture3D,
-    use_texture: int,
-    occupancy: wp.array3d(dtype=wp.uint8),
-    cell: float,
-    skip_empty: int,
-    spacing: wp.vec3,
-    rotations: wp.array(dtype=wp.mat33),
-    translations: wp.array(dtype=wp.vec3),
-    sid: float,
-    sdd: float,
-    pixel_size: float,
-    step: float,
-    image: wp.array3d(dtype=wp.float32),
-):
-    b, i, j = wp.tid()
-    height = image.shape[1]
-    width = image.shape[2]
-    grid = wp.vec3(float(values.shape[2]), float(values.shape[1]), float(values.shape[0]))
-    centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
-    direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
-    u0, du = ray_in_index_space(rotations[b], translations[b], direction, sid, spacing, centre)
-    span = support_interval(u0, du, grid)
-    k = int(wp.ceil(span[0] / step - 0.5))
-    k_last = int(wp.floor(span[1] / step - 0.5))
-    total = float(0.0)
-    while k <= k_last:
-        s = (float(k) + 0.5) * step
-        u = u0 + s * du
-        if skip_empty != 0 and cell_is_empty(occupancy, u, cell):
-            k = wp.max(k + 1, int(wp.ceil(cell_exit(u0, du, u, cell) / step - 0.5)))
+@wp.func
+def unpadded_grid(padded: wp.array3d(dtype=wp.float32)):
+    """(x, y, z) voxel counts of the volume inside the padded copy."""
+    return wp.vec3(
+        float(padded.shape[2] - 2 * _PAD), float(padded.shape[1] - 2 * _PAD), float(padded.shape[0] - 2 * _PAD)
+    )
+
+
+def _make_forward(sampler: str, skip: bool):
+    value_at = texture_trilinear if sampler == "texture" else exact_trilinear
+    name = f"drr_forward_{sampler}" + ("_skip" if skip else "")
+
+    @wp.kernel(name=name, enable_backward=False)
+    def drr_forward(
+        padded: wp.array3d(dtype=wp.float32),
+        texture: wp.Texture3D,
+        occupancy: wp.array3d(dtype=wp.uint8),
+        cell: float,
+        spacing: wp.vec3,
+        rotations: wp.array(dtype=wp.mat33),
+        translations: wp.array(dtype=wp.vec3),
+        sid: float,
+        sdd: float,
+        pixel_size: float,
+        step: float,
+        image: wp.array3d(dtype=wp.float32),
+    ):
+        b, i, j = wp.tid()
+        height = image.shape[1]
+        width = image.shape[2]
+        grid = unpadded_grid(padded)
+        centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
+        direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
+        u0, du = ray_in_index_space(rotations[b], translations[b], direction, sid, spacing, centre)
+        span = support_interval(u0, du, grid)
+        k, k_end = sample_range(span, step)
+        total = float(0.0)
+        if wp.static(skip):
+            while k < k_end:
+                occupied, k_next = cell_segment(occupancy, u0, du, k, k_end, cell, step)
+                if occupied:
+                    while k < k_next:
+                        total += wp.static(value_at)(padded, texture, sample_point(u0, du, k, step))
+                        k += 1
+                k = k_next
         else:
-            if use_texture != 0:
-                # Texel n is centred at n + 0.5 in unnormalised texture coordinates.
-                total += wp.texture_sample(texture, u + wp.vec3(0.5, 0.5, 0.5), dtype=float)
-            else:
-                total += trilinear(values, u)
-            k += 1
-    image[b, i, j] = total * step
+            while k < k_end:
+                total += wp.static(value_at)(padded, texture, sample_point(u0, du, k, step))
+                k += 1
+        image[b, i, j] = total * step
+
+    return drr_forward
 
 
-@wp.kernel
-def drr_pose_adjoint(
-    values: wp.array3d(dtype=wp.float32),
-    occupancy: wp.array3d(dtype=wp.uint8),
-    cell: float,
-    skip_empty: int,
-    spacing: wp.vec3,
-    rotations: wp.array(dtype=wp.mat33),
-    translations: wp.array(dtype=wp.vec3),
-    sid: float,
-    sdd: float,
-    pixel_size: float,
-    step: float,
-    grad_image: wp.array3d(dtype=wp.float32),
-    partials: wp.array3d(dtype=wp.float32),
-):
-    """Per-block partial sums of dL/dR (row-major) and dL/dt for pose b; launched tiled over pixels.
+def _make_pose_adjoint(skip: bool):
+    name = "drr_pose_adjoint" + ("_skip" if skip else "")
 
-    For q_k = R^T (p_k - t): dI/dR[n, m] = step * sum_k (p_k - t)[n] * dmu/dq[m] and
-    dI/dt = -step * R * sum_k dmu/dq, with dmu/dq = (dmu/du) / spacing.
-    """
-    b, block, lane = wp.tid()
-    height = grad_image.shape[1]
-    width = grad_image.shape[2]
-    pixel = block * wp.block_dim() + lane
-    contribution = vec12()
-    if pixel < height * width:
-        i = pixel // width
-        j = pixel - i * width
-        weight = grad_image[b, i, j] * step
-        if weight != 0.0:
-            rot = rotations[b]
-            trans = translations[b]
-            grid = wp.vec3(float(values.shape[2]), float(values.shape[1]), float(values.shape[0]))
-            centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
-            direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
-            u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
-            span = support_interval(u0, du, grid)
-            k = int(wp.ceil(span[0] / step - 0.5))
-            k_last = int(wp.floor(span[1] / step - 0.5))
-            grad_q_sum = wp.vec3()
-            outer_sum = wp.mat33()
-            arm0 = wp.vec3(0.0, 0.0, -sid) - trans
-            while k <= k_last:
-                s = (float(k) + 0.5) * step
-                u = u0 + s * du
-                if skip_empty != 0 and cell_is_empty(occupancy, u, cell):
-                    k = wp.max(k + 1, int(wp.ceil(cell_exit(u0, du, u, cell) / step - 0.5)))
+    @wp.kernel(name=name, enable_backward=False)
+    def drr_pose_adjoint(
+        padded: wp.array3d(dtype=wp.float32),
+        occupancy: wp.array3d(dtype=wp.uint8),
+        cell: float,
+        spacing: wp.vec3,
+        rotations: wp.array(dtype=wp.mat33),
+        translations: wp.array(dtype=wp.vec3),
+        sid: float,
+        sdd: float,
+        pixel_size: float,
+        step: float,
+        grad_image: wp.array3d(dtype=wp.float32),
+        partials: wp.array3d(dtype=wp.float32),
+    ):
+        """Per-block partial sums of dL/dR (row-major) and dL/dt for pose b; launched tiled over pixels.
+
+        For q_k = R^T (p_k - t): dI/dR[n, m] = step * sum_k (p_k - t)[n] * dmu/dq[m] and
+        dI/dt = -step * R * sum_k dmu/dq, with dmu/dq = (dmu/du) / spacing. The arm p_k - t is
+        affine in k, arm_k = arm_r + (k - r) * step * direction about a reference sample r, so the
+        per-sample outer product collapses to two index-space sums G = sum_k g_k and
+        H = sum_k (k - r) g_k (g_k = dmu/du): sum_k outer(arm_k, g_k) = outer(arm_r, G) +
+        step * outer(direction, H). r is the ray's middle sample so that |k - r| and |arm_r| stay of
+        the size of the volume (a reference at the source would add and cancel terms of size sid).
+        """
+        b, block, lane = wp.tid()
+        height = grad_image.shape[1]
+        width = grad_image.shape[2]
+        pixel = block * wp.block_dim() + lane
+        contribution = vec12()
+        if pixel < height * width:
+            i = pixel // width
+            j = pixel - i * width
+            weight = grad_image[b, i, j] * step
+            if weight != 0.0:
+                rot = rotations[b]
+                trans = translations[b]
+                grid = unpadded_grid(padded)
+                centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
+                direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
+                u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
+                span = support_interval(u0, du, grid)
+                k, k_end = sample_range(span, step)
+                k_ref = (k + k_end) // 2
+                g_sum = wp.vec3()
+                h_sum = wp.vec3()
+                if wp.static(skip):
+                    while k < k_end:
+                        occupied, k_next = cell_segment(occupancy, u0, du, k, k_end, cell, step)
+                        if occupied:
+                            while k < k_next:
+                                g = trilinear_gradient(padded, sample_point(u0, du, k, step))
+                                g_sum += g
+                                h_sum += float(k - k_ref) * g
+                                k += 1
+                        k = k_next
                 else:
-                    grad_q = wp.cw_div(trilinear_gradient(values, u), spacing)
-                    grad_q_sum += grad_q
-                    outer_sum += wp.outer(arm0 + s * direction, grad_q)
-                    k += 1
-            grad_t = -(rot * grad_q_sum) * weight
-            for n in range(3):
-                for m in range(3):
-                    contribution[3 * n + m] = outer_sum[n, m] * weight
-                contribution[9 + n] = grad_t[n]
-    # wp.tile of a vector is a (12, block_dim) tile; summing axis 1 reduces over the block's pixels.
-    total = wp.tile_sum(wp.tile(contribution), axis=1)
-    wp.tile_store(partials[b, block], total)
+                    while k < k_end:
+                        g = trilinear_gradient(padded, sample_point(u0, du, k, step))
+                        g_sum += g
+                        h_sum += float(k - k_ref) * g
+                        k += 1
+                grad_q_sum = wp.cw_div(g_sum, spacing)
+                arm_ref = wp.vec3(0.0, 0.0, -sid) - trans + ((float(k_ref) + 0.5) * step) * direction
+                outer_sum = wp.outer(arm_ref, grad_q_sum) + wp.outer(direction, wp.cw_div(h_sum, spacing) * step)
+                grad_t = -(rot * grad_q_sum) * weight
+                for n in range(3):
+                    for m in range(3):
+                        contribution[3 * n + m] = outer_sum[n, m] * weight
+                    contribution[9 + n] = grad_t[n]
+        # wp.tile of a vector is a (12, block_dim) tile; summing axis 1 reduces over the block's pixels.
+        total = wp.tile_sum(wp.tile(contribution), axis=1)
+        wp.tile_store(partials[b, block], total)
+
+    return drr_pose_adjoint
+
+
+# Built at import so all specialisations share this module's single compile.
+_FORWARD = {(sampler, skip): _make_forward(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)}
+_POSE_ADJOINT = {skip: _make_pose_adjoint(skip) for skip in (False, True)}
+
+
+def forward_kernel(sampler: str, skip_empty: bool):
+    """The forward kernel specialised for ``sampler`` ("exact" or "texture") and skipping."""
+    return _FORWARD[(sampler, bool(skip_empty))]
+
+
+def pose_adjoint_kernel(skip_empty: bool):
+    """The pose-adjoint kernel, with or without empty-space skipping."""
+    return _POSE_ADJOINT[bool(skip_empty)]
 
 
 @wp.kernel
@@ -309,9 +425,7 @@ def drr_volume_adjoint(
         direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
         u0, du = ray_in_index_space(rotations[b], translations[b], direction, sid, spacing, centre)
         span = support_interval(u0, du, grid)
-        k = int(wp.ceil(span[0] / step - 0.5))
-        k_last = int(wp.floor(span[1] / step - 0.5))
-        while k <= k_last:
-            s = (float(k) + 0.5) * step
-            scatter_trilinear(grad_values, u0 + s * du, weight)
+        k, k_end = sample_range(span, step)
+        while k < k_end:
+            scatter_trilinear(grad_values, sample_point(u0, du, k, step), weight)
             k += 1
