@@ -317,3 +317,124 @@ def test_texture_sampler(device):
     torch.testing.assert_close(texture, exact, rtol=tolerance, atol=tolerance * float(exact.max()))
     with pytest.raises(ValueError, match="unknown sampler"):
         wd.render(volume, pose, GEOMETRY, sampler="cubic")
+
+
+# --- The kernels' zero-padded volume, cell-by-cell skipping and specialised launches. ---
+
+
+def test_padded_volume_follows_in_place_changes(device):
+    """The padded copy the samplers read is cached; in-place writes to the values must refresh it."""
+    volume = blob_volume(device)
+    pose = random_poses(2, seed=17, dtype=torch.float32, device=device).requires_grad_(True)
+    for skip in (False, True):
+        wd.render(volume, pose, GEOMETRY, skip_empty=skip)  # fills the caches
+    volume.values.mul_(2.0)
+    volume.values[8:11, 6:9, 5:7] = 0.07  # also changes which cells are occupied
+    fresh = wd.Volume(volume.values.clone(), volume.spacing)
+    for skip in (False, True):
+        image = wd.render(volume, pose, GEOMETRY, skip_empty=skip)
+        expected = wd.render(fresh, pose, GEOMETRY, skip_empty=skip)
+        assert torch.equal(image, expected)
+        (grad,) = torch.autograd.grad(image.sum(), pose)
+        (expected_grad,) = torch.autograd.grad(expected.sum(), pose)
+        assert torch.equal(grad, expected_grad)
+    torch.testing.assert_close(
+        image.double(), wd.render_reference(volume, pose.detach().double(), GEOMETRY), rtol=1e-4, atol=1e-5
+    )
+
+
+@pytest.mark.parametrize("sampler", ["exact", "texture"])
+def test_skipping_matches_dense_march_for_any_cell(device, sampler):
+    """Cell-by-cell marching evaluates exactly the dense march's non-zero samples in the same order:
+    bit-identical images and pose gradients on CPU, for cells of 1 voxel up to one larger than the volume."""
+    volume = blob_volume(device)
+    pose = random_poses(3, seed=18, dtype=torch.float32, device=device).requires_grad_(True)
+    weights = torch.randn(3, GEOMETRY.height, GEOMETRY.width, device=device)
+
+    def run(**options):
+        image = wd.render(volume, pose, GEOMETRY, sampler=sampler, **options)
+        (grad,) = torch.autograd.grad((image * weights).sum(), pose)
+        return image, grad
+
+    dense_image, dense_grad = run(skip_empty=False)
+    for cell in (1, 3, 8, 64):
+        image, grad = run(skip_empty=True, cell=cell)
+        if device == "cpu":
+            assert torch.equal(image, dense_image), cell
+            assert torch.equal(grad, dense_grad), cell
+        else:
+            torch.testing.assert_close(image, dense_image, rtol=1e-6, atol=1e-6)
+            torch.testing.assert_close(grad, dense_grad, rtol=1e-5, atol=1e-6)
+
+
+def test_samples_at_the_support_edges(device):
+    """A volume non-zero up to its faces, rays whose samples land on the support's ends (u = -1 and
+    u = grid along the beam) and rays grazing a side face just inside it: the padded lookup must give
+    zero padding's values there, with and without skipping."""
+    g = torch.Generator().manual_seed(19)
+    values = 0.01 + 0.05 * torch.rand((9, 7, 11), generator=g)
+    volume = wd.Volume(values.to(device), (1.0, 1.0, 1.0))
+    geometry = wd.Geometry(sdd=1020.0, sid=800.0, height=7, width=9, pixel_size=0.5, step=1.0)
+    # tz = 0.5 puts samples (k + 0.5) * step exactly at the support's ends along the central ray;
+    # tx, ty move the central ray to within 1e-3 voxel of a side face, inside the support.
+    edge_x = (11 + 1) / 2 - 1e-3
+    edge_y = (7 + 1) / 2 - 1e-3
+    pose = torch.tensor(
+        [
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.5],
+            [0.0, 0.0, 0.0, edge_x, 0.0, 0.5],
+            [0.0, 0.0, 0.0, -edge_x, 0.0, 0.5],
+            [0.0, 0.0, 0.0, 0.0, edge_y, 0.5],
+            [0.0, 0.0, 0.0, 0.0, -edge_y, 0.5],
+            [0.0, 0.0, 0.0, edge_x, edge_y, 0.5],
+        ],
+        dtype=torch.float64,
+        device=device,
+    )
+    reference = wd.render_reference(volume, pose, geometry)
+    dense = wd.render(volume, pose, geometry, skip_empty=False)
+    torch.testing.assert_close(dense.double(), reference, rtol=1e-4, atol=1e-6)
+    for cell in (1, 4):
+        torch.testing.assert_close(wd.render(volume, pose, geometry, cell=cell), dense, rtol=1e-6, atol=1e-7)
+    # The grazing rays see only a sliver of the face voxels: small but not zero.
+    centre = (geometry.height // 2, geometry.width // 2)
+    assert 0 < float(dense[1][centre]) < 0.01 * float(dense[0][centre])
+
+
+def test_padded_lookup_is_zero_padding_for_any_point():
+    """The kernels' trilinear value and gradient on the padded copy against the torch reference
+    (zero padding, no copy) at points in, on the edge of, just outside and far outside the grid."""
+    import warp as wp
+
+    from warpdrr.kernels import raymarch
+    from warpdrr.render import _trilinear_reference
+
+    @wp.kernel
+    def probe(padded: wp.array3d(dtype=wp.float32), points: wp.array(dtype=wp.vec3), value: wp.array(dtype=float), grad: wp.array(dtype=wp.vec3)):
+        t = wp.tid()
+        value[t] = raymarch.trilinear(padded, points[t])
+        grad[t] = raymarch.trilinear_gradient(padded, points[t])
+
+    g = torch.Generator().manual_seed(20)
+    values = 0.5 + torch.rand((5, 4, 6), generator=g)
+    volume = wd.Volume(values, (1.0, 1.0, 1.0))
+    grid = torch.tensor([6.0, 4.0, 5.0])
+    special = torch.tensor([-1e6, -3.5, -2.0, -1.5, -1.0 - 1e-5, -1.0, -1.0 + 1e-5, -0.5, 0.0, 1e6])
+    points = [torch.rand((200, 3), generator=g) * (grid + 6) - 3]
+    for a in range(3):
+        for x in torch.cat([special, grid[a] - 1 + torch.tensor([0.0, 0.5]), grid[a] + torch.tensor([-1e-5, 0.0, 1e-5, 0.5, 1.0, 1.5, 7.0])]):
+            p = torch.rand((3, 3), generator=g) * grid - 0.5
+            p[:, a] = x
+            points.append(p)
+    points = torch.cat(points).contiguous()
+    padded = volume._padded_values(raymarch.VOLUME_PAD)
+    value = wp.zeros(len(points), dtype=float, device="cpu")
+    grad = wp.zeros(len(points), dtype=wp.vec3, device="cpu")
+    wp.launch(probe, dim=len(points), inputs=[wp.from_torch(padded), wp.from_torch(points, dtype=wp.vec3), value, grad], device="cpu")
+    u = points.double().requires_grad_(True)
+    expected = _trilinear_reference(values.double(), u)
+    (expected_grad,) = torch.autograd.grad(expected.sum(), u)
+    torch.testing.assert_close(wp.to_torch(value).double(), expected.detach(), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(wp.to_torch(grad).double(), expected_grad, rtol=1e-5, atol=1e-5)
+    outside = ((points < -1) | (points >= grid)).any(-1)
+    assert outside.sum() > 30 and torch.equal(wp.to_torch(value)[outside], torch.zeros(int(outside.sum())))
