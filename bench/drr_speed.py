@@ -214,7 +214,8 @@ def skip_statistics(volume: Volume, pose: torch.Tensor, geometry: Geometry, cell
     """What empty-space skipping saves on these rays, simulated in torch with the kernels' rules.
 
     Returns the mean dense samples per hit ray, the mean samples warpdrr evaluates in occupied cells,
-    and the mean number of empty cells it enters (one occupancy probe each), per hit ray.
+    and the mean numbers of empty and of occupied cells it enters (one occupancy probe each), per hit
+    ray.
     """
     dense = warp_samples_per_ray(volume, pose, geometry)
     near, far = support_chords(volume, pose, geometry)
@@ -226,7 +227,7 @@ def skip_statistics(volume: Volume, pose: torch.Tensor, geometry: Geometry, cell
     centre = (grid - 1) / 2
     directions = ray_directions(geometry, torch.float64).reshape(-1, 3)
     source = torch.tensor([0.0, 0.0, -geometry.sid], dtype=torch.float64)
-    evaluated, probes = [], []
+    evaluated, probes, occupied_probes = [], [], []
     n = int(dense.max())
     for b in range(pose.shape[0]):
         u0 = rotations[b].T @ (source - translations[b]) / spacing + centre
@@ -241,18 +242,22 @@ def skip_statistics(volume: Volume, pose: torch.Tensor, geometry: Geometry, cell
         flat = (cells[..., 2] * occupancy.shape[1] + cells[..., 1]) * occupancy.shape[2] + cells[..., 0]
         occupied = occupancy.reshape(-1)[flat].bool() & valid
         empty = ~occupancy.reshape(-1)[flat].bool() & valid
-        # One probe per run of consecutive samples in the same empty cell (the kernel jumps to its exit).
+        # One probe per run of consecutive samples in the same cell: the kernel jumps to an empty
+        # cell's exit and marches an occupied cell's samples without probing again.
         new_cell = torch.ones_like(empty)
         new_cell[:, 1:] = flat[:, 1:] != flat[:, :-1]
         evaluated.append(occupied.sum(1).double())
         probes.append((empty & new_cell).sum(1).double())
+        occupied_probes.append((occupied & new_cell).sum(1).double())
     hit_flat = hit.reshape(pose.shape[0], -1)
     evaluated = torch.stack(evaluated)[hit_flat]
     probes = torch.stack(probes)[hit_flat]
+    occupied_probes = torch.stack(occupied_probes)[hit_flat]
     return {
         "dense_samples_per_ray": float(dense[hit].double().mean()),
         "evaluated_samples_per_ray": float(evaluated.mean()),
         "empty_cell_probes_per_ray": float(probes.mean()),
+        "occupied_cell_probes_per_ray": float(occupied_probes.mean()),
         "occupied_cells_fraction": float(occupancy.double().mean()),
         "rays_hitting_support_fraction": float(hit.double().mean()),
     }
@@ -565,8 +570,9 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
             f"samples per ray on average over the {100 * st['rays_hitting_support_fraction']:.0f} % of rays "
             f"that meet the volume; with empty-space skipping (cells of {st['cell']} voxels, "
             f"{100 * st['occupied_cells_fraction']:.0f} % occupied) it evaluates "
-            f"{st['evaluated_samples_per_ray']:.1f} of them plus {st['empty_cell_probes_per_ray']:.1f} "
-            "empty-cell probes per ray."
+            f"{st['evaluated_samples_per_ray']:.1f} of them with {st['empty_cell_probes_per_ray']:.1f} "
+            f"empty-cell and {st['occupied_cell_probes_per_ray']:.1f} occupied-cell probes per ray "
+            "(one per cell entered)."
         )
     lines += ["", "Renderers:", ""]
     for name, note in notes.items():
