@@ -15,7 +15,8 @@ The forward and pose-adjoint kernels read a copy of the volume with ``VOLUME_PAD
 every side, so a trilinear lookup loads its 8 corners without bounds checks. The support interval
 keeps u in (-1, grid) up to float rounding; the pad of 2 (not 1) plus a clamp of the low corner makes
 any u read exactly what zero padding gives (a sample a hair outside the support reads zeros, as the
-bounds-checked lookup did), so images are unchanged bit for bit.
+bounds-checked lookup did), so images are bit for bit those of a bounds-checked lookup. The volume
+adjoint scatters into the unpadded gradient and keeps its bounds checks (they also save atomics).
 
 Gradients are hand-written adjoints rather than Warp tape replays: a tape through a dynamic ray loop
 is several times slower and needs float atomics for the pose. The pose adjoint reduces each pixel's
@@ -29,7 +30,8 @@ Empty-space skipping (an occupancy grid of cells of C voxels) marches the ray ce
 occupancy probe where the ray enters a cell, then either a jump to the cell's exit (empty) or a dense
 loop over the samples inside it with no further probes (occupied). It is exact for the image and the
 pose gradient, because a sample in an empty cell has all 8 trilinear neighbours zero (value and
-gradient exactly 0), and the samples evaluated and their order are those of the dense march.
+gradient exactly 0), and the non-zero samples are evaluated and summed in the dense march's order
+(on CPU the two give bit-identical images and pose gradients; tests/test_render.py).
 
 Sampler (exact / texture) and skipping are compile-time choices: ``forward_kernel`` and
 ``pose_adjoint_kernel`` return kernels specialised with ``wp.static``, so no per-sample branch on
