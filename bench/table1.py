@@ -354,7 +354,8 @@ def _p(p: float) -> str:
     return f"{p:.1e}" + (" *" if p < SIGNIFICANCE else "")
 
 
-def table_rows(runs: dict, source: str, pose_range: str, estimators, starts, notes: dict) -> list[str]:
+def table_rows(runs: dict, source: str, pose_range: str, estimators, starts, notes: dict,
+               pending: frozenset = frozenset()) -> list[str]:
     head = "| Method (Init. Method) | cases | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
     lines = [head, "|---" * (len(COLUMNS) + 2) + "|"]
     for estimator in ["initializer", *estimators]:
@@ -364,7 +365,10 @@ def table_rows(runs: dict, source: str, pose_range: str, estimators, starts, not
             run = runs.get((source, pose_range, estimator, start))
             if run is None:
                 why = notes.get((pose_range, start), "not run")
-                short = "no checkpoint" if why.startswith("no checkpoint") else "unusable checkpoint"
+                if (source, pose_range, estimator, start) in pending:
+                    short = "not run: time budget"
+                else:
+                    short = "no checkpoint" if why.startswith("no checkpoint") else "unusable checkpoint"
                 paper_cells = [f"({_fmt(v, f)})" for v, (_, _, f) in zip(paper, COLUMNS)] if paper else []
                 cells = [f"skipped ({short}, see notes)"] + paper_cells + [""] * (len(COLUMNS) - len(paper_cells))
                 lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -514,6 +518,9 @@ def parse_args(argv=None):
     p.add_argument("--note", default="", help="a line under the title (e.g. 'CPU smoke run')")
     p.add_argument("--commit", default=None, help="commit to record where the tree is not a git checkout")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
+                   help="start no registration run that would end after this many seconds (estimated from the "
+                        "same estimator's last run); the report lists the runs left, and --resume finishes them")
     p.add_argument("--resume", action="store_true",
                    help=f"reuse the finished runs in --out's {CSV_NAME} (same settings) instead of redoing them")
     a = p.parse_args(argv)
@@ -522,6 +529,8 @@ def parse_args(argv=None):
             p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(a, name)}")
     if a.real_ct_cases < 0:
         p.error(f"--real-ct-cases must be >= 0, got {a.real_ct_cases}")
+    if a.time_budget is not None and not (math.isfinite(a.time_budget) and a.time_budget > 0):
+        p.error(f"--time-budget must be a positive number of seconds, got {a.time_budget}")
     if not (math.isfinite(a.step) and a.step > 0):
         p.error(f"--step must be a positive number of mm, got {a.step}")
     if not Path(a.checkpoints).is_dir():
@@ -620,6 +629,8 @@ def main(argv=None) -> int:
     total = sum(n_of[src] * len(estimators) * len([s for s in a.starts if s == "original" or (r, s) in models])
                 for src, r in plan)
     bar = tqdm(total=total, desc="register", unit="case", disable=not show)
+    run_seconds: dict[str, float] = {}  # estimator -> duration of its last run here (for --time-budget)
+    pending: list[tuple] = []
     for source, pose_range in plan:
         cases = make_cases(source, pose_range, n_of[source], a.seed, volumes, geometry, device)
         cases_by[(source, pose_range)] = cases
@@ -636,9 +647,17 @@ def main(argv=None) -> int:
                     runs[key] = resumed_run(earlier[key], key, cases, init, csv_path)
                     bar.update(len(cases))
                     continue
+                if a.time_budget is not None:
+                    guess = run_seconds.get(estimator, max(run_seconds.values(), default=0.0))
+                    if time.perf_counter() - t_start + guess > a.time_budget:
+                        pending.append(key)
+                        bar.update(len(cases))
+                        continue
                 bar.set_postfix_str(f"{source} {pose_range} {estimator} {LABELS[start]}")
+                t_run = time.perf_counter()
                 pose, iters, status, wall = register_cases(cases, estimator, init, a.batch, device, geometry,
                                                            a.max_iters, bar)
+                run_seconds[estimator] = time.perf_counter() - t_run
                 runs[key] = Run(source, pose_range, estimator, start, init, pose, _errors(pose, cases), iters, status,
                                 wall + init_s)
                 write_csv(csv_path, runs, cases_by)
@@ -713,6 +732,12 @@ def main(argv=None) -> int:
                      f"{unknown('samples')} DRRs, ImageNet start: {'yes' if m.get('imagenet') else 'no'}, "
                      f"validation MSE {unknown('val_loss')}, trained at commit {unknown('git_commit')} "
                      f"on {unknown('device')}")
+    if pending:
+        notes.append(
+            f"**incomplete**: {len(pending)} registration runs were not started within --time-budget "
+            f"{a.time_budget:g} s: " + ", ".join(f"{src} {r} {ESTIMATOR_LABELS.get(e, e)} ({LABELS[st]})"
+                                                  for src, r, e, st in pending)
+            + "; the same command with --resume runs only those")
     if notes:
         lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
     lines += [
@@ -730,7 +755,7 @@ def main(argv=None) -> int:
     for source in sources:
         for pose_range in a.ranges:
             lines += ["", f"## {RANGE_TITLES[pose_range]}: {SOURCES[source]}", ""]
-            lines += table_rows(runs, source, pose_range, estimators, a.starts, start_notes)
+            lines += table_rows(runs, source, pose_range, estimators, a.starts, start_notes, frozenset(pending))
     lines += ["", "## Paired one-tailed t-tests (Original minus Proposed > 0)", "",
               "Per-case differences on the same targets, `scipy.stats.ttest_rel(original, proposed, "
               f"alternative='greater')`; * marks p < {SIGNIFICANCE:g} (the paper's Figure 2 mark). "
@@ -752,7 +777,7 @@ def main(argv=None) -> int:
         print(f"wrote {path} ({size / 1e6:.2f} MB)")
         if size >= 16e6:  # the GPU machine returns files under 16 MB only
             print(f"warning: {path.name} is {size / 1e6:.1f} MB, over 16 MB: rerun with fewer --cases", file=sys.stderr)
-    print(f"total {elapsed:.0f} s")
+    print(f"total {elapsed:.0f} s" + (f"; {len(pending)} runs left for --resume" if pending else ""))
     return 0
 
 

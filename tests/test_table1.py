@@ -190,6 +190,10 @@ def test_resume_reuses_finished_runs_and_checks_them(smoke, tmp_path):
     dropped = ("phantom", "gao", "intensity", "proposed2pe")
     _rewrite_csv(out / "table1_cases.csv.gz",
                  lambda rows: rows.__setitem__(slice(None), [r for r in rows if (r["source"], r["range"], r["estimator"], r["start"]) != dropped]))
+    # A time budget too small for any new run: the report names the dropped run as left to do.
+    assert table1.main(argv + ["--resume", "--time-budget", "1e-3"]) == 0
+    md = (out / "table1.md").read_text()
+    assert "**incomplete**: 1 registration runs were not started" in md and "not run: time budget" in md
     assert table1.main(argv + ["--resume"]) == 0
     with gzip.open(out / "table1_cases.csv.gz", "rt", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -205,9 +209,9 @@ def test_resume_reuses_finished_runs_and_checks_them(smoke, tmp_path):
     assert redone and all(math.isclose(float(r["estimate_tz"]), float(before[key(r)]["estimate_tz"]), abs_tol=1e-3)
                           for r in redone)
     md = (out / "table1.md").read_text()
-    assert "made by 2 invocations" in md
+    assert "made by 3 invocations" in md and "incomplete" not in md
     record = __import__("json").loads((out / "table1_run.json").read_text())
-    assert len(record["invocations"]) == 2 and all(inv["seconds"] is not None for inv in record["invocations"])
+    assert len(record["invocations"]) == 3 and all(inv["seconds"] is not None for inv in record["invocations"])
 
 
 def test_resume_refuses_other_settings_or_other_cases(smoke, tmp_path):
