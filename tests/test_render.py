@@ -322,6 +322,27 @@ def test_texture_sampler(device):
 # --- The kernels' zero-padded volume, cell-by-cell skipping and specialised launches. ---
 
 
+def test_texture_follows_the_volume_not_its_address(device):
+    """Consecutive volumes of one shape and an in-place edit each get a texture of their own values.
+    (The cache is keyed by the volume's padded copy, not by address: an address reuse cannot be forced
+    here, so this checks the behaviour, not that case.)"""
+    pose = random_poses(2, seed=17, dtype=torch.float32, device=device)
+    tolerance = 1e-6 if device == "cpu" else 5e-3
+    for seed in range(3):
+        volume = blob_volume(device, seed=seed)
+        exact = wd.render(volume, pose, GEOMETRY)
+        texture = wd.render(volume, pose, GEOMETRY, sampler="texture")
+        torch.testing.assert_close(texture, exact, rtol=tolerance, atol=tolerance * float(exact.max()))
+        del volume, exact, texture
+    volume = blob_volume(device, seed=5)
+    wd.render(volume, pose, GEOMETRY, sampler="texture")
+    with torch.no_grad():
+        volume.values.mul_(0.5)
+    exact = wd.render(volume, pose, GEOMETRY)
+    texture = wd.render(volume, pose, GEOMETRY, sampler="texture")
+    torch.testing.assert_close(texture, exact, rtol=tolerance, atol=tolerance * float(exact.max()))
+
+
 def test_padded_volume_follows_in_place_changes(device):
     """The padded copy the samplers read is cached; in-place writes to the values must refresh it."""
     volume = blob_volume(device)

@@ -13,6 +13,8 @@ The two agree to float32 rounding (about 1e-5 relative on pelvis DRRs; see tests
 
 from __future__ import annotations
 
+import weakref
+
 import torch
 import warp as wp
 
@@ -69,28 +71,35 @@ class _Launcher:
             wp.launch_tiled(kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device)
 
 
+# id(padded values) -> (weak reference to them, texture). The padded copy is the Volume's cache entry,
+# rebuilt whenever the values change (see Volume._padded_values), so its identity says whether a
+# texture is current; a data pointer and version counter would not (a new tensor can reuse a freed
+# one's address at version 0 and would be served the old volume's texture).
 _texture_cache: dict = {}
+_PLACEHOLDER_KEY = "placeholder"
 
 
-def _texture(values: torch.Tensor | None, wp_device: str):
-    """A zero-bordered, linearly filtered wp.Texture3D of ``values`` (cached until values change).
+def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device: str):
+    """A zero-bordered, linearly filtered wp.Texture3D of ``values``, cached while ``padded`` (the
+    volume's padded copy of the same values) is alive and current.
 
     ``values=None`` gives a 1-voxel placeholder for launches that do not sample a texture.
     """
-    key = (wp_device,) if values is None else (wp_device, values.data_ptr(), values._version, tuple(values.shape))
-    texture = _texture_cache.get(key)
-    if texture is None:
-        data = wp.zeros((1, 1, 1), dtype=wp.float32, device=wp_device) if values is None else wp.from_torch(values)
-        texture = wp.Texture3D(
-            data,
-            filter_mode=wp.TextureFilterMode.LINEAR,
-            address_mode=wp.TextureAddressMode.BORDER,
-            normalized_coords=False,
-            device=wp_device,
-        )
-        if len(_texture_cache) > 8:
-            _texture_cache.clear()
-        _texture_cache[key] = texture
+    key = (wp_device, _PLACEHOLDER_KEY) if values is None else (wp_device, id(padded))
+    entry = _texture_cache.get(key)
+    if entry is not None and (values is None or entry[0]() is padded):
+        return entry[1]
+    data = wp.zeros((1, 1, 1), dtype=wp.float32, device=wp_device) if values is None else wp.from_torch(values)
+    texture = wp.Texture3D(
+        data,
+        filter_mode=wp.TextureFilterMode.LINEAR,
+        address_mode=wp.TextureAddressMode.BORDER,
+        normalized_coords=False,
+        device=wp_device,
+    )
+    if len(_texture_cache) > 8:
+        _texture_cache.clear()
+    _texture_cache[key] = (None if values is None else weakref.ref(padded), texture)
     return texture
 
 
@@ -130,7 +139,7 @@ class _WarpDRR(torch.autograd.Function):
         with _Launcher(device) as launcher:
             args = _kernel_args(occupancy, cell, spacing_xyz, rot32, trans32, geometry, launcher)
             use_texture = sampler == "texture"
-            texture = _texture(values_c if use_texture else None, launcher.wp_device)
+            texture = _texture(values_c, padded, launcher.wp_device) if use_texture else _texture(None, None, launcher.wp_device)
             launcher.launch(
                 kernels.forward_kernel(sampler, skip_empty),
                 (batch, geometry.height, geometry.width),
