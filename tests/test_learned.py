@@ -214,6 +214,23 @@ def test_training_run_writes_a_checkpoint_with_metadata(checkpoints):
         assert json.loads(path.with_suffix(".json").read_text())["method"] == method
 
 
+def test_a_run_stopped_by_its_time_budget_scores_its_last_weights(tmp_path):
+    """Stopped between validations, the run still validates its last weights, so that a run shorter
+    than val_every steps does not keep the untrained network."""
+    model = {k: v for k, v in TINY["tmi"].items() if k not in ("feature_spacing", "image_size")}
+    rc = cli_main([
+        "train", "--method", "tmi", "--range", "gao", "--subjects", "0-1", "--val-subjects", "18",
+        "--phantom-shape", "32", "--target-detector", "32", "--step", "8", "--detector", "16",
+        "--projection-step", "16", "--feature-spacing", "16", "--model", json.dumps(model),
+        "--batch-size", "4", "--steps", "100000", "--val-samples", "4", "--val-every", "100000",
+        "--time-budget", "6", "--storage", "fp32", "--device", "cpu", "--out", str(tmp_path), "--no-progress",
+    ])
+    assert rc == 0
+    meta = json.loads((tmp_path / "tmi.json").read_text())
+    assert meta["stopped_by_time_budget"] and 0 < meta["steps"] < 100000
+    assert [h[0] for h in meta["history"]] == [0, meta["steps"]]
+
+
 def test_config_errors():
     with pytest.raises(ValueError, match="unknown method"):
         LearnConfig(method="prost").check()

@@ -319,6 +319,15 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
     bar.close()
     if step == 0:
         raise RuntimeError("no training step ran (time budget too small?)")
+    if history[-1][0] != step:
+        # Stopped by the time budget between validations: score the last weights too, or a run shorter
+        # than val_every steps would keep the untrained ones.
+        model.eval()
+        v = evaluate(model, volumes, val, proj)
+        history.append([step, round(running, 4), round(v["loss"], 4)])
+        if v["loss"] < best:
+            best, best_step = v["loss"], step
+            best_state = copy.deepcopy(model.state_dict())
 
     model.load_state_dict(best_state)
     model.eval()
