@@ -18,6 +18,7 @@ from bench._table1_figures import pick_cases
 from bench._table1_paper import PAPER
 
 DETECTOR, SHAPE, MAX_ITERS, CASES = 16, 32, 15, 5
+MICCAI_SHIPPED = (Path(warpdrr.__file__).parent / "learned" / "checkpoints" / "miccai.safetensors").is_file()
 PAPER_TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "regression-init-pelvis-registration.tex"
 
 
@@ -65,9 +66,9 @@ def test_csv_columns_and_rows(smoke):
     combos = {(r["source"], r["range"], r["estimator"], r["start"]) for r in rows}
     # gao: 3 starts (2peac has no checkpoint); extended: Original only (detector mismatch, no others);
     # each for the initializer rows and the one available estimator.
-    expected = {("phantom", "gao", e, s) for e in ("initializer", "intensity")
-                for s in ("original", "proposed1", "proposed2pe")}
-    expected |= {("phantom", "extended", e, "original") for e in ("initializer", "intensity")}
+    estimators = ("initializer", "intensity") + (("miccai",) if MICCAI_SHIPPED else ())
+    expected = {("phantom", "gao", e, s) for e in estimators for s in ("original", "proposed1", "proposed2pe")}
+    expected |= {("phantom", "extended", e, "original") for e in estimators}
     if smoke["real_ct"]:
         expected |= {("real_ct", r, e, s) for r, e, s in
                      [(x[1], x[2], x[3]) for x in expected if x[0] == "phantom"]}
@@ -90,7 +91,9 @@ def test_numbers_finite_and_plausible(smoke):
             assert r["iterations"] == "" and r["status"] == "theta0"
             assert all(r[f"start_{a}"] == r[f"estimate_{a}"] for a in ("rx", "ry", "rz", "tx", "ty", "tz"))
         else:
-            assert 1 <= int(r["iterations"]) <= MAX_ITERS
+            # A learned estimator runs two stages (learned similarity, then refinement), each capped.
+            stages = 2 if r["estimator"] in ("miccai", "tmi") else 1
+            assert 1 <= int(r["iterations"]) <= stages * MAX_ITERS
             assert r["status"] in ("converged", "max_iters", "non_finite")
         if r["start"] == "original":
             assert all(float(r[f"start_{a}"]) == 0.0 for a in ("rx", "ry", "rz", "tx", "ty", "tz"))
@@ -123,7 +126,7 @@ def test_markdown_records_run_and_notes(smoke):
                    "![Figure 2](table1_fig2.png)", "![Figure 3](table1_fig3.png)"):
         assert needle in md, needle
     assert "estimator `no_such_estimator` skipped: not in warpdrr.register.METHODS" in md
-    if not (Path(warpdrr.__file__).parent / "learned" / "checkpoints" / "miccai.safetensors").is_file():
+    if not MICCAI_SHIPPED:
         # A learned estimator without trained weights is skipped with the reason, not an error.
         assert "estimator `miccai` skipped:" in md
     assert "no checkpoint `initializer-2peac-gao.safetensors`" in md
