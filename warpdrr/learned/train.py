@@ -268,6 +268,17 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
     bar = tqdm(total=cfg.steps, desc=f"learn {cfg.method}", unit="step", disable=not cfg.progress, mininterval=2.0)
     step, skipped, step_seconds, stopped_by_budget, running = 0, 0, 0.0, False, None
     per_subject = cfg.batch_size // cfg.subjects_per_step
+
+    def validate():
+        """Score the current weights; keep them if they are the best so far."""
+        nonlocal best, best_step, best_state
+        model.eval()
+        v = evaluate(model, volumes, val, proj)
+        history.append([step, round(running, 4), round(v["loss"], 4)])
+        if v["loss"] < best:
+            best, best_step = v["loss"], step
+            best_state = copy.deepcopy(model.state_dict())
+
     while step < cfg.steps:
         elapsed = time.perf_counter() - t_start
         if cfg.time_budget is not None and elapsed + 1.5 * step_seconds > cfg.time_budget:
@@ -305,12 +316,7 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
         step += 1
         running = total if running is None else 0.95 * running + 0.05 * total
         if step % cfg.val_every == 0 or step == cfg.steps:
-            model.eval()
-            v = evaluate(model, volumes, val, proj)
-            history.append([step, round(running, 4), round(v["loss"], 4)])
-            if v["loss"] < best:
-                best, best_step = v["loss"], step
-                best_state = copy.deepcopy(model.state_dict())
+            validate()
         # Seconds per step, validation included (for the time budget): the first step, then a running mean.
         dt = time.perf_counter() - t0
         step_seconds = dt if step == 1 else 0.9 * step_seconds + 0.1 * dt
@@ -322,12 +328,7 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
     if history[-1][0] != step:
         # Stopped by the time budget between validations: score the last weights too, or a run shorter
         # than val_every steps would keep the untrained ones.
-        model.eval()
-        v = evaluate(model, volumes, val, proj)
-        history.append([step, round(running, 4), round(v["loss"], 4)])
-        if v["loss"] < best:
-            best, best_step = v["loss"], step
-            best_state = copy.deepcopy(model.state_dict())
+        validate()
 
     model.load_state_dict(best_state)
     model.eval()
