@@ -160,6 +160,8 @@ def main(argv=None) -> int:
         results.append(r)
         print(f"{path.name}: {r['ours']}  init {r['init_ms']:.2f} ms, iteration {r['iter_ms']:.2f} ms", flush=True)
 
+    # The paper's row order (1, 2,PE, 2,PE,AC) rather than file-name order.
+    results.sort(key=lambda r: (r["meta"]["pose_range"], list(LABELS).index(r["meta"]["variant"])))
     dev_name = machine_description(device)
     lines = [
         "# Initializer-only errors on the test subjects",
