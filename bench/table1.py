@@ -58,6 +58,7 @@ from tqdm.auto import tqdm
 
 import init_net
 import warpdrr
+import warpdrr.learned
 from bench.environment import machine_description, versions
 from warpdrr.io import TOTALSEGMENTATOR_PELVIS
 from warpdrr.metrics import SUCCESS_THRESHOLD_MM, bone_points, pose_errors, summarize
@@ -352,6 +353,25 @@ def _p(p: float) -> str:
     if not math.isfinite(p):
         return "n/a"
     return f"{p:.1e}" + (" *" if p < SIGNIFICANCE else "")
+
+
+def similarity_lines(estimators) -> list[str]:
+    """Header lines naming the shipped learned-similarity checkpoint each learned estimator used, from
+    its metadata (the results depend on which training run it was)."""
+    lines = []
+    for estimator in estimators:
+        if estimator not in ("miccai", "tmi"):
+            continue
+        path = warpdrr.learned.default_checkpoint(estimator)
+        _, m = warpdrr.learned.load_model(path, method=estimator)
+        val = m.get("val") or {}
+        lines.append(
+            f"- {ESTIMATOR_LABELS[estimator]} similarity: `{path.name}`, {m.get('steps', 'unknown')} training steps "
+            f"({m.get('samples_seen', 'unknown')} cases) in {m.get('train_seconds', 'unknown')} s on "
+            f"{m.get('device', 'unknown')} at commit {m.get('git_commit', 'unknown')}; validation direction loss "
+            f"{(m.get('untrained_val') or {}).get('loss', float('nan')):.3f} untrained -> {val.get('loss', float('nan')):.3f}"
+        )
+    return lines
 
 
 def table_rows(runs: dict, source: str, pose_range: str, estimators, starts, notes: dict,
@@ -732,6 +752,7 @@ def main(argv=None) -> int:
                      f"{unknown('samples')} DRRs, ImageNet start: {'yes' if m.get('imagenet') else 'no'}, "
                      f"validation MSE {unknown('val_loss')}, trained at commit {unknown('git_commit')} "
                      f"on {unknown('device')}")
+    lines += similarity_lines(estimators)
     if pending:
         notes.append(
             f"**incomplete**: {len(pending)} registration runs were not started within --time-budget "

@@ -12,6 +12,7 @@ import torch
 
 import init_net
 import warpdrr
+import warpdrr.learned
 from warpdrr.metrics import pose_errors
 from bench import table1
 from bench._table1_figures import pick_cases
@@ -129,6 +130,11 @@ def test_markdown_records_run_and_notes(smoke):
     if not MICCAI_SHIPPED:
         # A learned estimator without trained weights is skipped with the reason, not an error.
         assert "estimator `miccai` skipped:" in md
+    else:
+        # The header names the similarity's training run, since the MICCAI rows depend on it.
+        meta = warpdrr.learned.load_model(warpdrr.learned.default_checkpoint("miccai"))[1]
+        line = next(l for l in md.splitlines() if l.startswith("- MICCAI similarity: `miccai.safetensors`"))
+        assert f"{meta['steps']} training steps" in line and f"{meta['val']['loss']:.3f}" in line
     assert "no checkpoint `initializer-2peac-gao.safetensors`" in md
     assert "`initializer-1-extended.safetensors` was trained for a 24x24 detector" in md
     # Ours beside the paper's: Intensity (Original), Gao range, paper rot. RMSE 9.41 and 211.04 iterations.
