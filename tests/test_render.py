@@ -459,3 +459,32 @@ def test_padded_lookup_is_zero_padding_for_any_point():
     torch.testing.assert_close(wp.to_torch(grad).double(), expected_grad, rtol=1e-5, atol=1e-5)
     outside = ((points < -1) | (points >= grid)).any(-1)
     assert outside.sum() > 30 and torch.equal(wp.to_torch(value)[outside], torch.zeros(int(outside.sum())))
+
+
+def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
+    """The Warp pose kernels (pose -> R, t; dL/dR, dL/dt -> dL/dpose) against warpdrr.pose_to_rt and
+    torch autograd through it, at poses far from zero (up to 170 deg, where a sign slip would show)."""
+    import warp as wp
+
+    from warpdrr import kernels
+    from warpdrr.render import _Launcher
+
+    g = torch.Generator().manual_seed(11)
+    pose = ((torch.rand((7, 6), generator=g) * 2 - 1) * torch.tensor([170.0, 85.0, 170.0, 50.0, 50.0, 200.0])).to(device)
+    blocks = 3
+    partials = torch.randn((7, blocks, kernels.POSE_ADJOINT_SIZE), generator=g).to(device)
+    rotations = torch.empty((7, 3, 3), device=device)
+    translations = torch.empty((7, 3), device=device)
+    grad_pose = torch.empty((7, 6), device=device)
+    with _Launcher(pose.device) as launcher:
+        a = launcher.array
+        launcher.launch(kernels.pose_to_rt, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
+        launcher.launch(kernels.pose_gradient, 7, [a(pose), a(partials), a(grad_pose)])
+    pose64 = pose.double().requires_grad_(True)
+    r_ref, t_ref = wd.pose_to_rt(pose64)
+    torch.testing.assert_close(rotations.double(), r_ref.detach(), atol=2e-6, rtol=0)
+    assert torch.equal(translations, pose[:, 3:])
+    summed = partials.double().sum(1)
+    loss = (r_ref.reshape(7, 9) * summed[:, :9]).sum() + (t_ref * summed[:, 9:]).sum()
+    (expected,) = torch.autograd.grad(loss, pose64)
+    torch.testing.assert_close(grad_pose.double(), expected, rtol=1e-5, atol=1e-6)

@@ -62,7 +62,8 @@ class _Launcher:
 
     @staticmethod
     def array(t: torch.Tensor, dtype=None):
-        return wp.from_torch(t, dtype=dtype, requires_grad=False)
+        # A bare descriptor (return_ctype) rather than a wp.array: a third of the host cost per launch.
+        return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
 
     def launch(self, kernel, dim, inputs, block_dim=None):
         if block_dim is None:
@@ -120,71 +121,75 @@ def _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry
 
 
 class _WarpDRR(torch.autograd.Function):
-    """Image (B, H, W) from values, R (B, 3, 3), t (B, 3). Backward: hand-written Warp adjoints.
+    """Image (B, H, W) from values and pose (B, 6). Backward: hand-written Warp adjoints.
 
     ``padded`` is ``values`` with ``kernels.VOLUME_PAD`` zero voxels on every side (the samplers read
-    it); gradients flow to ``values`` only.
+    it); gradients flow to ``values`` only. The pose becomes (R, t) and the adjoint's dL/dR, dL/dt
+    become dL/dpose in Warp kernels (``kernels.pose``), not in torch: a batch-1 call on a GPU is
+    bound by the number of launches, and torch would need some thirty.
     """
 
     @staticmethod
-    def forward(ctx, values, padded, rotations, translations, occupancy, spacing, geometry, cell, skip_empty, sampler):
+    def forward(ctx, values, padded, pose, occupancy, spacing, geometry, cell, skip_empty, sampler):
         device = values.device
-        dtype = rotations.dtype
         values_c = values.detach().contiguous()
-        rot32 = rotations.detach().to(torch.float32).contiguous()
-        trans32 = translations.detach().to(torch.float32).contiguous()
+        pose32 = pose.detach().to(torch.float32).contiguous()
         spacing_xyz = (spacing[2], spacing[1], spacing[0])
-        batch = rot32.shape[0]
+        batch = pose32.shape[0]
+        rotations = torch.empty((batch, 3, 3), dtype=torch.float32, device=device)
+        translations = torch.empty((batch, 3), dtype=torch.float32, device=device)
         image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
         with _Launcher(device) as launcher:
-            args = _kernel_args(occupancy, cell, spacing_xyz, rot32, trans32, geometry, launcher)
+            a = launcher.array
+            launcher.launch(kernels.pose_to_rt, batch, [a(pose32), a(rotations, wp.mat33), a(translations, wp.vec3)])
+            args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
             use_texture = sampler == "texture"
             texture = _texture(values_c, padded, launcher.wp_device) if use_texture else _texture(None, None, launcher.wp_device)
             launcher.launch(
                 kernels.forward_kernel(sampler, skip_empty),
                 (batch, geometry.height, geometry.width),
-                [launcher.array(padded), texture] + args + [launcher.array(image)],
+                [a(padded), texture] + args + [a(image)],
             )
-        ctx.save_for_backward(values_c, padded, rot32, trans32, occupancy)
-        ctx.settings = (spacing_xyz, geometry, cell, skip_empty, dtype)
+        ctx.save_for_backward(values_c, padded, pose32, rotations, translations, occupancy)
+        ctx.settings = (spacing_xyz, geometry, cell, skip_empty, pose.dtype)
         return image
 
     @staticmethod
     def backward(ctx, grad_image):
-        values_c, padded, rot32, trans32, occupancy = ctx.saved_tensors
+        values_c, padded, pose32, rotations, translations, occupancy = ctx.saved_tensors
         spacing_xyz, geometry, cell, skip_empty, dtype = ctx.settings
         device = values_c.device
         # A fresh contiguous float32 copy: the kernels only read it, and no buffer outlives the call.
         grad_image = grad_image.detach().to(torch.float32).contiguous().clone()
         batch, height, width = grad_image.shape
-        grad_values = grad_rot = grad_trans = None
+        grad_values = grad_pose = None
         with _Launcher(device) as launcher:
-            if ctx.needs_input_grad[2] or ctx.needs_input_grad[3]:
+            a = launcher.array
+            if ctx.needs_input_grad[2]:
                 block = _CUDA_BLOCK if device.type == "cuda" else 1
                 blocks = (height * width + block - 1) // block
-                partials = torch.zeros((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
-                args = _kernel_args(occupancy, cell, spacing_xyz, rot32, trans32, geometry, launcher)
+                partials = torch.empty((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
+                args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
                 launcher.launch(
                     kernels.pose_adjoint_kernel(skip_empty),
                     (batch, blocks),
-                    [launcher.array(padded)] + args + [launcher.array(grad_image), launcher.array(partials)],
+                    [a(padded)] + args + [a(grad_image), a(partials)],
                     block_dim=block,
                 )
-                # Deterministic: a fixed-order sum over blocks, no float atomics.
-                per_pose = partials.sum(1)
-                grad_rot = per_pose[:, :9].reshape(batch, 3, 3).to(dtype)
-                grad_trans = per_pose[:, 9:].to(dtype)
+                # Deterministic: the blocks are summed in a fixed order, no float atomics.
+                grad_pose = torch.empty((batch, 6), dtype=torch.float32, device=device)
+                launcher.launch(kernels.pose_gradient, batch, [a(pose32), a(partials), a(grad_pose)])
+                grad_pose = grad_pose.to(dtype)
             if ctx.needs_input_grad[0]:
                 grad_values = torch.zeros_like(values_c)
-                a = launcher.array
                 launcher.launch(
                     kernels.drr_volume_adjoint,
                     (batch, height, width),
                     [
                         a(values_c),
                         wp.vec3(*spacing_xyz),
-                        a(rot32, wp.mat33),
-                        a(trans32, wp.vec3),
+                        a(rotations, wp.mat33),
+                        a(translations, wp.vec3),
                         float(geometry.sid),
                         float(geometry.sdd),
                         float(geometry.pixel_size),
@@ -193,7 +198,7 @@ class _WarpDRR(torch.autograd.Function):
                         a(grad_values),
                     ],
                 )
-        return grad_values, None, grad_rot, grad_trans, None, None, None, None, None, None
+        return grad_values, None, grad_pose, None, None, None, None, None, None
 
 
 def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> None:
@@ -249,13 +254,10 @@ def render(
         raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
     if not isinstance(cell, int) or cell < 1:
         raise ValueError(f"cell must be a positive number of voxels, got {cell!r}")
-    rotations, translations = pose_to_rt(pose)
     skip = bool(skip_empty) and not volume.values.requires_grad
     occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
     padded = volume._padded_values(kernels.VOLUME_PAD)
-    return _WarpDRR.apply(
-        volume.values, padded, rotations, translations, occupancy, volume.spacing, geometry, cell, skip, sampler
-    )
+    return _WarpDRR.apply(volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler)
 
 
 def ray_directions(geometry: Geometry, dtype=torch.float32, device=None) -> torch.Tensor:

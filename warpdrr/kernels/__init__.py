@@ -1,5 +1,7 @@
-"""The Warp ray-march kernels (forward, pose adjoint, volume adjoint). Nothing else lives here."""
+"""The Warp kernels: the ray march (forward, pose adjoint, volume adjoint) and the pose conversion
+with its chain rule. Nothing else lives here."""
 
+from .pose import pose_gradient, pose_to_rt
 from .raymarch import (
     POSE_ADJOINT_SIZE,
     VOLUME_PAD,
@@ -15,5 +17,7 @@ __all__ = [
     "drr_volume_adjoint",
     "forward_kernel",
     "pose_adjoint_kernel",
+    "pose_gradient",
+    "pose_to_rt",
     "vec12",
 ]

@@ -1,0 +1,92 @@
+"""Pose kernels: (rx, ry, rz deg, tx, ty, tz mm) -> (R, t) for the ray march, and the chain rule back
+from the ray march's per-block dL/dR, dL/dt to dL/dpose.
+
+They do on the device, in one launch each, what ``warpdrr.geometry.pose_to_rt`` and torch autograd
+would do in some thirty small torch operations per call (each a separate CUDA launch, plus the
+autograd graph), which is most of a batch-1 render's time on a GPU. ``pose_to_rt`` stays the
+reference (and the path of the twice-differentiable torch renderer); tests/test_render.py checks
+that both agree.
+
+R = Rx(rx) Ry(ry) Rz(rz), as in ``warpdrr.geometry.euler_to_matrix``.
+"""
+
+import warp as wp
+
+from .raymarch import POSE_ADJOINT_SIZE, vec12
+
+_DEG = wp.constant(0.017453292519943295)  # pi / 180
+
+
+@wp.func
+def _rx(c: float, s: float):
+    return wp.mat33(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
+
+
+@wp.func
+def _ry(c: float, s: float):
+    return wp.mat33(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
+
+
+@wp.func
+def _rz(c: float, s: float):
+    return wp.mat33(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+
+
+@wp.func
+def _frobenius(a: wp.mat33, b: wp.mat33):
+    total = float(0.0)
+    for n in range(3):
+        for m in range(3):
+            total += a[n, m] * b[n, m]
+    return total
+
+
+@wp.kernel(enable_backward=False)
+def pose_to_rt(
+    poses: wp.array2d(dtype=wp.float32),
+    rotations: wp.array(dtype=wp.mat33),
+    translations: wp.array(dtype=wp.vec3),
+):
+    """One thread per pose: rotations[b] = Rx Ry Rz of poses[b, :3] (degrees), translations[b] =
+    poses[b, 3:] (mm)."""
+    b = wp.tid()
+    ax = poses[b, 0] * _DEG
+    ay = poses[b, 1] * _DEG
+    az = poses[b, 2] * _DEG
+    rotations[b] = _rx(wp.cos(ax), wp.sin(ax)) * _ry(wp.cos(ay), wp.sin(ay)) * _rz(wp.cos(az), wp.sin(az))
+    translations[b] = wp.vec3(poses[b, 3], poses[b, 4], poses[b, 5])
+
+
+@wp.kernel(enable_backward=False)
+def pose_gradient(
+    poses: wp.array2d(dtype=wp.float32),
+    partials: wp.array3d(dtype=wp.float32),
+    grad_poses: wp.array2d(dtype=wp.float32),
+):
+    """One thread per pose: sum the pose adjoint's per-block partials (dL/dR row-major, then dL/dt)
+    in block order, so the result is deterministic, and chain dL/dR to the three angles (per degree).
+    """
+    b = wp.tid()
+    g = vec12()
+    for block in range(partials.shape[1]):
+        for n in range(POSE_ADJOINT_SIZE):
+            g[n] += partials[b, block, n]
+    grad_r = wp.mat33(g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8])
+    ax = poses[b, 0] * _DEG
+    ay = poses[b, 1] * _DEG
+    az = poses[b, 2] * _DEG
+    cx, sx = wp.cos(ax), wp.sin(ax)
+    cy, sy = wp.cos(ay), wp.sin(ay)
+    cz, sz = wp.cos(az), wp.sin(az)
+    rx, ry, rz = _rx(cx, sx), _ry(cy, sy), _rz(cz, sz)
+    # d/da of each factor is the factor at a + 90 deg with its constant row and column zeroed.
+    drx = wp.mat33(0.0, 0.0, 0.0, 0.0, -sx, -cx, 0.0, cx, -sx)
+    dry = wp.mat33(-sy, 0.0, cy, 0.0, 0.0, 0.0, -cy, 0.0, -sy)
+    drz = wp.mat33(-sz, -cz, 0.0, cz, -sz, 0.0, 0.0, 0.0, 0.0)
+    grad_poses[b, 0] = _frobenius(grad_r, drx * ry * rz) * _DEG
+    grad_poses[b, 1] = _frobenius(grad_r, rx * dry * rz) * _DEG
+    grad_poses[b, 2] = _frobenius(grad_r, rx * ry * drz) * _DEG
+    grad_poses[b, 3] = g[9]
+    grad_poses[b, 4] = g[10]
+    grad_poses[b, 5] = g[11]
+
