@@ -709,9 +709,12 @@ def agreement_check(volume, geometry, names, renderers, samples, poses) -> dict:
             cos_r = float(torch.nn.functional.cosine_similarity(grad[:3], grad_reference[:3], dim=0))
             cos_t = float(torch.nn.functional.cosine_similarity(grad[3:], grad_reference[3:], dim=0))
             ratio = float(grad.norm() / grad_reference.norm())
+            # A detector of a few pixels may not see the marker at all (centroid NaN): say so.
+            marker_text = (f"off by {offset.max():.3f} px at most" if bool(torch.isfinite(offset).all())
+                           else "not checked (the marker is not imaged on this detector)")
             out[name] = (
                 f"image {100 * diff[0]:.2f} % at identity, {100 * diff[1:].mean():.2f} % mean over 4 random poses "
-                f"(max {100 * diff.max():.2f} %); marker centroid off by {offset.max():.3f} px at most; "
+                f"(max {100 * diff.max():.2f} %); marker centroid {marker_text}; "
                 f"pose gradient cosine {cosine:.4f} (rotation {cos_r:.4f}, translation {cos_t:.4f}), "
                 f"norm ratio {ratio:.3f}"
             )
