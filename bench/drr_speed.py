@@ -21,8 +21,10 @@ the same random poses (``sample_poses(B, "gao")``, seeded), and matched samples 
 the same count on the same per-ray chord (its ``alphamin``/``alphamax`` arguments), and warpdrr's fixed
 step (``Geometry.step``) is chosen so that the mean number of samples per ray over the rays that meet the
 support equals ``--samples`` (printed as "achieved"). DiffDRR's Siddon renderer visits every voxel
-boundary plane (3 (n + 1) - 1 lookups per ray), which is not configurable. Every renderer converts the
-pose with the same differentiable ``warpdrr.pose_to_rt``, so the pose gradient crosses identical glue.
+boundary plane (3 (n + 1) - 1 lookups per ray), which is not configurable. The peers get the pose
+through ``warpdrr.pose_to_rt`` (torch, differentiable) turned into their own camera matrices; warpdrr's
+``render`` converts it in a Warp kernel of its own (``warpdrr/kernels/pose.py``), part of what it costs
+per call.
 Before timing, each renderer's identity-pose and random-pose images are compared with warpdrr's
 (relative L2 difference) so the comparison is between renderers computing the same image.
 
@@ -269,7 +271,7 @@ def camera_to_volume(pose: torch.Tensor, sid: float, flip_xy: bool = False) -> t
     warpdrr: p_cam = R p_vol + t with the source at (0, 0, -sid), so a point c of a source-centred camera
     frame is p_vol = R^T (c - (0, 0, sid) - t). DiffDRR's detector (with reverse_x_axis, its radiological
     default) runs x and y the other way round than ours: flip_xy composes the 180 degree turn about z.
-    Differentiable in ``pose`` through warpdrr.pose_to_rt, the same glue for every renderer.
+    Differentiable in ``pose`` through warpdrr.pose_to_rt.
     """
     rotations, translations = pose_to_rt(pose)
     rt = rotations.transpose(-1, -2)
