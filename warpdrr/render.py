@@ -104,12 +104,10 @@ def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device
     return texture
 
 
-def _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher):
-    """Arguments shared by the forward and pose-adjoint kernels, after their volume arguments."""
+def _ray_args(spacing_xyz, rotations, translations, geometry, launcher):
+    """The ray and pose arguments every ray-march kernel takes, in the kernels' order."""
     a = launcher.array
     return [
-        a(occupancy),
-        float(cell),
         wp.vec3(*spacing_xyz),
         a(rotations, wp.mat33),
         a(translations, wp.vec3),
@@ -118,6 +116,11 @@ def _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry
         float(geometry.pixel_size),
         float(geometry.step),
     ]
+
+
+def _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher):
+    """Arguments shared by the forward and pose-adjoint kernels, after their volume arguments."""
+    return [launcher.array(occupancy), float(cell)] + _ray_args(spacing_xyz, rotations, translations, geometry, launcher)
 
 
 class _WarpDRR(torch.autograd.Function):
@@ -185,18 +188,9 @@ class _WarpDRR(torch.autograd.Function):
                 launcher.launch(
                     kernels.drr_volume_adjoint,
                     (batch, height, width),
-                    [
-                        a(values_c),
-                        wp.vec3(*spacing_xyz),
-                        a(rotations, wp.mat33),
-                        a(translations, wp.vec3),
-                        float(geometry.sid),
-                        float(geometry.sdd),
-                        float(geometry.pixel_size),
-                        float(geometry.step),
-                        a(grad_image),
-                        a(grad_values),
-                    ],
+                    [a(values_c)]
+                    + _ray_args(spacing_xyz, rotations, translations, geometry, launcher)
+                    + [a(grad_image), a(grad_values)],
                 )
         return grad_values, None, grad_pose, None, None, None, None, None, None
 
