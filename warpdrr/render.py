@@ -128,8 +128,8 @@ class _WarpDRR(torch.autograd.Function):
 
     ``padded`` is ``values`` with ``kernels.VOLUME_PAD`` zero voxels on every side (the samplers read
     it); gradients flow to ``values`` only. The pose becomes (R, t) and the adjoint's dL/dR, dL/dt
-    become dL/dpose in Warp kernels (``kernels.pose``), not in torch: a batch-1 call on a GPU is
-    bound by the number of launches, and torch would need some thirty.
+    become dL/dpose in Warp kernels (``kernels.pose``), not in torch: a batch-1 call is bound by
+    per-call work, and torch would need some thirty launches for it.
     """
 
     @staticmethod

@@ -1,9 +1,10 @@
 """Pose kernels: (rx, ry, rz deg, tx, ty, tz mm) -> (R, t) for the ray march, and the chain rule back
 from the ray march's per-block dL/dR, dL/dt to dL/dpose.
 
-They do on the device, in one launch each, what ``warpdrr.geometry.pose_to_rt`` and torch autograd
-would do in some thirty small torch operations per call (each a separate CUDA launch, plus the
-autograd graph), which is most of a batch-1 render's time on a GPU. ``pose_to_rt`` stays the
+They do in one launch each what ``warpdrr.geometry.pose_to_rt`` and torch autograd would do in some
+thirty small torch operations per call, each a separate launch on a GPU, plus the autograd graph. At
+batch 1 a render call is bound by such per-call work: it takes the same time at 128 x 128 and
+200 x 200 (bench/results/drr_speed.md). ``pose_to_rt`` stays the
 reference (and the path of the twice-differentiable torch renderer); tests/test_render.py checks
 that both agree.
 
