@@ -15,6 +15,8 @@ import warp as wp
 
 from .raymarch import POSE_ADJOINT_SIZE, vec12
 
+# Hand-written chain rule below: Warp need not generate (and compile) adjoints for this module.
+wp.set_module_options({"enable_backward": False})
 _DEG = wp.constant(0.017453292519943295)  # pi / 180
 
 
@@ -42,7 +44,7 @@ def _frobenius(a: wp.mat33, b: wp.mat33):
     return total
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def pose_to_rt(
     poses: wp.array2d(dtype=wp.float32),
     rotations: wp.array(dtype=wp.mat33),
@@ -58,7 +60,7 @@ def pose_to_rt(
     translations[b] = wp.vec3(poses[b, 3], poses[b, 4], poses[b, 5])
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def pose_gradient(
     poses: wp.array2d(dtype=wp.float32),
     partials: wp.array3d(dtype=wp.float32),
