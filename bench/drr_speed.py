@@ -633,6 +633,15 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
     return "\n".join(lines) + "\n"
 
 
+def memory_bandwidth(device_name: str) -> tuple[float, str]:
+    """(bytes/s, what it is) of the card's memory: the H200's HBM3e or the H100 SXM's HBM3."""
+    if "H200" in device_name:
+        return 4.8e12, "HBM3e (H200)"
+    if "H100" in device_name:
+        return 3.35e12, "HBM3 (H100 SXM)"
+    return 3.35e12, f"(an H100's HBM3, assumed: {device_name} is not in bench.drr_speed's table)"
+
+
 def limits_summary(data: dict, peak_samples: float, bandwidth: float) -> str:
     """How close warpdrr's measured throughput is to the device's sampling and bandwidth limits.
 
@@ -875,11 +884,13 @@ def main(argv=None) -> None:
         ],
     }
     if device.type == "cuda":
-        report += "\n### How close to the limit (warpdrr rows)\n\n" + limits_summary(data, 500e9, 3.35e12) + "\n"
+        bandwidth, memory = memory_bandwidth(torch.cuda.get_device_name(device))
+        report += "\n### How close to the limit (warpdrr rows)\n\n" + limits_summary(data, 500e9, bandwidth) + "\n"
         report += (
-            "\nReference limits: about 500 G trilinear texture samples/s (H100 texture units) and 3.35 TB/s "
-            "HBM3; the 8 MB volume stays in the 50 MB L2, so the bytes column is the load traffic a "
-            "hand-written trilinear (8 float32 loads per sample) asks of L1/L2, an upper bound.\n"
+            f"\nReference limits: about 500 G trilinear texture samples/s (the texture units of a GH100 chip, "
+            f"H100 or H200) and {bandwidth / 1e12:.2f} TB/s {memory}; the 8 MB volume stays in the 50 MB L2, so "
+            "the bytes column is the load traffic a hand-written trilinear (8 float32 loads per sample) asks "
+            "of L1/L2, an upper bound.\n"
         )
     print(report)
     if args.out is not None:
