@@ -36,6 +36,13 @@ def _rz(c: float, s: float):
 
 
 @wp.func
+def _cos_sin(poses: wp.array2d(dtype=wp.float32), b: int):
+    """Cosines and sines of pose b's three angles (degrees in the pose)."""
+    a = wp.vec3(poses[b, 0], poses[b, 1], poses[b, 2]) * _DEG
+    return wp.vec3(wp.cos(a[0]), wp.cos(a[1]), wp.cos(a[2])), wp.vec3(wp.sin(a[0]), wp.sin(a[1]), wp.sin(a[2]))
+
+
+@wp.func
 def _frobenius(a: wp.mat33, b: wp.mat33):
     total = float(0.0)
     for n in range(3):
@@ -53,10 +60,8 @@ def pose_to_rt(
     """One thread per pose: rotations[b] = Rx Ry Rz of poses[b, :3] (degrees), translations[b] =
     poses[b, 3:] (mm)."""
     b = wp.tid()
-    ax = poses[b, 0] * _DEG
-    ay = poses[b, 1] * _DEG
-    az = poses[b, 2] * _DEG
-    rotations[b] = _rx(wp.cos(ax), wp.sin(ax)) * _ry(wp.cos(ay), wp.sin(ay)) * _rz(wp.cos(az), wp.sin(az))
+    c, s = _cos_sin(poses, b)
+    rotations[b] = _rx(c[0], s[0]) * _ry(c[1], s[1]) * _rz(c[2], s[2])
     translations[b] = wp.vec3(poses[b, 3], poses[b, 4], poses[b, 5])
 
 
@@ -75,12 +80,9 @@ def pose_gradient(
         for n in range(POSE_ADJOINT_SIZE):
             g[n] += partials[b, block, n]
     grad_r = wp.mat33(g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8])
-    ax = poses[b, 0] * _DEG
-    ay = poses[b, 1] * _DEG
-    az = poses[b, 2] * _DEG
-    cx, sx = wp.cos(ax), wp.sin(ax)
-    cy, sy = wp.cos(ay), wp.sin(ay)
-    cz, sz = wp.cos(az), wp.sin(az)
+    c, s = _cos_sin(poses, b)
+    cx, cy, cz = c[0], c[1], c[2]
+    sx, sy, sz = s[0], s[1], s[2]
     rx, ry, rz = _rx(cx, sx), _ry(cy, sy), _rz(cz, sz)
     # d/da of each factor is the factor at a + 90 deg with its constant row and column zeroed.
     drx = wp.mat33(0.0, 0.0, 0.0, 0.0, -sx, -cx, 0.0, cx, -sx)

@@ -254,6 +254,31 @@ def ray_in_index_space(rot: wp.mat33, trans: wp.vec3, direction: wp.vec3, sid: f
 
 
 @wp.func
+def ray_samples(
+    i: int,
+    j: int,
+    height: int,
+    width: int,
+    rot: wp.mat33,
+    trans: wp.vec3,
+    grid: wp.vec3,
+    spacing: wp.vec3,
+    sid: float,
+    sdd: float,
+    pixel_size: float,
+    step: float,
+):
+    """The ray of pixel (i, j) in voxel-index space and its samples: (direction, u0, du, k_first,
+    k_end), sample k at ``sample_point(u0, du, k, step)`` for k in [k_first, k_end). The one
+    definition every march uses, so that all kernels visit the same samples."""
+    centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
+    direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
+    u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
+    k, k_end = sample_range(support_interval(u0, du, grid), step)
+    return direction, u0, du, k, k_end
+
+
+@wp.func
 def unpadded_grid(padded: wp.array3d(dtype=wp.float32)):
     """(x, y, z) voxel counts of the volume inside the padded copy."""
     return wp.vec3(
@@ -283,12 +308,10 @@ def _make_forward(sampler: str, skip: bool):
         b, i, j = wp.tid()
         height = image.shape[1]
         width = image.shape[2]
-        grid = unpadded_grid(padded)
-        centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
-        direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
-        u0, du = ray_in_index_space(rotations[b], translations[b], direction, sid, spacing, centre)
-        span = support_interval(u0, du, grid)
-        k, k_end = sample_range(span, step)
+        direction, u0, du, k, k_end = ray_samples(
+            i, j, height, width, rotations[b], translations[b], unpadded_grid(padded), spacing, sid, sdd,
+            pixel_size, step,
+        )
         total = float(0.0)
         if wp.static(skip):
             while k < k_end:
@@ -347,12 +370,9 @@ def _make_pose_adjoint(skip: bool):
             if weight != 0.0:
                 rot = rotations[b]
                 trans = translations[b]
-                grid = unpadded_grid(padded)
-                centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
-                direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
-                u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
-                span = support_interval(u0, du, grid)
-                k, k_end = sample_range(span, step)
+                direction, u0, du, k, k_end = ray_samples(
+                    i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+                )
                 k_ref = (k + k_end) // 2
                 g_sum = wp.vec3()
                 h_sum = wp.vec3()
@@ -423,11 +443,9 @@ def drr_volume_adjoint(
         height = grad_image.shape[1]
         width = grad_image.shape[2]
         grid = wp.vec3(float(values.shape[2]), float(values.shape[1]), float(values.shape[0]))
-        centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
-        direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
-        u0, du = ray_in_index_space(rotations[b], translations[b], direction, sid, spacing, centre)
-        span = support_interval(u0, du, grid)
-        k, k_end = sample_range(span, step)
+        direction, u0, du, k, k_end = ray_samples(
+            i, j, height, width, rotations[b], translations[b], grid, spacing, sid, sdd, pixel_size, step
+        )
         while k < k_end:
             scatter_trilinear(grad_values, sample_point(u0, du, k, step), weight)
             k += 1
