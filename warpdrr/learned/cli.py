@@ -15,16 +15,11 @@ import shlex
 import sys
 
 from ..geometry import Geometry
+from ..phantom import parse_subjects
 
 __all__ = ["main"]
 
 GEOMETRIES = {"paper": Geometry.paper, "prost-code": Geometry.prost_code}
-
-
-def _subjects(text: str) -> list[int]:
-    from ..phantom import parse_subjects
-
-    return parse_subjects(text)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -86,7 +81,7 @@ def _config(a: argparse.Namespace, argv: list[str]):
     geometry = GEOMETRIES[a.geometry](step=a.step).with_detector(a.target_detector)
     kwargs = dict(
         method=a.method, pose_range=a.pose_range, offset_range=a.offset_range,
-        train_subjects=_subjects(a.subjects), val_subjects=_subjects(a.val_subjects),
+        train_subjects=parse_subjects(a.subjects), val_subjects=parse_subjects(a.val_subjects),
         phantom_shape=a.phantom_shape, geometry=geometry.to_dict(), detector=a.detector,
         projection_step=a.projection_step, model_config=model, batch_size=a.batch_size,
         subjects_per_step=a.subjects_per_step, steps=a.steps, lr=a.lr, grad_clip=a.grad_clip, augment=a.augment,
