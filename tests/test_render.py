@@ -476,10 +476,10 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     rotations = torch.empty((7, 3, 3), device=device)
     translations = torch.empty((7, 3), device=device)
     grad_pose = torch.empty((7, 6), device=device)
-    with _Launcher(pose.device) as launcher:
-        a = launcher.array
-        launcher.launch(kernels.pose_to_rt, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
-        launcher.launch(kernels.pose_gradient, 7, [a(pose), a(partials), a(grad_pose)])
+    launcher = _Launcher(pose.device)
+    a = launcher.array
+    launcher.launch(kernels.pose_to_rt, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
+    launcher.launch(kernels.pose_gradient, 7, [a(pose), a(partials), a(grad_pose)])
     pose64 = pose.double().requires_grad_(True)
     r_ref, t_ref = wd.pose_to_rt(pose64)
     torch.testing.assert_close(rotations.double(), r_ref.detach(), atol=2e-6, rtol=0)

@@ -49,16 +49,7 @@ class _Launcher:
     def __init__(self, device: torch.device):
         self.device = device
         self.wp_device = _warp_device(device)
-
-    def __enter__(self):
-        self._scope = (
-            wp.ScopedStream(wp.stream_from_torch(self.device)) if self.device.type == "cuda" else wp.ScopedDevice("cpu")
-        )
-        self._scope.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        self._scope.__exit__(*exc)
+        self.stream = _warp_stream(device) if device.type == "cuda" else None
 
     @staticmethod
     def array(t: torch.Tensor, dtype=None):
@@ -67,9 +58,28 @@ class _Launcher:
 
     def launch(self, kernel, dim, inputs, block_dim=None):
         if block_dim is None:
-            wp.launch(kernel, dim=dim, inputs=inputs, device=self.wp_device)
+            wp.launch(kernel, dim=dim, inputs=inputs, device=self.wp_device, stream=self.stream)
         else:
-            wp.launch_tiled(kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device)
+            wp.launch_tiled(
+                kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device, stream=self.stream
+            )
+
+
+# (device index, CUDA stream handle) -> wp.Stream wrapping torch's stream. A fresh wp.Stream per call
+# (wp.stream_from_torch) registers and unregisters the handle with Warp each time, and a
+# wp.ScopedStream around the launches adds a context push, an event record and a stream wait: per-call
+# host work that bounds a batch-1 render. The torch stream is kept alive by the entry.
+_stream_cache: dict = {}
+
+
+def _warp_stream(device: torch.device):
+    torch_stream = torch.cuda.current_stream(device)
+    key = (torch_stream.device.index, torch_stream.cuda_stream)
+    stream = _stream_cache.get(key)
+    if stream is None:
+        stream = wp.stream_from_torch(torch_stream)
+        _stream_cache[key] = stream
+    return stream
 
 
 # id(padded values) -> (weak reference to them, texture). The padded copy is the Volume's cache entry,
@@ -102,6 +112,11 @@ def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device
         _texture_cache.clear()
     _texture_cache[key] = (None if values is None else weakref.ref(padded), texture)
     return texture
+
+
+def _pixel_threads(kernel, height: int, width: int) -> int:
+    """Threads per pose of a per-pixel kernel: one per pixel, or whole 8 x 4 tiles."""
+    return kernels.raymarch.pixel_threads(height, width) if kernel.pixel_tiles else height * width
 
 
 def _ray_args(spacing_xyz, rotations, translations, geometry, launcher):
@@ -142,17 +157,19 @@ class _WarpDRR(torch.autograd.Function):
         rotations = torch.empty((batch, 3, 3), dtype=torch.float32, device=device)
         translations = torch.empty((batch, 3), dtype=torch.float32, device=device)
         image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
-        with _Launcher(device) as launcher:
-            a = launcher.array
-            launcher.launch(kernels.pose_to_rt, batch, [a(pose32), a(rotations, wp.mat33), a(translations, wp.vec3)])
-            args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
-            use_texture = sampler == "texture"
-            texture = _texture(values_c, padded, launcher.wp_device) if use_texture else _texture(None, None, launcher.wp_device)
-            launcher.launch(
-                kernels.forward_kernel(sampler, skip_empty),
-                (batch, geometry.height, geometry.width),
-                [a(padded), texture] + args + [a(image)],
-            )
+        launcher = _Launcher(device)
+        a = launcher.array
+        launcher.launch(kernels.pose_to_rt, batch, [a(pose32), a(rotations, wp.mat33), a(translations, wp.vec3)])
+        args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
+        use_texture = sampler == "texture"
+        texture = _texture(values_c, padded, launcher.wp_device) if use_texture else _texture(None, None, launcher.wp_device)
+        forward = kernels.forward_kernel(sampler, skip_empty)
+        launcher.launch(
+            forward,
+            (batch, _pixel_threads(forward, geometry.height, geometry.width)) if forward.pixel_tiles
+            else (batch, geometry.height, geometry.width),
+            [a(padded), texture] + args + [a(image)],
+        )
         ctx.save_for_backward(values_c, padded, pose32, rotations, translations, occupancy)
         ctx.settings = (spacing_xyz, geometry, cell, skip_empty, pose.dtype)
         return image
@@ -166,32 +183,33 @@ class _WarpDRR(torch.autograd.Function):
         grad_image = grad_image.detach().to(torch.float32).contiguous().clone()
         batch, height, width = grad_image.shape
         grad_values = grad_pose = None
-        with _Launcher(device) as launcher:
-            a = launcher.array
-            if ctx.needs_input_grad[2]:
-                block = _CUDA_BLOCK if device.type == "cuda" else 1
-                blocks = (height * width + block - 1) // block
-                partials = torch.empty((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
-                args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
-                launcher.launch(
-                    kernels.pose_adjoint_kernel(skip_empty),
-                    (batch, blocks),
-                    [a(padded)] + args + [a(grad_image), a(partials)],
-                    block_dim=block,
-                )
-                # Deterministic: the blocks are summed in a fixed order, no float atomics.
-                grad_pose = torch.empty((batch, 6), dtype=torch.float32, device=device)
-                launcher.launch(kernels.pose_gradient, batch, [a(pose32), a(partials), a(grad_pose)])
-                grad_pose = grad_pose.to(dtype)
-            if ctx.needs_input_grad[0]:
-                grad_values = torch.zeros_like(values_c)
-                launcher.launch(
-                    kernels.drr_volume_adjoint,
-                    (batch, height, width),
-                    [a(values_c)]
-                    + _ray_args(spacing_xyz, rotations, translations, geometry, launcher)
-                    + [a(grad_image), a(grad_values)],
-                )
+        launcher = _Launcher(device)
+        a = launcher.array
+        if ctx.needs_input_grad[2]:
+            block = kernels.raymarch.ADJOINT_BLOCK if device.type == "cuda" else 1
+            adjoint = kernels.pose_adjoint_kernel(skip_empty)
+            blocks = (_pixel_threads(adjoint, height, width) + block - 1) // block
+            partials = torch.empty((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
+            args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
+            launcher.launch(
+                adjoint,
+                (batch, blocks),
+                [a(padded)] + args + [a(grad_image), a(partials)],
+                block_dim=block,
+            )
+            # Deterministic: the blocks are summed in a fixed order, no float atomics.
+            grad_pose = torch.empty((batch, 6), dtype=torch.float32, device=device)
+            launcher.launch(kernels.pose_gradient, batch, [a(pose32), a(partials), a(grad_pose)])
+            grad_pose = grad_pose.to(dtype)
+        if ctx.needs_input_grad[0]:
+            grad_values = torch.zeros_like(values_c)
+            launcher.launch(
+                kernels.drr_volume_adjoint,
+                (batch, height, width),
+                [a(values_c)]
+                + _ray_args(spacing_xyz, rotations, translations, geometry, launcher)
+                + [a(grad_image), a(grad_values)],
+            )
         return grad_values, None, grad_pose, None, None, None, None, None, None
 
 

@@ -45,6 +45,10 @@ wp.config.log_level = wp.LOG_WARNING
 # The adjoints below are hand-written, so Warp need not generate (and compile) its own.
 wp.set_module_options({"enable_backward": False})
 
+# A warp's 32 lanes cover a TILE_W x TILE_H block of pixels in the kernels launched in pixel tiles.
+TILE_W = 8
+TILE_H = 4
+
 # Per-pose adjoint: 9 entries of dL/dR (row-major) then 3 of dL/dt.
 POSE_ADJOINT_SIZE = 12
 vec12 = wp.types.vector(length=POSE_ADJOINT_SIZE, dtype=wp.float32)
@@ -286,9 +290,27 @@ def unpadded_grid(padded: wp.array3d(dtype=wp.float32)):
     )
 
 
-def _make_forward(sampler: str, skip: bool):
+@wp.func
+def tiled_pixel(p: int, height: int, width: int):
+    """Pixel (row, column) of thread p of a pose when each warp covers an 8 x 4 block of pixels
+    (neighbouring rays in both directions: more coherent occupancy and loads than 32 of one row).
+    Threads past the image's edge get a row or column out of range."""
+    tile = p // 32
+    lane = p - tile * 32
+    tiles_x = (width + 7) // 8
+    ty = tile // tiles_x
+    tx = tile - ty * tiles_x
+    return ty * 4 + lane // 8, tx * 8 + lane - (lane // 8) * 8
+
+
+def pixel_threads(height: int, width: int) -> int:
+    """Threads per pose for the tiled pixel order (whole 8 x 4 tiles)."""
+    return ((width + TILE_W - 1) // TILE_W) * ((height + TILE_H - 1) // TILE_H) * TILE_W * TILE_H
+
+
+def _make_forward(sampler: str, skip: bool, tiled: bool):
     value_at = texture_trilinear if sampler == "texture" else exact_trilinear
-    name = f"drr_forward_{sampler}" + ("_skip" if skip else "")
+    name = f"drr_forward_{sampler}" + ("_skip" if skip else "") + ("_tiled" if tiled else "")
 
     @wp.kernel(name=name, enable_backward=False)
     def drr_forward(
@@ -305,9 +327,15 @@ def _make_forward(sampler: str, skip: bool):
         step: float,
         image: wp.array3d(dtype=wp.float32),
     ):
-        b, i, j = wp.tid()
         height = image.shape[1]
         width = image.shape[2]
+        if wp.static(tiled):
+            b, p = wp.tid()
+            i, j = tiled_pixel(p, height, width)
+            if i >= height or j >= width:
+                return
+        else:
+            b, i, j = wp.tid()
         direction, u0, du, k, k_end = ray_samples(
             i, j, height, width, rotations[b], translations[b], unpadded_grid(padded), spacing, sid, sdd,
             pixel_size, step,
@@ -330,8 +358,8 @@ def _make_forward(sampler: str, skip: bool):
     return drr_forward
 
 
-def _make_pose_adjoint(skip: bool):
-    name = "drr_pose_adjoint" + ("_skip" if skip else "")
+def _make_pose_adjoint(skip: bool, tiled: bool, lean: bool):
+    name = "drr_pose_adjoint" + ("_skip" if skip else "") + ("_tiled" if tiled else "") + ("_lean" if lean else "")
 
     @wp.kernel(name=name, enable_backward=False)
     def drr_pose_adjoint(
@@ -363,9 +391,11 @@ def _make_pose_adjoint(skip: bool):
         width = grad_image.shape[2]
         pixel = block * wp.block_dim() + lane
         contribution = vec12()
-        if pixel < height * width:
-            i = pixel // width
-            j = pixel - i * width
+        i = pixel // width
+        j = pixel - i * width
+        if wp.static(tiled):
+            i, j = tiled_pixel(pixel, height, width)
+        if i < height and j < width:
             weight = grad_image[b, i, j] * step
             if weight != 0.0:
                 rot = rotations[b]
@@ -392,6 +422,11 @@ def _make_pose_adjoint(skip: bool):
                         g_sum += g
                         h_sum += float(k - k_ref) * g
                         k += 1
+                if wp.static(lean):
+                    # Read again rather than held in registers through the march.
+                    rot = rotations[b]
+                    trans = translations[b]
+                    direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
                 grad_q_sum = wp.cw_div(g_sum, spacing)
                 arm_ref = wp.vec3(0.0, 0.0, -sid) - trans + ((float(k_ref) + 0.5) * step) * direction
                 outer_sum = wp.outer(arm_ref, grad_q_sum) + wp.outer(direction, wp.cw_div(h_sum, spacing) * step)
@@ -408,18 +443,36 @@ def _make_pose_adjoint(skip: bool):
 
 
 # Built at import so all specialisations share this module's single compile.
-_FORWARD = {(sampler, skip): _make_forward(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)}
-_POSE_ADJOINT = {skip: _make_pose_adjoint(skip) for skip in (False, True)}
+_FORWARD = {
+    (sampler, skip, tiled): _make_forward(sampler, skip, tiled)
+    for sampler in ("exact", "texture")
+    for skip in (False, True)
+    for tiled in (False, True)
+}
+_POSE_ADJOINT = {
+    (skip, tiled, lean): _make_pose_adjoint(skip, tiled, lean)
+    for skip in (False, True)
+    for tiled in (False, True)
+    for lean in (False, True)
+}
+for (_s, _k, _tiled), _kernel in _FORWARD.items():
+    _kernel.pixel_tiles = _tiled
+for (_k, _tiled, _l), _kernel in _POSE_ADJOINT.items():
+    _kernel.pixel_tiles = _tiled
+FORWARD_TILED = {"exact": True, "texture": False}
+ADJOINT_TILED = True
+ADJOINT_LEAN = True
+ADJOINT_BLOCK = 256
 
 
 def forward_kernel(sampler: str, skip_empty: bool):
     """The forward kernel specialised for ``sampler`` ("exact" or "texture") and skipping."""
-    return _FORWARD[(sampler, bool(skip_empty))]
+    return _FORWARD[(sampler, bool(skip_empty), FORWARD_TILED[sampler])]
 
 
 def pose_adjoint_kernel(skip_empty: bool):
     """The pose-adjoint kernel, with or without empty-space skipping."""
-    return _POSE_ADJOINT[bool(skip_empty)]
+    return _POSE_ADJOINT[(bool(skip_empty), ADJOINT_TILED, ADJOINT_LEAN)]
 
 
 @wp.kernel
