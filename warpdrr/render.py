@@ -25,7 +25,6 @@ __all__ = ["render", "render_reference", "ray_directions"]
 
 # Occupancy cells of this many voxels per side for empty-space skipping (measured: bench/drr_speed.py).
 DEFAULT_CELL = 8
-_CUDA_BLOCK = 256
 
 _wp_initialised = False
 
@@ -114,11 +113,6 @@ def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device
     return texture
 
 
-def _pixel_threads(kernel, height: int, width: int) -> int:
-    """Threads per pose of a per-pixel kernel: one per pixel, or whole 8 x 4 tiles."""
-    return kernels.raymarch.pixel_threads(height, width) if kernel.pixel_tiles else height * width
-
-
 def _ray_args(spacing_xyz, rotations, translations, geometry, launcher):
     """The ray and pose arguments every ray-march kernel takes, in the kernels' order."""
     a = launcher.array
@@ -163,11 +157,9 @@ class _WarpDRR(torch.autograd.Function):
         args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
         use_texture = sampler == "texture"
         texture = _texture(values_c, padded, launcher.wp_device) if use_texture else _texture(None, None, launcher.wp_device)
-        forward = kernels.forward_kernel(sampler, skip_empty)
         launcher.launch(
-            forward,
-            (batch, _pixel_threads(forward, geometry.height, geometry.width)) if forward.pixel_tiles
-            else (batch, geometry.height, geometry.width),
+            kernels.forward_kernel(sampler, skip_empty),
+            (batch, kernels.pixel_threads(geometry.height, geometry.width)),
             [a(padded), texture] + args + [a(image)],
         )
         ctx.save_for_backward(values_c, padded, pose32, rotations, translations, occupancy)
@@ -186,13 +178,12 @@ class _WarpDRR(torch.autograd.Function):
         launcher = _Launcher(device)
         a = launcher.array
         if ctx.needs_input_grad[2]:
-            block = kernels.raymarch.ADJOINT_BLOCK if device.type == "cuda" else 1
-            adjoint = kernels.pose_adjoint_kernel(skip_empty)
-            blocks = (_pixel_threads(adjoint, height, width) + block - 1) // block
+            block = kernels.ADJOINT_BLOCK if device.type == "cuda" else 1
+            blocks = (kernels.pixel_threads(height, width) + block - 1) // block
             partials = torch.empty((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
             args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
             launcher.launch(
-                adjoint,
+                kernels.pose_adjoint_kernel(skip_empty),
                 (batch, blocks),
                 [a(padded)] + args + [a(grad_image), a(partials)],
                 block_dim=block,
@@ -205,7 +196,7 @@ class _WarpDRR(torch.autograd.Function):
             grad_values = torch.zeros_like(values_c)
             launcher.launch(
                 kernels.drr_volume_adjoint,
-                (batch, height, width),
+                (batch, kernels.pixel_threads(height, width)),
                 [a(values_c)]
                 + _ray_args(spacing_xyz, rotations, translations, geometry, launcher)
                 + [a(grad_image), a(grad_values)],

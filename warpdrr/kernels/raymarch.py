@@ -45,7 +45,7 @@ wp.config.log_level = wp.LOG_WARNING
 # The adjoints below are hand-written, so Warp need not generate (and compile) its own.
 wp.set_module_options({"enable_backward": False})
 
-# A warp's 32 lanes cover a TILE_W x TILE_H block of pixels in the kernels launched in pixel tiles.
+# Every per-pixel kernel gives a warp's 32 lanes an 8 x 4 block of pixels (see tiled_pixel).
 TILE_W = 8
 TILE_H = 4
 
@@ -292,9 +292,11 @@ def unpadded_grid(padded: wp.array3d(dtype=wp.float32)):
 
 @wp.func
 def tiled_pixel(p: int, height: int, width: int):
-    """Pixel (row, column) of thread p of a pose when each warp covers an 8 x 4 block of pixels
-    (neighbouring rays in both directions: more coherent occupancy and loads than 32 of one row).
-    Threads past the image's edge get a row or column out of range."""
+    """Pixel (row, column) of thread p of a pose: each warp of 32 threads covers an 8 x 4 block of
+    pixels, whose rays stay closer together through the volume than 32 rays of one row, so a warp's
+    loads and occupied cells coincide more. Measured on an H100 at batch 256: 1.07-1.21x faster
+    forward, 1.14x forward+backward (bench/results/drr_speed.md). Threads past the image's right or
+    bottom edge get a column or row out of range, and return."""
     tile = p // 32
     lane = p - tile * 32
     tiles_x = (width + 7) // 8
@@ -304,15 +306,15 @@ def tiled_pixel(p: int, height: int, width: int):
 
 
 def pixel_threads(height: int, width: int) -> int:
-    """Threads per pose for the tiled pixel order (whole 8 x 4 tiles)."""
+    """Threads per pose of a per-pixel kernel: whole 8 x 4 tiles covering the image."""
     return ((width + TILE_W - 1) // TILE_W) * ((height + TILE_H - 1) // TILE_H) * TILE_W * TILE_H
 
 
-def _make_forward(sampler: str, skip: bool, tiled: bool):
+def _make_forward(sampler: str, skip: bool, **options):
     value_at = texture_trilinear if sampler == "texture" else exact_trilinear
-    name = f"drr_forward_{sampler}" + ("_skip" if skip else "") + ("_tiled" if tiled else "")
+    name = f"drr_forward_{sampler}" + ("_skip" if skip else "") + options.pop("suffix", "")
 
-    @wp.kernel(name=name, enable_backward=False)
+    @wp.kernel(name=name, enable_backward=False, **options)
     def drr_forward(
         padded: wp.array3d(dtype=wp.float32),
         texture: wp.Texture3D,
@@ -329,13 +331,10 @@ def _make_forward(sampler: str, skip: bool, tiled: bool):
     ):
         height = image.shape[1]
         width = image.shape[2]
-        if wp.static(tiled):
-            b, p = wp.tid()
-            i, j = tiled_pixel(p, height, width)
-            if i >= height or j >= width:
-                return
-        else:
-            b, i, j = wp.tid()
+        b, p = wp.tid()
+        i, j = tiled_pixel(p, height, width)
+        if i >= height or j >= width:
+            return
         direction, u0, du, k, k_end = ray_samples(
             i, j, height, width, rotations[b], translations[b], unpadded_grid(padded), spacing, sid, sdd,
             pixel_size, step,
@@ -358,10 +357,10 @@ def _make_forward(sampler: str, skip: bool, tiled: bool):
     return drr_forward
 
 
-def _make_pose_adjoint(skip: bool, tiled: bool, lean: bool):
-    name = "drr_pose_adjoint" + ("_skip" if skip else "") + ("_tiled" if tiled else "") + ("_lean" if lean else "")
+def _make_pose_adjoint(skip: bool, **options):
+    name = "drr_pose_adjoint" + ("_skip" if skip else "") + options.pop("suffix", "")
 
-    @wp.kernel(name=name, enable_backward=False)
+    @wp.kernel(name=name, enable_backward=False, **options)
     def drr_pose_adjoint(
         padded: wp.array3d(dtype=wp.float32),
         occupancy: wp.array3d(dtype=wp.uint8),
@@ -391,10 +390,7 @@ def _make_pose_adjoint(skip: bool, tiled: bool, lean: bool):
         width = grad_image.shape[2]
         pixel = block * wp.block_dim() + lane
         contribution = vec12()
-        i = pixel // width
-        j = pixel - i * width
-        if wp.static(tiled):
-            i, j = tiled_pixel(pixel, height, width)
+        i, j = tiled_pixel(pixel, height, width)
         if i < height and j < width:
             weight = grad_image[b, i, j] * step
             if weight != 0.0:
@@ -422,11 +418,6 @@ def _make_pose_adjoint(skip: bool, tiled: bool, lean: bool):
                         g_sum += g
                         h_sum += float(k - k_ref) * g
                         k += 1
-                if wp.static(lean):
-                    # Read again rather than held in registers through the march.
-                    rot = rotations[b]
-                    trans = translations[b]
-                    direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
                 grad_q_sum = wp.cw_div(g_sum, spacing)
                 arm_ref = wp.vec3(0.0, 0.0, -sid) - trans + ((float(k_ref) + 0.5) * step) * direction
                 outer_sum = wp.outer(arm_ref, grad_q_sum) + wp.outer(direction, wp.cw_div(h_sum, spacing) * step)
@@ -443,36 +434,20 @@ def _make_pose_adjoint(skip: bool, tiled: bool, lean: bool):
 
 
 # Built at import so all specialisations share this module's single compile.
-_FORWARD = {
-    (sampler, skip, tiled): _make_forward(sampler, skip, tiled)
-    for sampler in ("exact", "texture")
-    for skip in (False, True)
-    for tiled in (False, True)
-}
-_POSE_ADJOINT = {
-    (skip, tiled, lean): _make_pose_adjoint(skip, tiled, lean)
-    for skip in (False, True)
-    for tiled in (False, True)
-    for lean in (False, True)
-}
-for (_s, _k, _tiled), _kernel in _FORWARD.items():
-    _kernel.pixel_tiles = _tiled
-for (_k, _tiled, _l), _kernel in _POSE_ADJOINT.items():
-    _kernel.pixel_tiles = _tiled
-FORWARD_TILED = {"exact": True, "texture": False}
-ADJOINT_TILED = True
-ADJOINT_LEAN = True
+_FORWARD = {(sampler, skip): _make_forward(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)}
+_POSE_ADJOINT = {skip: _make_pose_adjoint(skip) for skip in (False, True)}
+# Threads per block of the pose adjoint, whose per-block sums the pose gradient kernel adds up.
 ADJOINT_BLOCK = 256
 
 
 def forward_kernel(sampler: str, skip_empty: bool):
     """The forward kernel specialised for ``sampler`` ("exact" or "texture") and skipping."""
-    return _FORWARD[(sampler, bool(skip_empty), FORWARD_TILED[sampler])]
+    return _FORWARD[(sampler, bool(skip_empty))]
 
 
 def pose_adjoint_kernel(skip_empty: bool):
     """The pose-adjoint kernel, with or without empty-space skipping."""
-    return _POSE_ADJOINT[(bool(skip_empty), ADJOINT_TILED, ADJOINT_LEAN)]
+    return _POSE_ADJOINT[bool(skip_empty)]
 
 
 @wp.kernel
@@ -490,11 +465,14 @@ def drr_volume_adjoint(
 ):
     """dL/dvalues by scattering every sample's trilinear weights (atomics; no empty-space skipping,
     since a zero voxel's own gradient is not zero)."""
-    b, i, j = wp.tid()
+    b, p = wp.tid()
+    height = grad_image.shape[1]
+    width = grad_image.shape[2]
+    i, j = tiled_pixel(p, height, width)
+    if i >= height or j >= width:
+        return
     weight = grad_image[b, i, j] * step
     if weight != 0.0:
-        height = grad_image.shape[1]
-        width = grad_image.shape[2]
         grid = wp.vec3(float(values.shape[2]), float(values.shape[1]), float(values.shape[0]))
         direction, u0, du, k, k_end = ray_samples(
             i, j, height, width, rotations[b], translations[b], grid, spacing, sid, sdd, pixel_size, step
