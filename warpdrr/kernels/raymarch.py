@@ -310,11 +310,20 @@ def pixel_threads(height: int, width: int) -> int:
     return ((width + TILE_W - 1) // TILE_W) * ((height + TILE_H - 1) // TILE_H) * TILE_W * TILE_H
 
 
+# CUDA code generation, measured on an H200 at batch 256 with interleaved runs
+# (bench/results/drr_speed.md): without Warp's default grid-stride loop the forward kernels need
+# 53-64 registers instead of 71-78, so 4 blocks of 256 threads fit on an SM instead of 3: 1.06-1.18x
+# faster. The pose adjoint needs 128 registers (2 blocks per SM); capped at 64 it spills a little to
+# local memory but fits 4 blocks, and is 1.14x faster forward+backward (caps of 80 and 96: 1.10x, 0.99x).
+FORWARD_OPTIONS = {"grid_stride": False}
+POSE_ADJOINT_OPTIONS = {"cuda_max_registers": 64}
+
+
 def _make_forward(sampler: str, skip: bool, **options):
     value_at = texture_trilinear if sampler == "texture" else exact_trilinear
     name = f"drr_forward_{sampler}" + ("_skip" if skip else "") + options.pop("suffix", "")
 
-    @wp.kernel(name=name, enable_backward=False, **options)
+    @wp.kernel(name=name, enable_backward=False, **{**FORWARD_OPTIONS, **options})
     def drr_forward(
         padded: wp.array3d(dtype=wp.float32),
         texture: wp.Texture3D,
@@ -360,7 +369,7 @@ def _make_forward(sampler: str, skip: bool, **options):
 def _make_pose_adjoint(skip: bool, **options):
     name = "drr_pose_adjoint" + ("_skip" if skip else "") + options.pop("suffix", "")
 
-    @wp.kernel(name=name, enable_backward=False, **options)
+    @wp.kernel(name=name, enable_backward=False, **{**POSE_ADJOINT_OPTIONS, **options})
     def drr_pose_adjoint(
         padded: wp.array3d(dtype=wp.float32),
         occupancy: wp.array3d(dtype=wp.uint8),
