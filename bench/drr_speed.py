@@ -633,6 +633,12 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
     return "\n".join(lines) + "\n"
 
 
+# Reference limits of a GH100 chip (H100 SXM and H200 alike): its texture units filter about 500 G
+# trilinear samples/s, and its L1 caches deliver 132 SMs x 128 B/clock x 1.98 GHz, about 33 TB/s.
+TEXTURE_PEAK_SAMPLES = 500e9
+L1_BANDWIDTH = 132 * 128 * 1.98e9
+
+
 def memory_bandwidth(device_name: str) -> tuple[float, str]:
     """(bytes/s, what it is) of the card's memory: the H200's HBM3e or the H100 SXM's HBM3."""
     if "H200" in device_name:
@@ -642,33 +648,52 @@ def memory_bandwidth(device_name: str) -> tuple[float, str]:
     return 3.35e12, f"(an H100's HBM3, assumed: {device_name} is not in bench.drr_speed's table)"
 
 
-def limits_summary(data: dict, peak_samples: float, bandwidth: float) -> str:
-    """How close warpdrr's measured throughput is to the device's sampling and bandwidth limits.
+def limits_summary(data: dict, texture_peak: float = TEXTURE_PEAK_SAMPLES, l1_bandwidth: float = L1_BANDWIDTH) -> str:
+    """How close warpdrr's measured throughput is to the chip's sampling limits.
 
-    Dense-equivalent samples/s = samples per ray * rays * DRR/s (what a march without skipping would
-    have to do at that speed); evaluated samples/s counts only the samples warpdrr actually interpolates
-    (skipping); bytes/s assumes 8 float32 corner loads per trilinear sample (32 B, an upper bound on
-    cache traffic; neighbouring samples share lines, and a 128^3 float32 volume (8 MB) stays in L2).
+    Samples are the ones warpdrr interpolates (with skipping, those in occupied cells; the dense
+    equivalent is what a march without skipping would need for the same DRR/s). Forward+backward
+    marches every ray twice: the forward (texture or exact) and the pose adjoint (always exact).
+    Texture samples are set against the texture units' peak; exact samples each load 8 float32
+    corners (32 B), set against the L1 bandwidth: the 8 MB volume stays in the 50 MB L2 and a warp's
+    neighbouring rays share cache lines, so memory (HBM) is not the limit, and 32 B per sample is an
+    upper bound on the traffic.
     """
-    lines = ["| renderer | config | mode | DRR/s | dense-equiv. G samples/s | evaluated G samples/s | "
-             "% of texture peak (evaluated) | TB/s at 32 B/sample | % of bandwidth |",
+    lines = ["| renderer | config | mode | DRR/s | dense-equiv. G samples/s | evaluated G samples/s (marches) | "
+             "texture samples, % of peak | exact samples: TB/s at 32 B | % of L1 bandwidth |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for row in data["results"]:
         if not row["renderer"].startswith("warpdrr") or row.get("error") or not row.get("drr_per_s"):
             continue
         st = data["sample_stats"][str(row["size"])]
         rays = row["size"] ** 2 * st["rays_hitting_support_fraction"]
-        dense = st["dense_samples_per_ray"] * rays * row["drr_per_s"]
+        marches = 2 if row["mode"] == "bwd" else 1
+        dense = st["dense_samples_per_ray"] * rays * row["drr_per_s"] * marches
         skip = not row["renderer"].endswith("-noskip")
-        per_ray = st["evaluated_samples_per_ray"] if skip else st["dense_samples_per_ray"]
-        evaluated = per_ray * rays * row["drr_per_s"]
+        per_march = (st["evaluated_samples_per_ray"] if skip else st["dense_samples_per_ray"]) * rays * row["drr_per_s"]
+        texture_samples = per_march if "-texture" in row["renderer"] else 0.0
+        exact_samples = per_march * marches - texture_samples
+        texture_text = f"{100 * texture_samples / texture_peak:.0f} %" if texture_samples else "-"
         lines.append(
             f"| {row['renderer']} | {row['size']}x{row['size']} B={row['batch']} | {row['mode']} | "
-            f"{row['drr_per_s']:,.0f} | {dense / 1e9:,.1f} | {evaluated / 1e9:,.1f} | "
-            f"{100 * evaluated / peak_samples:.0f} % | {evaluated * 32 / 1e12:.2f} | "
-            f"{100 * evaluated * 32 / bandwidth:.0f} % |"
+            f"{row['drr_per_s']:,.0f} | {dense / 1e9:,.1f} | {per_march * marches / 1e9:,.1f} ({marches}) | "
+            f"{texture_text} | {exact_samples * 32 / 1e12:.2f} | {100 * exact_samples * 32 / l1_bandwidth:.0f} % |"
         )
     return "\n".join(lines)
+
+
+def limits_section(data: dict, device_name: str) -> str:
+    """The markdown "How close to the limit" section of a CUDA run."""
+    bandwidth, memory = memory_bandwidth(device_name)
+    return (
+        "\n### How close to the limit (warpdrr rows)\n\n" + limits_summary(data) + "\n\n"
+        f"Reference limits: about {TEXTURE_PEAK_SAMPLES / 1e9:.0f} G trilinear texture samples/s (the texture "
+        f"units of a GH100 chip, H100 or H200) and about {L1_BANDWIDTH / 1e12:.0f} TB/s of L1 bandwidth (132 SMs "
+        "x 128 B per clock at 1.98 GHz). Forward+backward counts two marches per ray, the forward and the "
+        "(exact) pose adjoint. The 8 MB volume stays in the 50 MB L2, so the card's "
+        f"{bandwidth / 1e12:.2f} TB/s {memory} is not what bounds a march; 32 B per exact sample (8 float32 "
+        "corner loads) is an upper bound on its cache traffic, since a warp's neighbouring rays share lines.\n"
+    )
 
 
 def marker_volume(volume: Volume) -> Volume:
@@ -884,14 +909,7 @@ def main(argv=None) -> None:
         ],
     }
     if device.type == "cuda":
-        bandwidth, memory = memory_bandwidth(torch.cuda.get_device_name(device))
-        report += "\n### How close to the limit (warpdrr rows)\n\n" + limits_summary(data, 500e9, bandwidth) + "\n"
-        report += (
-            f"\nReference limits: about 500 G trilinear texture samples/s (the texture units of a GH100 chip, "
-            f"H100 or H200) and {bandwidth / 1e12:.2f} TB/s {memory}; the 8 MB volume stays in the 50 MB L2, so "
-            "the bytes column is the load traffic a hand-written trilinear (8 float32 loads per sample) asks "
-            "of L1/L2, an upper bound.\n"
-        )
+        report += limits_section(data, torch.cuda.get_device_name(device))
     print(report)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -76,6 +76,8 @@ def _warp_stream(device: torch.device):
     key = (torch_stream.device.index, torch_stream.cuda_stream)
     stream = _stream_cache.get(key)
     if stream is None:
+        if len(_stream_cache) >= 16:  # a program that makes streams on the fly does not keep them all alive
+            _stream_cache.clear()
         stream = wp.stream_from_torch(torch_stream)
         _stream_cache[key] = stream
     return stream

@@ -1,0 +1,39 @@
+"""bench.drr_speed's "how close to the limit" arithmetic: which samples count against which limit."""
+
+from bench.drr_speed import L1_BANDWIDTH, TEXTURE_PEAK_SAMPLES, limits_summary
+
+
+def _row(renderer, mode, rate=1e7):
+    return {"renderer": renderer, "size": 10, "batch": 1, "mode": mode, "drr_per_s": rate, "error": None}
+
+
+def _cells(line):
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_limits_count_both_marches_of_a_backward_and_texture_samples_only_for_the_texture_forward():
+    stats = {"10": {"dense_samples_per_ray": 200.0, "evaluated_samples_per_ray": 50.0, "rays_hitting_support_fraction": 1.0}}
+    data = {
+        "sample_stats": stats,
+        "results": [
+            _row("warpdrr", "fwd"),
+            _row("warpdrr", "bwd"),
+            _row("warpdrr-texture", "fwd"),
+            _row("warpdrr-texture", "bwd"),
+            _row("warpdrr-noskip", "fwd"),
+            _row("nanodrr", "fwd"),  # peers have no row
+        ],
+    }
+    rows = [_cells(line) for line in limits_summary(data).splitlines()[2:]]
+    assert [r[0] for r in rows] == ["warpdrr", "warpdrr", "warpdrr-texture", "warpdrr-texture", "warpdrr-noskip"]
+    per_march = 50.0 * 100 * 1e7  # evaluated samples per ray * rays * DRR/s
+    exact_fwd, exact_bwd, texture_fwd, texture_bwd, dense_fwd = rows
+    assert exact_fwd[5] == f"{per_march / 1e9:,.1f} (1)" and exact_fwd[6] == "-"
+    assert exact_fwd[7] == f"{per_march * 32 / 1e12:.2f}"
+    assert exact_bwd[5] == f"{2 * per_march / 1e9:,.1f} (2)"
+    assert exact_bwd[8] == f"{100 * 2 * per_march * 32 / L1_BANDWIDTH:.0f} %"
+    # The texture forward's samples go to the texture units; its backward's adjoint march is exact.
+    assert texture_fwd[6] == f"{100 * per_march / TEXTURE_PEAK_SAMPLES:.0f} %" and texture_fwd[7] == "0.00"
+    assert texture_bwd[7] == f"{per_march * 32 / 1e12:.2f}"
+    # Without skipping every sample of the chord is evaluated.
+    assert dense_fwd[5] == f"{200.0 * 100 * 1e7 / 1e9:,.1f} (1)"
