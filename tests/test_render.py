@@ -462,12 +462,20 @@ def test_padded_lookup_is_zero_padding_for_any_point():
 
 
 def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
-    """The Warp pose kernels (pose -> R, t; dL/dR, dL/dt -> dL/dpose) against warpdrr.pose_to_rt and
-    torch autograd through it, at poses far from zero (up to 170 deg, where a sign slip would show)."""
+    """The kernels' pose conversion (``pose_rt``, which every ray-march thread calls) and chain rule
+    (dL/dR, dL/dt -> dL/dpose) against warpdrr.pose_to_rt and torch autograd through it, at poses far
+    from zero (up to 170 deg, where a sign slip would show)."""
     import warp as wp
 
     from warpdrr import kernels
     from warpdrr.render import _Launcher
+
+    @wp.kernel
+    def convert(poses: wp.array2d(dtype=wp.float32), rotations: wp.array(dtype=wp.mat33), translations: wp.array(dtype=wp.vec3)):
+        b = wp.tid()
+        rot, trans = kernels.pose_rt(poses, b)
+        rotations[b] = rot
+        translations[b] = trans
 
     g = torch.Generator().manual_seed(11)
     pose = ((torch.rand((7, 6), generator=g) * 2 - 1) * torch.tensor([170.0, 85.0, 170.0, 50.0, 50.0, 200.0])).to(device)
@@ -478,7 +486,7 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     grad_pose = torch.empty((7, 6), device=device)
     launcher = _Launcher(pose.device)
     a = launcher.array
-    launcher.launch(kernels.pose_to_rt, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
+    launcher.launch(convert, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
     launcher.launch(kernels.pose_gradient, 7, [a(pose), a(partials), a(grad_pose)])
     pose64 = pose.double().requires_grad_(True)
     r_ref, t_ref = wd.pose_to_rt(pose64)

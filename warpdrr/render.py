@@ -115,13 +115,12 @@ def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device
     return texture
 
 
-def _ray_args(spacing_xyz, rotations, translations, geometry, launcher):
-    """The ray and pose arguments every ray-march kernel takes, in the kernels' order."""
-    a = launcher.array
+def _ray_args(spacing_xyz, poses, geometry):
+    """The ray and pose arguments every ray-march kernel takes, in the kernels' order (``poses`` a
+    Warp descriptor of the (B, 6) float32 poses)."""
     return [
         wp.vec3(*spacing_xyz),
-        a(rotations, wp.mat33),
-        a(translations, wp.vec3),
+        poses,
         float(geometry.sid),
         float(geometry.sdd),
         float(geometry.pixel_size),
@@ -129,18 +128,14 @@ def _ray_args(spacing_xyz, rotations, translations, geometry, launcher):
     ]
 
 
-def _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher):
-    """Arguments shared by the forward and pose-adjoint kernels, after their volume arguments."""
-    return [launcher.array(occupancy), float(cell)] + _ray_args(spacing_xyz, rotations, translations, geometry, launcher)
-
-
 class _WarpDRR(torch.autograd.Function):
     """Image (B, H, W) from values and pose (B, 6). Backward: hand-written Warp adjoints.
 
     ``padded`` is ``values`` with ``kernels.VOLUME_PAD`` zero voxels on every side (the samplers read
-    it); gradients flow to ``values`` only. The pose becomes (R, t) and the adjoint's dL/dR, dL/dt
-    become dL/dpose in Warp kernels (``kernels.pose``), not in torch: a batch-1 call is bound by
-    per-call work, and torch would need some thirty launches for it.
+    it); gradients flow to ``values`` only. Each ray-march thread turns its pose into (R, t) itself, and
+    the adjoint's dL/dR, dL/dt become dL/dpose in a Warp kernel (``kernels.pose``), not in torch: a
+    batch-1 call is bound by per-call work, and torch would need some thirty launches for it. For
+    the same reason each tensor is wrapped for Warp once per call.
     """
 
     @staticmethod
@@ -150,58 +145,53 @@ class _WarpDRR(torch.autograd.Function):
         pose32 = pose.detach().to(torch.float32).contiguous()
         spacing_xyz = (spacing[2], spacing[1], spacing[0])
         batch = pose32.shape[0]
-        rotations = torch.empty((batch, 3, 3), dtype=torch.float32, device=device)
-        translations = torch.empty((batch, 3), dtype=torch.float32, device=device)
         image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
         launcher = _Launcher(device)
         a = launcher.array
-        launcher.launch(kernels.pose_to_rt, batch, [a(pose32), a(rotations, wp.mat33), a(translations, wp.vec3)])
-        args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
-        use_texture = sampler == "texture"
-        texture = _texture(values_c, padded, launcher.wp_device) if use_texture else _texture(None, None, launcher.wp_device)
+        texture = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
         launcher.launch(
             kernels.forward_kernel(sampler, skip_empty),
             (batch, kernels.pixel_threads(geometry.height, geometry.width)),
-            [a(padded), texture] + args + [a(image)],
+            [a(padded), texture, a(occupancy), float(cell)] + _ray_args(spacing_xyz, a(pose32), geometry) + [a(image)],
         )
-        ctx.save_for_backward(values_c, padded, pose32, rotations, translations, occupancy)
+        ctx.save_for_backward(values_c, padded, pose32, occupancy)
         ctx.settings = (spacing_xyz, geometry, cell, skip_empty, pose.dtype)
         return image
 
     @staticmethod
     def backward(ctx, grad_image):
-        values_c, padded, pose32, rotations, translations, occupancy = ctx.saved_tensors
+        values_c, padded, pose32, occupancy = ctx.saved_tensors
         spacing_xyz, geometry, cell, skip_empty, dtype = ctx.settings
         device = values_c.device
-        # A fresh contiguous float32 copy: the kernels only read it, and no buffer outlives the call.
-        grad_image = grad_image.detach().to(torch.float32).contiguous().clone()
+        # Contiguous float32 (an incoming gradient may be expanded or of the pose's dtype); only read.
+        grad_image = grad_image.detach().to(torch.float32).contiguous()
         batch, height, width = grad_image.shape
         grad_values = grad_pose = None
         launcher = _Launcher(device)
         a = launcher.array
+        poses, grad_image_d = a(pose32), a(grad_image)
         if ctx.needs_input_grad[2]:
             block = kernels.ADJOINT_BLOCK if device.type == "cuda" else 1
             blocks = (kernels.pixel_threads(height, width) + block - 1) // block
             partials = torch.empty((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
-            args = _kernel_args(occupancy, cell, spacing_xyz, rotations, translations, geometry, launcher)
+            partials_d = a(partials)
             launcher.launch(
                 kernels.pose_adjoint_kernel(skip_empty),
                 (batch, blocks),
-                [a(padded)] + args + [a(grad_image), a(partials)],
+                [a(padded), a(occupancy), float(cell)] + _ray_args(spacing_xyz, poses, geometry)
+                + [grad_image_d, partials_d],
                 block_dim=block,
             )
             # Deterministic: the blocks are summed in a fixed order, no float atomics.
             grad_pose = torch.empty((batch, 6), dtype=torch.float32, device=device)
-            launcher.launch(kernels.pose_gradient, batch, [a(pose32), a(partials), a(grad_pose)])
+            launcher.launch(kernels.pose_gradient, batch, [poses, partials_d, a(grad_pose)])
             grad_pose = grad_pose.to(dtype)
         if ctx.needs_input_grad[0]:
             grad_values = torch.zeros_like(values_c)
             launcher.launch(
                 kernels.drr_volume_adjoint,
                 (batch, kernels.pixel_threads(height, width)),
-                [a(values_c)]
-                + _ray_args(spacing_xyz, rotations, translations, geometry, launcher)
-                + [a(grad_image), a(grad_values)],
+                [a(values_c)] + _ray_args(spacing_xyz, poses, geometry) + [grad_image_d, a(grad_values)],
             )
         return grad_values, None, grad_pose, None, None, None, None, None, None
 

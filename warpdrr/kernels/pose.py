@@ -1,10 +1,10 @@
-"""Pose kernels: (rx, ry, rz deg, tx, ty, tz mm) -> (R, t) for the ray march, and the chain rule back
-from the ray march's per-block dL/dR, dL/dt to dL/dpose.
+"""Poses in the kernels: (rx, ry, rz deg, tx, ty, tz mm) -> (R, t), which every ray-march thread
+evaluates for its own pose (``pose_rt``), and the chain rule back from the ray march's per-block
+dL/dR, dL/dt to dL/dpose (kernel ``pose_gradient``).
 
-They do in one launch each what ``warpdrr.geometry.pose_to_rt`` and torch autograd would do in some
-thirty small torch operations per call, each a separate launch on a GPU, plus the autograd graph. At
-batch 1 a render call is bound by such per-call work: it takes the same time at 128 x 128 and
-200 x 200 (bench/results/drr_speed.md). ``pose_to_rt`` stays the
+Together they do what ``warpdrr.geometry.pose_to_rt`` and torch autograd would do in some thirty
+small torch operations per call, each a separate launch on a GPU, plus the autograd graph; at batch 1
+a render call is bound by such per-call work (bench/results/drr_speed.md). ``pose_to_rt`` stays the
 reference (and the path of the twice-differentiable torch renderer); tests/test_render.py checks
 that both agree.
 
@@ -13,7 +13,9 @@ R = Rx(rx) Ry(ry) Rz(rz), as in ``warpdrr.geometry.euler_to_matrix``.
 
 import warp as wp
 
-from .raymarch import POSE_ADJOINT_SIZE, vec12
+# Per-pose adjoint of the ray march: 9 entries of dL/dR (row-major) then 3 of dL/dt.
+POSE_ADJOINT_SIZE = 12
+vec12 = wp.types.vector(length=POSE_ADJOINT_SIZE, dtype=wp.float32)
 
 # Hand-written chain rule below: Warp need not generate (and compile) adjoints for this module.
 wp.set_module_options({"enable_backward": False})
@@ -51,18 +53,11 @@ def _frobenius(a: wp.mat33, b: wp.mat33):
     return total
 
 
-@wp.kernel
-def pose_to_rt(
-    poses: wp.array2d(dtype=wp.float32),
-    rotations: wp.array(dtype=wp.mat33),
-    translations: wp.array(dtype=wp.vec3),
-):
-    """One thread per pose: rotations[b] = Rx Ry Rz of poses[b, :3] (degrees), translations[b] =
-    poses[b, 3:] (mm)."""
-    b = wp.tid()
+@wp.func
+def pose_rt(poses: wp.array2d(dtype=wp.float32), b: int):
+    """(R, t) of pose b: R = Rx Ry Rz of poses[b, :3] (degrees), t = poses[b, 3:] (mm)."""
     c, s = _cos_sin(poses, b)
-    rotations[b] = _rx(c[0], s[0]) * _ry(c[1], s[1]) * _rz(c[2], s[2])
-    translations[b] = wp.vec3(poses[b, 3], poses[b, 4], poses[b, 5])
+    return _rx(c[0], s[0]) * _ry(c[1], s[1]) * _rz(c[2], s[2]), wp.vec3(poses[b, 3], poses[b, 4], poses[b, 5])
 
 
 @wp.kernel

@@ -1,8 +1,9 @@
 """Warp kernels of the DRR ray march: forward image, pose backward, volume backward.
 
-One source for CPU and CUDA. Nothing here knows about torch or poses as Euler angles: a pose arrives
-as a rotation R and translation t (camera <- volume, mm); the torch bridge in ``warpdrr/render.py``
-converts, launches and chains gradients.
+One source for CPU and CUDA. Nothing here knows about torch. Each thread reads its pose (B, 6: rx, ry,
+rz deg, tx, ty, tz mm) and turns it into a rotation R and translation t (camera <- volume, mm) with
+``pose.pose_rt``: a few sines and cosines per thread cost less than a separate launch per call. The
+torch bridge in ``warpdrr/render.py`` launches and chains gradients.
 
 Ray model (shared with the torch reference ``render_reference``): the ray of pixel (i, j) leaves the
 source s = (0, 0, -sid) towards the pixel centre; samples sit at distances (k + 0.5) * step from the
@@ -40,6 +41,8 @@ them remains in the generated code.
 
 import warp as wp
 
+from .pose import POSE_ADJOINT_SIZE, pose_rt, vec12
+
 # Warp's start-up banner and per-module load messages are noise in a library; warnings still show.
 wp.config.log_level = wp.LOG_WARNING
 # The adjoints below are hand-written, so Warp need not generate (and compile) its own.
@@ -49,9 +52,6 @@ wp.set_module_options({"enable_backward": False})
 TILE_W = 8
 TILE_H = 4
 
-# Per-pose adjoint: 9 entries of dL/dR (row-major) then 3 of dL/dt.
-POSE_ADJOINT_SIZE = 12
-vec12 = wp.types.vector(length=POSE_ADJOINT_SIZE, dtype=wp.float32)
 
 # Zero voxels on each side of the padded volume the samplers read (see the module docstring).
 VOLUME_PAD = 2
@@ -330,8 +330,7 @@ def _make_forward(sampler: str, skip: bool, **options):
         occupancy: wp.array3d(dtype=wp.uint8),
         cell: float,
         spacing: wp.vec3,
-        rotations: wp.array(dtype=wp.mat33),
-        translations: wp.array(dtype=wp.vec3),
+        poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
         pixel_size: float,
@@ -344,9 +343,9 @@ def _make_forward(sampler: str, skip: bool, **options):
         i, j = tiled_pixel(p, height, width)
         if i >= height or j >= width:
             return
+        rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rotations[b], translations[b], unpadded_grid(padded), spacing, sid, sdd,
-            pixel_size, step,
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
         )
         total = float(0.0)
         if wp.static(skip):
@@ -375,8 +374,7 @@ def _make_pose_adjoint(skip: bool, **options):
         occupancy: wp.array3d(dtype=wp.uint8),
         cell: float,
         spacing: wp.vec3,
-        rotations: wp.array(dtype=wp.mat33),
-        translations: wp.array(dtype=wp.vec3),
+        poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
         pixel_size: float,
@@ -403,8 +401,7 @@ def _make_pose_adjoint(skip: bool, **options):
         if i < height and j < width:
             weight = grad_image[b, i, j] * step
             if weight != 0.0:
-                rot = rotations[b]
-                trans = translations[b]
+                rot, trans = pose_rt(poses, b)
                 direction, u0, du, k, k_end = ray_samples(
                     i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
                 )
@@ -463,8 +460,7 @@ def pose_adjoint_kernel(skip_empty: bool):
 def drr_volume_adjoint(
     values: wp.array3d(dtype=wp.float32),
     spacing: wp.vec3,
-    rotations: wp.array(dtype=wp.mat33),
-    translations: wp.array(dtype=wp.vec3),
+    poses: wp.array2d(dtype=wp.float32),
     sid: float,
     sdd: float,
     pixel_size: float,
@@ -483,8 +479,9 @@ def drr_volume_adjoint(
     weight = grad_image[b, i, j] * step
     if weight != 0.0:
         grid = wp.vec3(float(values.shape[2]), float(values.shape[1]), float(values.shape[0]))
+        rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rotations[b], translations[b], grid, spacing, sid, sdd, pixel_size, step
+            i, j, height, width, rot, trans, grid, spacing, sid, sdd, pixel_size, step
         )
         while k < k_end:
             scatter_trilinear(grad_values, sample_point(u0, du, k, step), weight)
