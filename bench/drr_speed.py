@@ -452,6 +452,16 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def cuda_call_seconds(step) -> float:
+    """Seconds of one ``step()`` on the current CUDA stream, between two CUDA events."""
+    begin, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    begin.record()
+    step()
+    end.record()
+    end.synchronize()
+    return begin.elapsed_time(end) / 1e3
+
+
 @dataclass
 class Measurement:
     seconds: float | None = None  # median per call
@@ -483,12 +493,7 @@ def measure(step, device: torch.device, args) -> Measurement:
             if times and time.perf_counter() - started > args.max_config_time:
                 break  # a slow peer config: fewer calls rather than minutes on one cell
             if device.type == "cuda":
-                begin, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-                begin.record()
-                step()
-                end.record()
-                end.synchronize()
-                times.append(begin.elapsed_time(end) / 1e3)
+                times.append(cuda_call_seconds(step))
             else:
                 begin = time.perf_counter()
                 step()

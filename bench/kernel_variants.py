@@ -36,6 +36,7 @@ import torch
 import warpdrr
 from warpdrr.kernels import raymarch
 
+from .drr_speed import cuda_call_seconds
 from .environment import machine_description, versions
 
 # label -> Warp kernel options merged over the shipped ones (None removes a cap).
@@ -68,12 +69,7 @@ def timed(step, min_time: float) -> float:
     times = []
     started = time.perf_counter()
     while len(times) < 3 or time.perf_counter() - started < min_time:
-        begin, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        begin.record()
-        step()
-        end.record()
-        end.synchronize()
-        times.append(begin.elapsed_time(end) / 1e3)
+        times.append(cuda_call_seconds(step))
     return statistics.median(times)
 
 
