@@ -307,6 +307,35 @@ def test_cuda_matches_cpu():
     torch.testing.assert_close(cuda_grad.cpu(), cpu_grad, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.cuda
+def test_kernels_run_on_torchs_current_stream():
+    """Under ``torch.cuda.stream(side)`` the kernels must be ordered on the side stream: the images
+    and pose gradients torch reads right after render and backward, on that stream, are complete.
+    The side stream is held back by a GPU sleep before the backward, so a kernel queued on any other
+    stream would run too early (before its input gradient exists) or be read too early."""
+    volume = wd.pelvis_phantom(1).to("cuda")
+    geometry = wd.Geometry.paper()
+    pose = wd.sample_poses(64, "gao", torch.Generator().manual_seed(21)).cuda()
+    weights = torch.rand((64, geometry.height, geometry.width), generator=torch.Generator().manual_seed(22)).cuda()
+    expected = wd.render(volume, pose, geometry)
+    leaf = pose.clone().requires_grad_(True)
+    (expected_grad,) = torch.autograd.grad((wd.render(volume, leaf, geometry) * weights).sum(), leaf)
+    torch.cuda.synchronize()
+
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        side_leaf = pose.clone().requires_grad_(True)
+        image = wd.render(volume, side_leaf, geometry)
+        image_copy = image.detach().clone()  # read on the side stream, right after the launch
+        torch.cuda._sleep(20_000_000)  # tens of milliseconds of GPU time on the side stream only
+        (grad,) = torch.autograd.grad((image * weights).sum(), side_leaf)
+        grad_copy = grad.clone()
+    torch.cuda.current_stream().wait_stream(side)
+    torch.testing.assert_close(image_copy, expected, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(grad_copy, expected_grad, rtol=1e-5, atol=1e-5)
+
+
 def test_texture_sampler(device):
     """Software filtering on CPU is exact; CUDA's hardware filter keeps 8 fractional weight bits."""
     volume = blob_volume(device)
