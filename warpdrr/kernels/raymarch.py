@@ -48,9 +48,11 @@ wp.config.log_level = wp.LOG_WARNING
 # The adjoints below are hand-written, so Warp need not generate (and compile) its own.
 wp.set_module_options({"enable_backward": False})
 
-# Every per-pixel kernel gives a warp's 32 lanes an 8 x 4 block of pixels (see tiled_pixel).
+# Every per-pixel kernel gives a warp's 32 lanes a TILE_W x TILE_H block of pixels (see tiled_pixel).
 TILE_W = 8
 TILE_H = 4
+_TILE_W = wp.constant(TILE_W)
+_TILE_H = wp.constant(TILE_H)
 
 
 # Zero voxels on each side of the padded volume the samplers read (see the module docstring).
@@ -297,12 +299,13 @@ def tiled_pixel(p: int, height: int, width: int):
     loads and occupied cells coincide more. Measured on an H100 at batch 256: 1.07-1.21x faster
     forward, 1.14x forward+backward (bench/results/drr_speed.md). Threads past the image's right or
     bottom edge get a column or row out of range, and return."""
-    tile = p // 32
-    lane = p - tile * 32
-    tiles_x = (width + 7) // 8
+    tile = p // (_TILE_W * _TILE_H)
+    lane = p - tile * (_TILE_W * _TILE_H)
+    tiles_x = (width + _TILE_W - 1) // _TILE_W
     ty = tile // tiles_x
     tx = tile - ty * tiles_x
-    return ty * 4 + lane // 8, tx * 8 + lane - (lane // 8) * 8
+    row_in_tile = lane // _TILE_W
+    return ty * _TILE_H + row_in_tile, tx * _TILE_W + lane - row_in_tile * _TILE_W
 
 
 def pixel_threads(height: int, width: int) -> int:
