@@ -23,8 +23,7 @@ step (``Geometry.step``) is chosen so that the mean number of samples per ray ov
 support equals ``--samples`` (printed as "achieved"). DiffDRR's Siddon renderer visits every voxel
 boundary plane (3 (n + 1) - 1 lookups per ray), which is not configurable. The peers get the pose
 through ``warpdrr.pose_to_rt`` (torch, differentiable) turned into their own camera matrices; warpdrr's
-``render`` converts it in a Warp kernel of its own (``warpdrr/kernels/pose.py``), part of what it costs
-per call.
+kernels convert it themselves, per thread (``warpdrr/kernels/pose.py``), part of what they cost.
 Before timing, each renderer's identity-pose and random-pose images are compared with warpdrr's
 (relative L2 difference) so the comparison is between renderers computing the same image.
 
