@@ -72,17 +72,22 @@ def padded_base(x0: float, padded_size: int):
 
 
 @wp.func
-def trilinear(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
-    """Trilinear interpolant with zero padding at u (indices of the unpadded grid)."""
+def padded_corner(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
+    """The low corner of u's voxel cube as padded indices (ix, iy, iz), and u's fractions past it
+    (fx, fy, fz): what the trilinear value and gradient both start from."""
     x0 = wp.floor(u[0])
     y0 = wp.floor(u[1])
     z0 = wp.floor(u[2])
-    fx = u[0] - x0
-    fy = u[1] - y0
-    fz = u[2] - z0
     ix = padded_base(x0, padded.shape[2])
     iy = padded_base(y0, padded.shape[1])
     iz = padded_base(z0, padded.shape[0])
+    return ix, iy, iz, u[0] - x0, u[1] - y0, u[2] - z0
+
+
+@wp.func
+def trilinear(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
+    """Trilinear interpolant with zero padding at u (indices of the unpadded grid)."""
+    ix, iy, iz, fx, fy, fz = padded_corner(padded, u)
     # Same expression order as the reference lerps, so the image is reproducible across versions.
     c00 = padded[iz, iy, ix] * (1.0 - fx) + padded[iz, iy, ix + 1] * fx
     c10 = padded[iz, iy + 1, ix] * (1.0 - fx) + padded[iz, iy + 1, ix + 1] * fx
@@ -111,15 +116,7 @@ def trilinear_gradient(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
     Factored through the four x-lerps a_yz (the interpolant is sum_yz w_y w_z a_yz), which shares
     work between the three components: about half the arithmetic of the expanded form.
     """
-    x0 = wp.floor(u[0])
-    y0 = wp.floor(u[1])
-    z0 = wp.floor(u[2])
-    fx = u[0] - x0
-    fy = u[1] - y0
-    fz = u[2] - z0
-    ix = padded_base(x0, padded.shape[2])
-    iy = padded_base(y0, padded.shape[1])
-    iz = padded_base(z0, padded.shape[0])
+    ix, iy, iz, fx, fy, fz = padded_corner(padded, u)
     v000 = padded[iz, iy, ix]
     v100 = padded[iz, iy, ix + 1]
     v010 = padded[iz, iy + 1, ix]
