@@ -314,7 +314,7 @@ def pixel_threads(height: int, width: int) -> int:
 # (bench/results/drr_speed.md): without Warp's default grid-stride loop the forward kernels need
 # 53-64 registers instead of 71-78, so 4 blocks of 256 threads fit on an SM instead of 3: 1.06-1.18x
 # faster. The pose adjoint needs 128 registers (2 blocks per SM); capped at 64 it spills a little to
-# local memory but fits 4 blocks, and is 1.14x faster forward+backward (caps of 80 and 96: 1.10x, 0.99x).
+# local memory but fits 4 blocks, and is 1.14x faster forward+backward (caps of 80 and 96: 1.09-1.10x, 0.99x).
 FORWARD_OPTIONS = {"grid_stride": False}
 POSE_ADJOINT_OPTIONS = {"cuda_max_registers": 64}
 
