@@ -250,6 +250,23 @@ def test_grad_output_buffer_reuse_does_not_corrupt_gradients():
         assert torch.equal(g, results[0])
 
 
+def test_replayed_launches_take_each_calls_arguments(device):
+    # Same detector and batch, so every call after the first replays the same recorded launches; the
+    # volumes, spacings, steps and distances differ, and each call must see only its own.
+    volumes = [blob_volume(device), blob_volume(device, seed=3, shape=(16, 20, 18), spacing=(1.5, 2.0, 2.2))]
+    geometries = [GEOMETRY, wd.Geometry(sdd=900.0, sid=700.0, height=18, width=15, pixel_size=3.5, step=1.2)]
+    poses = random_poses(2, seed=15, device=device)
+    for volume, geometry in [(volumes[0], geometries[0]), (volumes[1], geometries[1]), (volumes[0], geometries[1])] * 2:
+        pose = poses.float().requires_grad_(True)
+        image = wd.render(volume, pose, geometry)
+        (grad,) = torch.autograd.grad(image.square().sum(), pose)
+        reference_pose = poses.clone().requires_grad_(True)
+        reference = wd.render_reference(volume, reference_pose, geometry)
+        (reference_grad,) = torch.autograd.grad(reference.square().sum(), reference_pose)
+        torch.testing.assert_close(image.double(), reference, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(grad.double(), reference_grad, rtol=2e-3, atol=1e-3)
+
+
 def test_odd_detector_sizes_and_any_batch():
     volume = blob_volume()
     g = wd.Geometry(sdd=1020.0, sid=800.0, height=37, width=23, pixel_size=2.5, step=2.0)

@@ -13,6 +13,7 @@ The two agree to float32 rounding (about 1e-5 relative on pelvis DRRs; see tests
 
 from __future__ import annotations
 
+import threading
 import weakref
 
 import torch
@@ -55,13 +56,41 @@ class _Launcher:
         # A bare descriptor (return_ctype) rather than a wp.array: a third of the host cost per launch.
         return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
 
-    def launch(self, kernel, dim, inputs, block_dim=None):
-        if block_dim is None:
-            wp.launch(kernel, dim=dim, inputs=inputs, device=self.wp_device, stream=self.stream)
-        else:
-            wp.launch_tiled(
-                kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device, stream=self.stream
-            )
+    def launch(self, kernel, dim: tuple, inputs: list, block_dim: int | None = None):
+        """Launch ``kernel`` over ``dim`` threads (tiled in blocks of ``block_dim`` when given).
+
+        ``inputs`` are the kernel's arguments as Warp descriptors (arrays from :meth:`array`,
+        textures from ``__ctype__()``), Python floats and Warp vectors. The first launch of a
+        (kernel, device, dim, block) is recorded (``record_cmd``); later ones replay the record with
+        the new arguments: wp.launch re-validates and re-packs every argument each call, which
+        measured half the host time of a batch-1 render.
+        """
+        key = (kernel, self.wp_device, dim, block_dim)
+        with _recorded_lock:
+            command = _recorded_launches.get(key)
+            if command is None:
+                if len(_recorded_launches) >= 64:  # many image sizes or batches: keep the recent ones
+                    _recorded_launches.clear()
+                if block_dim is None:
+                    command = wp.launch(kernel, dim=dim, inputs=inputs, device=self.wp_device, record_cmd=True)
+                else:
+                    command = wp.launch_tiled(
+                        kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device, record_cmd=True
+                    )
+                _recorded_launches[key] = command
+            else:
+                for index, value in enumerate(inputs):
+                    command.set_param_at_index_from_ctype(index, value)
+            # CUDA copies the arguments when the launch is queued and CPU kernels run before this
+            # returns, so the next caller may overwrite them once the lock is released.
+            command.launch(self.stream)
+
+
+# (kernel, Warp device, launch dims, block size) -> wp.Launch. The lock keeps one thread's arguments
+# from being replaced by another's between setting them and launching (autograd runs backward on its
+# own thread).
+_recorded_launches: dict = {}
+_recorded_lock = threading.Lock()
 
 
 # (device index, CUDA stream handle) -> wp.Stream wrapping torch's stream. A fresh wp.Stream per call
@@ -83,7 +112,7 @@ def _warp_stream(device: torch.device):
     return stream
 
 
-# id(padded values) -> (weak reference to them, texture). The padded copy is the Volume's cache entry,
+# id(padded values) -> (weak reference to them, texture, its descriptor). The padded copy is the Volume's cache entry,
 # rebuilt whenever the values change (see Volume._padded_values), so its identity says whether a
 # texture is current; a data pointer and version counter would not (a new tensor can reuse a freed
 # one's address at version 0 and would be served the old volume's texture).
@@ -92,15 +121,16 @@ _PLACEHOLDER_KEY = "placeholder"
 
 
 def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device: str):
-    """A zero-bordered, linearly filtered wp.Texture3D of ``values``, cached while ``padded`` (the
-    volume's padded copy of the same values) is alive and current.
+    """A zero-bordered, linearly filtered wp.Texture3D of ``values`` and its kernel-argument
+    descriptor, cached while ``padded`` (the volume's padded copy of the same values) is alive and
+    current. The caller holds the texture until its launches are queued.
 
     ``values=None`` gives a 1-voxel placeholder for launches that do not sample a texture.
     """
     key = (wp_device, _PLACEHOLDER_KEY) if values is None else (wp_device, id(padded))
     entry = _texture_cache.get(key)
     if entry is not None and (values is None or entry[0]() is padded):
-        return entry[1]
+        return entry[1], entry[2]
     data = wp.zeros((1, 1, 1), dtype=wp.float32, device=wp_device) if values is None else wp.from_torch(values)
     texture = wp.Texture3D(
         data,
@@ -111,8 +141,9 @@ def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device
     )
     if len(_texture_cache) > 8:
         _texture_cache.clear()
-    _texture_cache[key] = (None if values is None else weakref.ref(padded), texture)
-    return texture
+    descriptor = texture.__ctype__()
+    _texture_cache[key] = (None if values is None else weakref.ref(padded), texture, descriptor)
+    return texture, descriptor
 
 
 def _ray_args(spacing_xyz, poses, geometry):
@@ -148,11 +179,11 @@ class _WarpDRR(torch.autograd.Function):
         image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
         launcher = _Launcher(device)
         a = launcher.array
-        texture = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
+        texture, texture_d = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
         launcher.launch(
             kernels.forward_kernel(sampler, skip_empty),
             (batch, kernels.pixel_threads(geometry.height, geometry.width)),
-            [a(padded), texture, a(occupancy), float(cell)] + _ray_args(spacing_xyz, a(pose32), geometry) + [a(image)],
+            [a(padded), texture_d, a(occupancy), float(cell)] + _ray_args(spacing_xyz, a(pose32), geometry) + [a(image)],
         )
         ctx.save_for_backward(values_c, padded, pose32, occupancy)
         ctx.settings = (spacing_xyz, geometry, cell, skip_empty, pose.dtype)
