@@ -292,9 +292,36 @@ def test_ray_missing_the_volume_gives_zero():
         ([[0.0] * 6], TypeError, "torch tensor"),
     ],
 )
-def test_bad_poses_are_rejected(pose, error, word):
-    with pytest.raises(error, match=word):
-        wd.render(blob_volume(), pose, GEOMETRY)
+def test_bad_poses_are_rejected(pose, error, word, device):
+    # On CUDA the NaN / infinity test runs after the kernels are queued; the error is the same.
+    pose = pose.to(device) if isinstance(pose, torch.Tensor) else pose
+    for sampler in ("exact", "texture"):
+        with pytest.raises(error, match=word):
+            wd.render(blob_volume(device), pose, GEOMETRY, sampler=sampler)
+    good = random_poses(2, seed=16, dtype=torch.float32, device=device)
+    torch.testing.assert_close(wd.render(blob_volume(device), good, GEOMETRY).double(),
+                               wd.render_reference(blob_volume(device), good.double(), GEOMETRY), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
+    # The renderer rejects such a pose, but on CUDA only after its kernels have been queued on it:
+    # they must end (no 2**31-sample march) and leave the other poses of the batch alone.
+    from warpdrr.render import _WarpDRR
+
+    volume = blob_volume(device)
+    poses = random_poses(3, seed=17, dtype=torch.float32, device=device)
+    for column in range(6):
+        broken = poses.clone()
+        broken[1, column] = bad
+        broken.requires_grad_(True)
+        padded = volume._padded_values(wd.kernels.VOLUME_PAD)
+        occupancy = volume.occupancy(8)
+        image = _WarpDRR.apply(volume.values, padded, broken, occupancy, volume.spacing, GEOMETRY, 8, True, "exact")
+        (grad,) = torch.autograd.grad(image.sum(), broken)
+        assert torch.equal(image[1], torch.zeros_like(image[1]))
+        assert torch.equal(image[[0, 2]], wd.render(volume, poses[[0, 2]], GEOMETRY))
+        assert torch.isfinite(grad[[0, 2]]).all()
 
 
 def test_device_mismatch_and_bad_options_are_rejected():

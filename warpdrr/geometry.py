@@ -293,11 +293,12 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     return v
 
 
-def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
+def check_pose(pose: torch.Tensor, name: str = "pose", finite: bool = True) -> torch.Tensor:
     """Validate a (B, 6) pose tensor (rx, ry, rz deg; tx, ty, tz mm) and return it.
 
     Raises TypeError / ValueError naming the problem: not a tensor, wrong shape, not floating point,
-    NaN or infinity. No value is clipped.
+    NaN or infinity. No value is clipped. ``finite=False`` leaves out the NaN / infinity test, which
+    reads the values (a host sync on CUDA), for a caller that runs it another way.
     """
     if not isinstance(pose, torch.Tensor):
         raise TypeError(f"{name} must be a torch tensor of shape (B, 6), got {type(pose).__name__}")
@@ -307,7 +308,7 @@ def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
         raise ValueError(f"{name} has an empty batch (shape {tuple(pose.shape)})")
     if not pose.is_floating_point():
         raise TypeError(f"{name} must be floating point, got {pose.dtype}")
-    if not bool(torch.isfinite(pose.detach()).all()):
+    if finite and not bool(torch.isfinite(pose.detach()).all()):
         bad = (~torch.isfinite(pose.detach())).any(-1).nonzero().flatten().tolist()
         raise ValueError(f"{name} contains NaN or infinity (batch rows {bad})")
     return pose

@@ -227,7 +227,7 @@ class _WarpDRR(torch.autograd.Function):
         return grad_values, None, grad_pose, None, None, None, None, None, None
 
 
-def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> None:
+def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry, finite: bool = True) -> None:
     if not isinstance(volume, Volume):
         raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
     if not isinstance(geometry, Geometry):
@@ -236,7 +236,37 @@ def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> Non
         raise ValueError(
             f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)"
         )
-    check_pose(pose)
+    check_pose(pose, finite=finite)
+
+
+# Per thread and CUDA device: a pinned flag and an event for the pose's finiteness test. Each call
+# waits on its event before returning, so the next call on the same thread may reuse them.
+_finite_test_buffers = threading.local()
+
+
+def _queue_finite_test(pose: torch.Tensor):
+    """Start testing a CUDA pose for NaN / infinity on its stream; :func:`_raise_unless_finite` reads
+    the answer once the kernels are queued. Reading it first (as ``bool(...)`` does) would make the
+    host wait for all earlier GPU work before queueing this call's, leaving the GPU idle for the
+    whole of the call's host work.
+    """
+    buffers = getattr(_finite_test_buffers, "by_device", None)
+    if buffers is None:
+        buffers = _finite_test_buffers.by_device = {}
+    entry = buffers.get(pose.device)
+    if entry is None:
+        entry = buffers[pose.device] = (torch.empty((), dtype=torch.bool, pin_memory=True), torch.cuda.Event())
+    flag, event = entry
+    flag.copy_(torch.isfinite(pose.detach()).all(), non_blocking=True)
+    event.record()
+    return entry
+
+
+def _raise_unless_finite(pose: torch.Tensor, pending) -> None:
+    flag, event = pending
+    event.synchronize()
+    if not bool(flag):
+        check_pose(pose)  # raises, naming the rows
 
 
 def render(
@@ -271,7 +301,8 @@ def render(
         -y edge. Differentiable with respect to ``pose`` and to ``volume.values`` if it requires grad.
         Poses in a batch are independent: each image depends only on its own pose.
     """
-    _check_inputs(volume, pose, geometry)
+    on_cuda = isinstance(pose, torch.Tensor) and pose.device.type == "cuda"
+    _check_inputs(volume, pose, geometry, finite=not (on_cuda and backend == "warp"))
     if backend == "torch":
         return render_reference(volume, pose, geometry)
     if backend != "warp":
@@ -283,7 +314,13 @@ def render(
     skip = bool(skip_empty) and not volume.values.requires_grad
     occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
     padded = volume._padded_values(kernels.VOLUME_PAD)
-    return _WarpDRR.apply(volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler)
+    pending = _queue_finite_test(pose) if on_cuda else None
+    image = _WarpDRR.apply(volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler)
+    if pending is not None:
+        # The kernels may already have run on a bad pose: a non-finite ray has no samples (see
+        # kernels.raymarch.sample_range), and the image is dropped here.
+        _raise_unless_finite(pose, pending)
+    return image
 
 
 def ray_directions(geometry: Geometry, dtype=torch.float32, device=None) -> torch.Tensor:

@@ -277,7 +277,13 @@ def ray_samples(
     centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
     direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
     u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
-    k, k_end = sample_range(support_interval(u0, du, grid), step)
+    span = support_interval(u0, du, grid)
+    # A NaN or infinite pose gives no samples. The renderer rejects such poses, but on CUDA only
+    # after its kernels are queued on them, and wp.min / wp.max drop a NaN operand, so the other axes
+    # would leave a finite span of samples at NaN positions (reads out of bounds) or an unbounded one.
+    if not (wp.isfinite(u0) and wp.isfinite(du)):
+        span = wp.vec2(1.0, -1.0)
+    k, k_end = sample_range(span, step)
     return direction, u0, du, k, k_end
 
 
