@@ -258,7 +258,7 @@ def _queue_finite_test(pose: torch.Tensor):
         entry = buffers[pose.device] = (torch.empty((), dtype=torch.bool, pin_memory=True), torch.cuda.Event())
     flag, event = entry
     flag.copy_(torch.isfinite(pose.detach()).all(), non_blocking=True)
-    event.record()
+    event.record(torch.cuda.current_stream(pose.device))
     return entry
 
 
