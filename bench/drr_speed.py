@@ -388,6 +388,11 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
 
         note = f"nanodrr.DRR, backend '{backend}', n_samples={samples}"
         if half:
+            import torch._dynamo
+
+            # Each image size, batch and grad mode is a new graph of this one function: dynamo's default
+            # limit of 8 ended the sweep half-way (FailOnRecompileLimitHit under fullgraph=True).
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
             nano = torch.compile(nano, mode="reduce-overhead", fullgraph=True)
             note += ", bfloat16 volume, torch.compile(mode='reduce-overhead', fullgraph=True) (its README's fastest)"
         return Renderer(name, note, nano, f"{samples} per ray (on its chord)")
@@ -739,7 +744,9 @@ def agreement_check(volume, geometry, names, renderers, samples, poses) -> dict:
     for name in names:
         try:
             with torch.no_grad():
-                image = renderers[name](poses).float()
+                # A copy: a CUDA-graph renderer (torch.compile reduce-overhead) reuses its output memory
+                # on the next call, which here is the marker image's.
+                image = renderers[name](poses).float().clone()
                 on_marker = make_renderer(name, marker, geometry, samples, device)
                 offset = (image_centroid(on_marker(poses).float()) - marker_reference).norm(dim=-1)
             diff = (image - reference).flatten(1).norm(dim=1) / reference.flatten(1).norm(dim=1)
