@@ -388,11 +388,11 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
 
         note = f"nanodrr.DRR, backend '{backend}', n_samples={samples}"
         if half:
-            import torch._dynamo
+            import torch._dynamo as dynamo  # a bare "import torch._dynamo" would make torch local here
 
             # Each image size, batch and grad mode is a new graph of this one function: dynamo's default
             # limit of 8 ended the sweep half-way (FailOnRecompileLimitHit under fullgraph=True).
-            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+            dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 64)
             nano = torch.compile(nano, mode="reduce-overhead", fullgraph=True)
             note += ", bfloat16 volume, torch.compile(mode='reduce-overhead', fullgraph=True) (its README's fastest)"
         return Renderer(name, note, nano, f"{samples} per ray (on its chord)")
