@@ -300,6 +300,11 @@ def render(
         (B, H, W) float32 line integrals sum(mu * step) (dimensionless), row 0 at the detector's
         -y edge. Differentiable with respect to ``pose`` and to ``volume.values`` if it requires grad.
         Poses in a batch are independent: each image depends only on its own pose.
+
+    Raises:
+        TypeError / ValueError naming the problem for a wrong type, shape, dtype, device or option,
+        and for a NaN or infinite pose. On CUDA that last test is read after the kernels are queued
+        (so the host need not wait for earlier GPU work); the call still raises before returning.
     """
     on_cuda = isinstance(pose, torch.Tensor) and pose.device.type == "cuda"
     _check_inputs(volume, pose, geometry, finite=not (on_cuda and backend == "warp"))
