@@ -323,7 +323,7 @@ def render(
     image = _WarpDRR.apply(volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler)
     if pending is not None:
         # The kernels may already have run on a bad pose: a non-finite ray has no samples (see
-        # kernels.raymarch.sample_range), and the image is dropped here.
+        # kernels.raymarch.ray_samples), and the image is dropped here.
         _raise_unless_finite(pose, pending)
     return image
 
