@@ -236,6 +236,28 @@ def test_repeated_backward_and_retain_graph(device):
     assert torch.equal(pose.grad, first)  # deterministic: bit-identical on a fresh graph
 
 
+def test_threads_rendering_at_once_each_get_their_own_images():
+    # Threads share the recorded launches (same detector and batch); each must still get its own
+    # volume's image and gradient.
+    from concurrent.futures import ThreadPoolExecutor
+
+    volumes = [blob_volume(seed=s) for s in range(4)]
+    pose = random_poses(2, seed=18, dtype=torch.float32)
+
+    def image_and_grad(volume):
+        leaf = pose.clone().requires_grad_(True)
+        image = wd.render(volume, leaf, GEOMETRY)
+        (grad,) = torch.autograd.grad(image.square().sum(), leaf)
+        return image.detach(), grad
+
+    expected = [image_and_grad(v) for v in volumes]
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(lambda i: image_and_grad(volumes[i % 4]), range(64)))
+    for i, (image, grad) in enumerate(results):
+        assert torch.equal(image, expected[i % 4][0])
+        assert torch.equal(grad, expected[i % 4][1])
+
+
 def test_grad_output_buffer_reuse_does_not_corrupt_gradients():
     volume = blob_volume()
     pose = random_poses(1, seed=13, dtype=torch.float32).requires_grad_(True)
