@@ -31,7 +31,10 @@ Timing: warm-up calls first (Warp and Triton compile kernels on first launch, to
 ``--warmup`` calls, one if a call is slower than ``--min-time``), then repeated calls until ``--min-time``
 seconds and ``--repeats`` calls are reached (whichever is later, at most ``--max-repeats``, and no more
 calls once ``--max-config-time`` is spent); the median per-call time is reported. CUDA is timed with CUDA events
-after ``torch.cuda.synchronize``. A config that fails (out of memory, an error in a peer) is reported
+after ``torch.cuda.synchronize``. By default each timed call ends with a synchronisation, so a call's host
+work and GPU work add up (a call's latency); ``--back-to-back N`` times groups of N calls queued one after
+another with one synchronisation per group and reports the group's time / N, so the host may run ahead of
+the GPU as in a pipeline (throughput). A config that fails (out of memory, an error in a peer) is reported
 with its error instead of stopping the run; ``--time-budget`` skips the remaining configs once spent.
 
 Peers run unmodified through their public APIs. On a machine without torchio (the GPU machine), put a
@@ -456,14 +459,16 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def cuda_call_seconds(step) -> float:
-    """Seconds of one ``step()`` on the current CUDA stream, between two CUDA events."""
+def cuda_call_seconds(step, calls: int = 1) -> float:
+    """Seconds per ``step()`` of ``calls`` steps queued back to back on the current CUDA stream,
+    between two CUDA events."""
     begin, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
     begin.record()
-    step()
+    for _ in range(calls):
+        step()
     end.record()
     end.synchronize()
-    return begin.elapsed_time(end) / 1e3
+    return begin.elapsed_time(end) / 1e3 / calls
 
 
 @dataclass
@@ -496,15 +501,17 @@ def measure(step, device: torch.device, args) -> Measurement:
         ):
             if times and time.perf_counter() - started > args.max_config_time:
                 break  # a slow peer config: fewer calls rather than minutes on one cell
+            group = args.back_to_back
             if device.type == "cuda":
-                times.append(cuda_call_seconds(step))
+                times.append(cuda_call_seconds(step, group))
             else:
                 begin = time.perf_counter()
-                step()
-                times.append(time.perf_counter() - begin)
+                for _ in range(group):
+                    step()
+                times.append((time.perf_counter() - begin) / group)
         result.seconds = statistics.median(times)
         result.extra["fastest_s"] = min(times)
-        result.calls = len(times)
+        result.calls = len(times) * args.back_to_back
         if device.type == "cuda":
             result.peak_mb = (torch.cuda.max_memory_allocated(device) - base) / 2**20
     except torch.cuda.OutOfMemoryError:
@@ -570,6 +577,11 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
            if device.type == "cpu" else ""),
         f"- Versions: {versions(*PEER_VERSIONS)}.",
         f"- Command: `{' '.join(['python -m bench.drr_speed'] + sys.argv[1:])}` ({elapsed:.0f} s).",
+        "- Timing: "
+        + ("each call timed alone, synchronised after it (host and GPU time add up)." if args.back_to_back == 1
+           else f"groups of {args.back_to_back} calls queued back to back, one synchronisation per group "
+                "(the host may run ahead of the GPU); per-call time = group time / "
+                f"{args.back_to_back}."),
         f"- Scene: {scene}; poses `sample_poses(B, 'gao')` (seed {args.seed}); sdd {args.sdd:g} mm, sid "
         f"{args.sid:g} mm, 128 x 128 pixels of 2.176 mm at 128 (other sizes cover the same field of view).",
         f"- Samples per ray: {args.samples} requested; warpdrr's step and the statistics below are taken over "
@@ -810,6 +822,10 @@ def parse_args(argv=None):
     p.add_argument("--warmup", type=int, default=2, help="untimed calls per config")
     p.add_argument("--repeats", type=int, default=3, help="at least this many timed calls per config")
     p.add_argument("--max-repeats", type=int, default=50)
+    p.add_argument(
+        "--back-to-back", type=int, default=1, metavar="N",
+        help="time groups of N calls queued back to back, one sync per group (default 1: a sync after every call)",
+    )
     p.add_argument("--min-time", type=float, default=0.3, help="time each config for at least this many seconds")
     p.add_argument("--max-config-time", type=float, default=20.0, help="stop timing one config after this many s")
     p.add_argument("--time-budget", type=float, default=None, help="skip remaining configs after this many seconds")
@@ -834,6 +850,8 @@ def parse_args(argv=None):
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
     if args.samples < 2:
         p.error("--samples must be at least 2")
+    if args.back_to_back < 1:
+        p.error(f"--back-to-back must be at least 1 call, got {args.back_to_back}")
     return args
 
 

@@ -37,3 +37,26 @@ def test_limits_count_both_marches_of_a_backward_and_texture_samples_only_for_th
     assert texture_bwd[7] == f"{per_march * 32 / 1e12:.2f}"
     # Without skipping every sample of the chord is evaluated.
     assert dense_fwd[5] == f"{200.0 * 100 * 1e7 / 1e9:,.1f} (1)"
+
+
+def test_back_to_back_timing_reports_time_per_call_of_whole_groups():
+    import time
+
+    import pytest
+    import torch
+
+    from bench.drr_speed import measure, parse_args
+
+    args = parse_args(["--back-to-back", "4", "--warmup", "1", "--repeats", "3", "--min-time", "0"])
+    calls = []
+
+    def step():
+        calls.append(None)
+        time.sleep(0.005)
+
+    m = measure(step, torch.device("cpu"), args)
+    assert m.error is None
+    assert m.calls == len(calls) - 1 and m.calls % 4 == 0 and m.calls >= 12  # one warm-up call
+    assert 0.004 < m.seconds < 0.015  # one call's time, not a group's (>= 0.02 s)
+    with pytest.raises(SystemExit):
+        parse_args(["--back-to-back", "0"])
