@@ -320,6 +320,8 @@ def test_bad_poses_are_rejected(pose, error, word, device):
     for sampler in ("exact", "texture"):
         with pytest.raises(error, match=word):
             wd.render(blob_volume(device), pose, GEOMETRY, sampler=sampler)
+    # A rejected call leaves nothing behind (recorded launches, the pending NaN test) that the next,
+    # good call could see.
     good = random_poses(2, seed=16, dtype=torch.float32, device=device)
     torch.testing.assert_close(wd.render(blob_volume(device), good, GEOMETRY).double(),
                                wd.render_reference(blob_volume(device), good.double(), GEOMETRY), rtol=1e-4, atol=1e-5)
