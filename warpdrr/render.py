@@ -306,12 +306,12 @@ def render(
         and for a NaN or infinite pose. On CUDA that last test is read after the kernels are queued
         (so the host need not wait for earlier GPU work); the call still raises before returning.
     """
-    on_cuda = isinstance(pose, torch.Tensor) and pose.device.type == "cuda"
-    _check_inputs(volume, pose, geometry, finite=not (on_cuda and backend == "warp"))
     if backend == "torch":
-        return render_reference(volume, pose, geometry)
+        return render_reference(volume, pose, geometry)  # which checks its inputs itself
     if backend != "warp":
         raise ValueError(f"unknown backend {backend!r}: choose 'warp' or 'torch'")
+    on_cuda = isinstance(pose, torch.Tensor) and pose.device.type == "cuda"
+    _check_inputs(volume, pose, geometry, finite=not on_cuda)
     if sampler not in ("exact", "texture"):
         raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
     if not isinstance(cell, int) or cell < 1:
