@@ -335,12 +335,12 @@ def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
 
     volume = blob_volume(device)
     poses = random_poses(3, seed=17, dtype=torch.float32, device=device)
+    padded = volume._padded_values(wd.kernels.VOLUME_PAD)
+    occupancy = volume.occupancy(8)
     for column in range(6):
         broken = poses.clone()
         broken[1, column] = bad
         broken.requires_grad_(True)
-        padded = volume._padded_values(wd.kernels.VOLUME_PAD)
-        occupancy = volume.occupancy(8)
         image = _WarpDRR.apply(volume.values, padded, broken, occupancy, volume.spacing, GEOMETRY, 8, True, "exact")
         (grad,) = torch.autograd.grad(image.sum(), broken)
         assert torch.equal(image[1], torch.zeros_like(image[1]))
