@@ -307,6 +307,8 @@ def test_ray_missing_the_volume_gives_zero():
     [
         (torch.tensor([[0.0, float("nan"), 0, 0, 0, 0]]), ValueError, "NaN"),
         (torch.tensor([[0.0, 0, 0, float("inf"), 0, 0]]), ValueError, "infinity"),
+        # Finite in float64, infinite in the kernels' float32.
+        (torch.tensor([[0.0] * 6, [0.0, 0, 0, 0, 1e39, 0]], dtype=torch.float64), ValueError, r"float32.*rows \[1\]"),
         (torch.zeros(6), ValueError, r"\(B, 6\)"),
         (torch.zeros(2, 7), ValueError, r"\(B, 6\)"),
         (torch.zeros(0, 6), ValueError, "empty"),
@@ -315,7 +317,8 @@ def test_ray_missing_the_volume_gives_zero():
     ],
 )
 def test_bad_poses_are_rejected(pose, error, word, device):
-    # On CUDA the NaN / infinity test runs after the kernels are queued; the error is the same.
+    # The NaN / infinity test is a kernel queued ahead of the ray march (on CUDA its answer is read
+    # after the march is queued); the error is the one check_pose gives.
     pose = pose.to(device) if isinstance(pose, torch.Tensor) else pose
     for sampler in ("exact", "texture"):
         with pytest.raises(error, match=word):
@@ -329,9 +332,10 @@ def test_bad_poses_are_rejected(pose, error, word, device):
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
-    # The renderer rejects such a pose, but on CUDA only after its kernels have been queued on it:
-    # they must end (no 2**31-sample march) and leave the other poses of the batch alone.
-    from warpdrr.render import _WarpDRR
+    # The renderer rejects such a pose, but only after its kernels have been queued on it (the test
+    # is itself a kernel): they must end (no 2**31-sample march) and leave the other poses of the
+    # batch alone. The test's flag says which batches were bad.
+    from warpdrr.render import _FiniteTest, _WarpDRR
 
     volume = blob_volume(device)
     poses = random_poses(3, seed=17, dtype=torch.float32, device=device)
@@ -341,7 +345,12 @@ def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
         broken = poses.clone()
         broken[1, column] = bad
         broken.requires_grad_(True)
-        image = _WarpDRR.apply(volume.values, padded, broken, occupancy, volume.spacing, GEOMETRY, 8, True, "exact")
+        finite_test = _FiniteTest(torch.device(device))
+        image = _WarpDRR.apply(
+            volume.values, padded, broken, occupancy, volume.spacing, GEOMETRY, 8, True, "exact", finite_test
+        )
+        with pytest.raises(ValueError, match=r"rows \[1\]"):
+            finite_test.raise_unless_finite(broken)
         (grad,) = torch.autograd.grad(image.sum(), broken)
         assert torch.equal(image[1], torch.zeros_like(image[1]))
         assert torch.equal(image[[0, 2]], wd.render(volume, poses[[0, 2]], GEOMETRY))

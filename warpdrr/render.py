@@ -170,7 +170,7 @@ class _WarpDRR(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, values, padded, pose, occupancy, spacing, geometry, cell, skip_empty, sampler):
+    def forward(ctx, values, padded, pose, occupancy, spacing, geometry, cell, skip_empty, sampler, finite_test):
         device = values.device
         values_c = values.detach().contiguous()
         pose32 = pose.detach().to(torch.float32).contiguous()
@@ -179,11 +179,13 @@ class _WarpDRR(torch.autograd.Function):
         image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
         launcher = _Launcher(device)
         a = launcher.array
+        poses = a(pose32)
+        finite_test.queue(launcher, batch, poses)
         texture, texture_d = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
         launcher.launch(
             kernels.forward_kernel(sampler, skip_empty),
             (batch, kernels.pixel_threads(geometry.height, geometry.width)),
-            [a(padded), texture_d, a(occupancy), float(cell)] + _ray_args(spacing_xyz, a(pose32), geometry) + [a(image)],
+            [a(padded), texture_d, a(occupancy), float(cell)] + _ray_args(spacing_xyz, poses, geometry) + [a(image)],
         )
         ctx.save_for_backward(values_c, padded, pose32, occupancy)
         ctx.settings = (spacing_xyz, geometry, cell, skip_empty, pose.dtype)
@@ -224,7 +226,7 @@ class _WarpDRR(torch.autograd.Function):
                 (batch, kernels.pixel_threads(height, width)),
                 [a(values_c)] + _ray_args(spacing_xyz, poses, geometry) + [grad_image_d, a(grad_values)],
             )
-        return grad_values, None, grad_pose, None, None, None, None, None, None
+        return grad_values, None, grad_pose, None, None, None, None, None, None, None
 
 
 def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry, finite: bool = True) -> None:
@@ -239,34 +241,64 @@ def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry, finite
     check_pose(pose, finite=finite)
 
 
-# Per thread and CUDA device: a pinned flag and an event for the pose's finiteness test. Each call
-# waits on its event before returning, so the next call on the same thread may reuse them.
-_finite_test_buffers = threading.local()
+class _FiniteTest:
+    """The NaN / infinity test of a call's poses, run by a kernel (``kernels.clear_if_not_finite``)
+    on the float32 poses the ray march reads, so that a float64 pose beyond float32's range is caught
+    too.
 
+    On CUDA it is queued ahead of the ray march and its answer read once the march is queued. Testing
+    first on the host (``bool(torch.isfinite(pose).all())``) would make the host wait for all earlier
+    GPU work before queueing this call's, leaving the GPU idle through the call's host work; in torch
+    the test is also five small operations and a copy. The kernel writes its answer straight into
+    pinned host memory (CUDA maps pinned memory into the device's address space), so waiting on an
+    event recorded after it is all the host does. On the CPU the kernel has run when the launch
+    returns.
 
-def _queue_finite_test(pose: torch.Tensor):
-    """Start testing a CUDA pose for NaN / infinity on its stream; :func:`_raise_unless_finite` reads
-    the answer once the kernels are queued. Reading it first (as ``bool(...)`` does) would make the
-    host wait for all earlier GPU work before queueing this call's, leaving the GPU idle for the
-    whole of the call's host work.
+    One per thread and device: each call reads the answer before it returns, so the next call on the
+    same thread may reuse the flag.
     """
-    buffers = getattr(_finite_test_buffers, "by_device", None)
-    if buffers is None:
-        buffers = _finite_test_buffers.by_device = {}
-    entry = buffers.get(pose.device)
-    if entry is None:
-        entry = buffers[pose.device] = (torch.empty((), dtype=torch.bool, pin_memory=True), torch.cuda.Event())
-    flag, event = entry
-    flag.copy_(torch.isfinite(pose.detach()).all(), non_blocking=True)
-    event.record(torch.cuda.current_stream(pose.device))
-    return entry
+
+    def __init__(self, device: torch.device):
+        on_cuda = device.type == "cuda"
+        self.flag = torch.ones(1, dtype=torch.int32, pin_memory=on_cuda)
+        self.host_view = self.flag.numpy()
+        # A descriptor is a bare pointer, shape and strides: on CUDA the kernel writes through the
+        # pinned buffer's host address, which is also its device address (unified addressing).
+        self.descriptor = wp.from_torch(self.flag, requires_grad=False, return_ctype=True)
+        self.event = torch.cuda.Event() if on_cuda else None
+        self.device = device
+
+    def queue(self, launcher: "_Launcher", batch: int, poses) -> None:
+        """Queue the test of ``batch`` float32 poses (a Warp descriptor) on the launcher's stream."""
+        self.host_view[0] = 1
+        launcher.launch(kernels.clear_if_not_finite, batch, [poses, self.descriptor])
+        if self.event is not None:
+            self.event.record(torch.cuda.current_stream(self.device))
+
+    def raise_unless_finite(self, pose: torch.Tensor) -> None:
+        """Raise ValueError naming the rows of ``pose`` that are not finite (in float32)."""
+        if self.event is not None:
+            self.event.synchronize()
+        if self.host_view[0] != 1:
+            check_pose(pose)  # raises for a NaN or infinity, naming the rows
+            bad = (~torch.isfinite(pose.detach().to(torch.float32))).any(-1).nonzero().flatten().tolist()
+            raise ValueError(
+                f"pose has values beyond float32's range (|value| > {torch.finfo(torch.float32).max:.3g}; "
+                f"batch rows {bad}), which the kernels compute in"
+            )
 
 
-def _raise_unless_finite(pose: torch.Tensor, pending) -> None:
-    flag, event = pending
-    event.synchronize()
-    if not bool(flag):
-        check_pose(pose)  # raises, naming the rows
+_finite_tests = threading.local()
+
+
+def _finite_test(device: torch.device) -> _FiniteTest:
+    tests = getattr(_finite_tests, "by_device", None)
+    if tests is None:
+        tests = _finite_tests.by_device = {}
+    test = tests.get(device)
+    if test is None:
+        test = tests[device] = _FiniteTest(device)
+    return test
 
 
 def render(
@@ -303,15 +335,16 @@ def render(
 
     Raises:
         TypeError / ValueError naming the problem for a wrong type, shape, dtype, device or option,
-        and for a NaN or infinite pose. On CUDA that last test is read after the kernels are queued
-        (so the host need not wait for earlier GPU work); the call still raises before returning.
+        and for a NaN or infinite pose (also one beyond float32's range, which the kernels compute
+        in). A kernel runs that last test ahead of the ray march; on CUDA its answer is read after
+        the kernels are queued (so the host need not wait for earlier GPU work), and the call still
+        raises before returning.
     """
     if backend == "torch":
         return render_reference(volume, pose, geometry)  # which checks its inputs itself
     if backend != "warp":
         raise ValueError(f"unknown backend {backend!r}: choose 'warp' or 'torch'")
-    on_cuda = isinstance(pose, torch.Tensor) and pose.device.type == "cuda"
-    _check_inputs(volume, pose, geometry, finite=not on_cuda)
+    _check_inputs(volume, pose, geometry, finite=False)  # the kernels test the values (_FiniteTest)
     if sampler not in ("exact", "texture"):
         raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
     if not isinstance(cell, int) or cell < 1:
@@ -319,12 +352,13 @@ def render(
     skip = bool(skip_empty) and not volume.values.requires_grad
     occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
     padded = volume._padded_values(kernels.VOLUME_PAD)
-    pending = _queue_finite_test(pose) if on_cuda else None
-    image = _WarpDRR.apply(volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler)
-    if pending is not None:
-        # The kernels may already have run on a bad pose: a non-finite ray has no samples (see
-        # kernels.raymarch.ray_samples), and the image is dropped here.
-        _raise_unless_finite(pose, pending)
+    finite_test = _finite_test(pose.device)
+    image = _WarpDRR.apply(
+        volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler, finite_test
+    )
+    # The kernels may already have run on a bad pose: a non-finite ray has no samples (see
+    # kernels.raymarch.ray_samples), and the image is dropped here.
+    finite_test.raise_unless_finite(pose)
     return image
 
 

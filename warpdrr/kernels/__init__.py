@@ -1,7 +1,8 @@
-"""The Warp kernels: the ray march (forward, pose adjoint, volume adjoint) and the pose conversion
-(a function every ray-march thread calls) with its chain rule. Nothing else lives here."""
+"""The Warp kernels: the ray march (forward, pose adjoint, volume adjoint), the pose conversion
+(a function every ray-march thread calls) with its chain rule, and the poses' NaN test. Nothing else
+lives here."""
 
-from .pose import POSE_ADJOINT_SIZE, pose_gradient, pose_rt, vec12
+from .pose import POSE_ADJOINT_SIZE, clear_if_not_finite, pose_gradient, pose_rt, vec12
 from .raymarch import (
     ADJOINT_BLOCK,
     VOLUME_PAD,
@@ -15,6 +16,7 @@ __all__ = [
     "ADJOINT_BLOCK",
     "POSE_ADJOINT_SIZE",
     "VOLUME_PAD",
+    "clear_if_not_finite",
     "drr_volume_adjoint",
     "forward_kernel",
     "pixel_threads",

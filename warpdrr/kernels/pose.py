@@ -1,6 +1,7 @@
 """Poses in the kernels: (rx, ry, rz deg, tx, ty, tz mm) -> (R, t), which every ray-march thread
-evaluates for its own pose (``pose_rt``), and the chain rule back from the ray march's per-block
-dL/dR, dL/dt to dL/dpose (kernel ``pose_gradient``).
+evaluates for its own pose (``pose_rt``), the chain rule back from the ray march's per-block
+dL/dR, dL/dt to dL/dpose (kernel ``pose_gradient``), and the NaN / infinity test of a batch of poses
+(kernel ``clear_if_not_finite``).
 
 Together they do what ``warpdrr.geometry.pose_to_rt`` and torch autograd would do in some thirty
 small torch operations per call, each a separate launch on a GPU, plus the autograd graph; at batch 1
@@ -90,3 +91,16 @@ def pose_gradient(
     grad_poses[b, 4] = g[10]
     grad_poses[b, 5] = g[11]
 
+
+
+@wp.kernel
+def clear_if_not_finite(poses: wp.array2d(dtype=wp.float32), all_finite: wp.array(dtype=wp.int32)):
+    """One thread per pose: sets ``all_finite[0]`` (which the caller sets to 1) to 0 if pose b holds a NaN
+    or an infinity. Threads only ever store 0, so no atomics are needed.
+
+    On CUDA the renderer points ``all_finite`` at pinned host memory, so the answer needs no copy back.
+    """
+    b = wp.tid()
+    for n in range(6):
+        if not wp.isfinite(poses[b, n]):
+            all_finite[0] = 0
