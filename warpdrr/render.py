@@ -182,27 +182,34 @@ class _WarpDRR(torch.autograd.Function):
         poses = a(pose32)
         finite_test.queue(launcher, batch, poses)
         texture, texture_d = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
+        padded_d, occupancy_d = a(padded), a(occupancy)
+        ray_args = _ray_args(spacing_xyz, poses, geometry)
         launcher.launch(
             kernels.forward_kernel(sampler, skip_empty),
             (batch, kernels.pixel_threads(geometry.height, geometry.width)),
-            [a(padded), texture_d, a(occupancy), float(cell)] + _ray_args(spacing_xyz, poses, geometry) + [a(image)],
+            [padded_d, texture_d, occupancy_d, float(cell)] + ray_args + [a(image)],
         )
         ctx.save_for_backward(values_c, padded, pose32, occupancy)
-        ctx.settings = (spacing_xyz, geometry, cell, skip_empty, pose.dtype)
+        # The launcher and the descriptors of the saved tensors (valid while ctx holds them), kept for
+        # the backward: on CUDA autograd runs it on its device thread, where the same Python took 3x as
+        # long as on the calling thread (bench/results/drr_speed.md). The backward is queued on the
+        # forward's stream, which is also the stream autograd makes current for it.
+        ctx.launch_state = (launcher, padded_d, occupancy_d, poses, ray_args)
+        ctx.settings = (spacing_xyz, cell, skip_empty, pose.dtype)
         return image
 
     @staticmethod
     def backward(ctx, grad_image):
-        values_c, padded, pose32, occupancy = ctx.saved_tensors
-        spacing_xyz, geometry, cell, skip_empty, dtype = ctx.settings
+        values_c, padded, pose32, occupancy = ctx.saved_tensors  # also autograd's in-place check
+        launcher, padded_d, occupancy_d, poses, ray_args = ctx.launch_state
+        spacing_xyz, cell, skip_empty, dtype = ctx.settings
         device = values_c.device
         # Contiguous float32 (an incoming gradient may be expanded or of the pose's dtype); only read.
-        grad_image = grad_image.detach().to(torch.float32).contiguous()
+        grad_image = grad_image.to(torch.float32).contiguous()
         batch, height, width = grad_image.shape
         grad_values = grad_pose = None
-        launcher = _Launcher(device)
         a = launcher.array
-        poses, grad_image_d = a(pose32), a(grad_image)
+        grad_image_d = a(grad_image)
         if ctx.needs_input_grad[2]:
             block = kernels.ADJOINT_BLOCK if device.type == "cuda" else 1
             blocks = (kernels.pixel_threads(height, width) + block - 1) // block
@@ -211,8 +218,7 @@ class _WarpDRR(torch.autograd.Function):
             launcher.launch(
                 kernels.pose_adjoint_kernel(skip_empty),
                 (batch, blocks),
-                [a(padded), a(occupancy), float(cell)] + _ray_args(spacing_xyz, poses, geometry)
-                + [grad_image_d, partials_d],
+                [padded_d, occupancy_d, float(cell)] + ray_args + [grad_image_d, partials_d],
                 block_dim=block,
             )
             # Deterministic: the blocks are summed in a fixed order, no float atomics.
@@ -224,7 +230,7 @@ class _WarpDRR(torch.autograd.Function):
             launcher.launch(
                 kernels.drr_volume_adjoint,
                 (batch, kernels.pixel_threads(height, width)),
-                [a(values_c)] + _ray_args(spacing_xyz, poses, geometry) + [grad_image_d, a(grad_values)],
+                [a(values_c)] + ray_args + [grad_image_d, a(grad_values)],
             )
         return grad_values, None, grad_pose, None, None, None, None, None, None, None
 
