@@ -47,9 +47,10 @@ class _Launcher:
     arrays that share memory (no copies)."""
 
     def __init__(self, device: torch.device):
-        self.device = device
         self.wp_device = _warp_device(device)
-        self.stream = _warp_stream(device) if device.type == "cuda" else None
+        # torch's current stream (None on the CPU) and the wp.Stream wrapping it.
+        self.torch_stream = torch.cuda.current_stream(device) if device.type == "cuda" else None
+        self.stream = _warp_stream(self.torch_stream) if self.torch_stream is not None else None
 
     @staticmethod
     def array(t: torch.Tensor, dtype=None):
@@ -100,8 +101,7 @@ _recorded_lock = threading.Lock()
 _stream_cache: dict = {}
 
 
-def _warp_stream(device: torch.device):
-    torch_stream = torch.cuda.current_stream(device)
+def _warp_stream(torch_stream: torch.cuda.Stream):
     key = (torch_stream.device.index, torch_stream.cuda_stream)
     stream = _stream_cache.get(key)
     if stream is None:
@@ -195,14 +195,14 @@ class _WarpDRR(torch.autograd.Function):
         # long as on the calling thread (bench/results/drr_speed.md). The backward is queued on the
         # forward's stream, which is also the stream autograd makes current for it.
         ctx.launch_state = (launcher, padded_d, occupancy_d, poses, ray_args)
-        ctx.settings = (spacing_xyz, cell, skip_empty, pose.dtype)
+        ctx.settings = (cell, skip_empty, pose.dtype)
         return image
 
     @staticmethod
     def backward(ctx, grad_image):
         values_c, padded, pose32, occupancy = ctx.saved_tensors  # also autograd's in-place check
         launcher, padded_d, occupancy_d, poses, ray_args = ctx.launch_state
-        spacing_xyz, cell, skip_empty, dtype = ctx.settings
+        cell, skip_empty, dtype = ctx.settings
         device = values_c.device
         # Contiguous float32 (an incoming gradient may be expanded or of the pose's dtype); only read.
         grad_image = grad_image.to(torch.float32).contiguous()
@@ -272,14 +272,13 @@ class _FiniteTest:
         # pinned buffer's host address, which is also its device address (unified addressing).
         self.descriptor = wp.from_torch(self.flag, requires_grad=False, return_ctype=True)
         self.event = torch.cuda.Event() if on_cuda else None
-        self.device = device
 
     def queue(self, launcher: "_Launcher", batch: int, poses) -> None:
         """Queue the test of ``batch`` float32 poses (a Warp descriptor) on the launcher's stream."""
         self.host_view[0] = 1
         launcher.launch(kernels.clear_if_not_finite, batch, [poses, self.descriptor])
         if self.event is not None:
-            self.event.record(torch.cuda.current_stream(self.device))
+            self.event.record(launcher.torch_stream)
 
     def raise_unless_finite(self, pose: torch.Tensor) -> None:
         """Raise ValueError naming the rows of ``pose`` that are not finite (in float32)."""
