@@ -293,6 +293,11 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     return v
 
 
+def nonfinite_rows(pose: torch.Tensor) -> list[int]:
+    """Batch rows of a (B, 6) pose that hold a NaN or an infinity (in the pose's own dtype)."""
+    return (~torch.isfinite(pose.detach())).any(-1).nonzero().flatten().tolist()
+
+
 def check_pose(pose: torch.Tensor, name: str = "pose", finite: bool = True) -> torch.Tensor:
     """Validate a (B, 6) pose tensor (rx, ry, rz deg; tx, ty, tz mm) and return it.
 
@@ -309,8 +314,7 @@ def check_pose(pose: torch.Tensor, name: str = "pose", finite: bool = True) -> t
     if not pose.is_floating_point():
         raise TypeError(f"{name} must be floating point, got {pose.dtype}")
     if finite and not bool(torch.isfinite(pose.detach()).all()):
-        bad = (~torch.isfinite(pose.detach())).any(-1).nonzero().flatten().tolist()
-        raise ValueError(f"{name} contains NaN or infinity (batch rows {bad})")
+        raise ValueError(f"{name} contains NaN or infinity (batch rows {nonfinite_rows(pose)})")
     return pose
 
 

@@ -20,7 +20,7 @@ import torch
 import warp as wp
 
 from . import kernels
-from .geometry import Geometry, Volume, check_pose, pose_to_rt
+from .geometry import Geometry, Volume, check_pose, nonfinite_rows, pose_to_rt
 
 __all__ = ["render", "render_reference", "ray_directions"]
 
@@ -286,10 +286,9 @@ class _FiniteTest:
             self.event.synchronize()
         if self.host_view[0] != 1:
             check_pose(pose)  # raises for a NaN or infinity, naming the rows
-            bad = (~torch.isfinite(pose.detach().to(torch.float32))).any(-1).nonzero().flatten().tolist()
             raise ValueError(
                 f"pose has values beyond float32's range (|value| > {torch.finfo(torch.float32).max:.3g}; "
-                f"batch rows {bad}), which the kernels compute in"
+                f"batch rows {nonfinite_rows(pose.to(torch.float32))}), which the kernels compute in"
             )
 
 
