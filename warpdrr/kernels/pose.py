@@ -92,7 +92,6 @@ def pose_gradient(
     grad_poses[b, 5] = g[11]
 
 
-
 @wp.kernel
 def clear_if_not_finite(poses: wp.array2d(dtype=wp.float32), all_finite: wp.array(dtype=wp.int32)):
     """One thread per pose: sets ``all_finite[0]`` (which the caller sets to 1) to 0 if pose b holds a NaN
