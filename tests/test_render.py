@@ -289,6 +289,24 @@ def test_replayed_launches_take_each_calls_arguments(device):
         torch.testing.assert_close(grad.double(), reference_grad, rtol=2e-3, atol=1e-3)
 
 
+def test_a_later_render_leaves_an_earlier_ones_backward_alone(device):
+    # Renders of two volumes (other spacings and values) on the same detector and batch replay the
+    # same recorded launches; the first's backward, run after the second's forward, must still use
+    # the first's spacing and volume.
+    first = blob_volume(device)
+    second = blob_volume(device, seed=3, spacing=(1.5, 2.0, 2.2))
+    poses = random_poses(2, seed=22, device=device)
+    pose = poses.float().requires_grad_(True)
+    image = wd.render(first, pose, GEOMETRY)
+    wd.render(second, poses.float().requires_grad_(True), GEOMETRY).sum().backward()
+    (grad,) = torch.autograd.grad(image.square().sum(), pose)
+    reference_pose = poses.clone().requires_grad_(True)
+    (reference_grad,) = torch.autograd.grad(
+        wd.render_reference(first, reference_pose, GEOMETRY).square().sum(), reference_pose
+    )
+    torch.testing.assert_close(grad.double(), reference_grad, rtol=1e-3, atol=1e-4)
+
+
 def test_odd_detector_sizes_and_any_batch():
     volume = blob_volume()
     g = wd.Geometry(sdd=1020.0, sid=800.0, height=37, width=23, pixel_size=2.5, step=2.0)

@@ -72,11 +72,15 @@ class _Launcher:
             if command is None:
                 if len(_recorded_launches) >= 64:  # many image sizes or batches: keep the recent ones
                     _recorded_launches.clear()
+                # The record keeps the vector objects it is given and later re-initialises them in
+                # place with each call's values: it gets copies, or a vector a caller still holds
+                # (the forward's, saved for its backward) would take another call's values.
+                owned = [type(value)(value) if wp.types.type_is_vector(type(value)) else value for value in inputs]
                 if block_dim is None:
-                    command = wp.launch(kernel, dim=dim, inputs=inputs, device=self.wp_device, record_cmd=True)
+                    command = wp.launch(kernel, dim=dim, inputs=owned, device=self.wp_device, record_cmd=True)
                 else:
                     command = wp.launch_tiled(
-                        kernel, dim=dim, inputs=inputs, block_dim=block_dim, device=self.wp_device, record_cmd=True
+                        kernel, dim=dim, inputs=owned, block_dim=block_dim, device=self.wp_device, record_cmd=True
                     )
                 _recorded_launches[key] = command
             else:
