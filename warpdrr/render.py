@@ -13,6 +13,7 @@ The two agree to float32 rounding (about 1e-5 relative on pelvis DRRs; see tests
 
 from __future__ import annotations
 
+import functools
 import threading
 import weakref
 
@@ -54,8 +55,18 @@ class _Launcher:
 
     @staticmethod
     def array(t: torch.Tensor, dtype=None):
-        # A bare descriptor (return_ctype) rather than a wp.array: a third of the host cost per launch.
-        return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+        """A Warp descriptor of ``t`` (its address, shape and strides; a bare descriptor rather than a
+        wp.array: a third of the host cost per launch), shared by every tensor with the same ones.
+        Sharing lets ``launch`` skip re-setting an argument a recorded launch already holds: the
+        volume's, and often a new tensor's that the caching allocator placed where the last one was."""
+        key = (t.data_ptr(), t.shape, t.stride(), t.dtype, t.device, dtype)
+        descriptor = _descriptors.get(key)
+        if descriptor is None:
+            if len(_descriptors) >= 256:  # addresses come and go: keep the recent ones
+                _descriptors.clear()
+            descriptor = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+            _descriptors[key] = descriptor
+        return descriptor
 
     def launch(self, kernel, dim: tuple, inputs: list, block_dim: int | None = None):
         """Launch ``kernel`` over ``dim`` threads (tiled in blocks of ``block_dim`` when given).
@@ -68,8 +79,8 @@ class _Launcher:
         """
         key = (kernel, self.wp_device, dim, block_dim)
         with _recorded_lock:
-            command = _recorded_launches.get(key)
-            if command is None:
+            recorded = _recorded_launches.get(key)
+            if recorded is None:
                 if len(_recorded_launches) >= 64:  # many image sizes or batches: keep the recent ones
                     _recorded_launches.clear()
                 # The record keeps the vector objects it is given and later re-initialises them in
@@ -82,20 +93,27 @@ class _Launcher:
                     command = wp.launch_tiled(
                         kernel, dim=dim, inputs=owned, block_dim=block_dim, device=self.wp_device, record_cmd=True
                     )
-                _recorded_launches[key] = command
             else:
+                command, held = recorded
+                # An argument that is the very object the record holds (kept alive by it, so its
+                # identity cannot be reused) is already set.
                 for index, value in enumerate(inputs):
-                    command.set_param_at_index_from_ctype(index, value)
+                    if value is not held[index]:
+                        command.set_param_at_index_from_ctype(index, value)
+            _recorded_launches[key] = (command, inputs)
             # CUDA copies the arguments when the launch is queued and CPU kernels run before this
             # returns, so the next caller may overwrite them once the lock is released.
             command.launch(self.stream)
 
 
-# (kernel, Warp device, launch dims, block size) -> wp.Launch. The lock keeps one thread's arguments
-# from being replaced by another's between setting them and launching (autograd runs backward on its
-# own thread).
+# (kernel, Warp device, launch dims, block size) -> (wp.Launch, the arguments it holds). The lock keeps
+# one thread's arguments from being replaced by another's between setting them and launching
+# (autograd runs backward on its own thread).
 _recorded_launches: dict = {}
 _recorded_lock = threading.Lock()
+
+# (address, shape, strides, torch dtype, device, Warp dtype) -> descriptor (see _Launcher.array).
+_descriptors: dict = {}
 
 
 # (device index, CUDA stream handle) -> wp.Stream wrapping torch's stream. A fresh wp.Stream per call
@@ -150,11 +168,17 @@ def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device
     return texture, descriptor
 
 
+@functools.lru_cache(maxsize=64)
+def _vector(xyz: tuple):
+    """The wp.vec3 of ``xyz``, one object per value, so a recorded launch sees it is already set."""
+    return wp.vec3(*xyz)
+
+
 def _ray_args(spacing_xyz, poses, geometry):
     """The ray and pose arguments every ray-march kernel takes, in the kernels' order (``poses`` a
     Warp descriptor of the (B, 6) float32 poses)."""
     return [
-        wp.vec3(*spacing_xyz),
+        _vector(spacing_xyz),
         poses,
         float(geometry.sid),
         float(geometry.sdd),
