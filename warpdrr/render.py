@@ -187,6 +187,17 @@ def _ray_args(spacing_xyz, poses, geometry):
     ]
 
 
+# A CUDA forward of at most this many (ray, segment) threads runs a thread per pair
+# (kernels.forward_segments_kernel) instead of one per ray, which would leave most SMs idle; the
+# segment sums take 4 bytes a thread (2 MB here). On the CPU Warp runs one thread either way.
+SPLIT_MAX_THREADS = 2**19
+
+
+def _split_rays(device: torch.device, threads: int) -> bool:
+    """Whether a forward launch of ``threads`` (ray, segment) pairs on ``device`` runs one thread per pair."""
+    return device.type == "cuda" and threads <= SPLIT_MAX_THREADS
+
+
 class _WarpDRR(torch.autograd.Function):
     """Image (B, H, W) from values and pose (B, 6). Backward: hand-written Warp adjoints.
 
@@ -212,11 +223,20 @@ class _WarpDRR(torch.autograd.Function):
         texture, texture_d = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
         padded_d, occupancy_d = a(padded), a(occupancy)
         ray_args = _ray_args(spacing_xyz, poses, geometry)
-        launcher.launch(
-            kernels.forward_kernel(sampler, skip_empty),
-            (batch, kernels.pixel_threads(geometry.height, geometry.width)),
-            [padded_d, texture_d, occupancy_d, float(cell)] + ray_args + [a(image)],
-        )
+        volume_args = [padded_d, texture_d, occupancy_d, float(cell)]
+        pixels = kernels.pixel_threads(geometry.height, geometry.width)
+        segments = kernels.segments_per_ray(tuple(values_c.shape), tuple(spacing), float(geometry.step))
+        if _split_rays(device, batch * pixels * segments):
+            sums = torch.empty((batch, segments, pixels), dtype=torch.float32, device=device)
+            sums_d = a(sums)
+            launcher.launch(
+                kernels.forward_segments_kernel(sampler, skip_empty),
+                (batch, segments, pixels),
+                volume_args + ray_args + [geometry.height, geometry.width, sums_d],
+            )
+            launcher.launch(kernels.sum_segments, (batch, pixels), [sums_d, float(geometry.step), a(image)])
+        else:
+            launcher.launch(kernels.forward_kernel(sampler, skip_empty), (batch, pixels), volume_args + ray_args + [a(image)])
         ctx.save_for_backward(values_c, padded, pose32, occupancy)
         # The launcher and the descriptors of the saved tensors (valid while ctx holds them), kept for
         # the backward: on CUDA autograd runs it on its device thread, where the same Python took 3x as
