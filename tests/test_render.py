@@ -534,7 +534,7 @@ def test_rays_split_into_segments_give_the_same_image(device, sampler, skip, mon
     pose = random_poses(3, seed=21, dtype=torch.float32, device=device)
 
     def run(split):
-        monkeypatch.setattr(render_module, "_split_rays", lambda device, threads: split)
+        monkeypatch.setattr(render_module, "_split_rays", lambda device, rays: split)
         return wd.render(volume, pose, geometry, sampler=sampler, skip_empty=skip, cell=2)
 
     assert 0.0 < volume.occupancy(2).float().mean() < 0.9

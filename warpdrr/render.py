@@ -187,15 +187,23 @@ def _ray_args(spacing_xyz, poses, geometry):
     ]
 
 
-# A CUDA forward of at most this many (ray, segment) threads runs a thread per pair
-# (kernels.forward_segments_kernel) instead of one per ray, which would leave most SMs idle; the
-# segment sums take 4 bytes a thread (2 MB here). On the CPU Warp runs one thread either way.
-SPLIT_MAX_THREADS = 2**19
+# Rays per streaming multiprocessor below which a CUDA forward runs a thread per (ray, segment)
+# (kernels.forward_segments_kernel) instead of one per ray: a third of the 1024 threads an SM holds
+# of the forward kernel (4 blocks of 256). Measured on an H200 (bench/results/drr_speed.md): a batch-1
+# forward synchronised after each call was 1.10-1.36x faster split at 128 x 128 and 200 x 200 and
+# 1.09x at batch 2 of 128 x 128; at 65,536 rays (batch 4 of 128 x 128) no faster, beyond that slower.
+# On the CPU Warp runs one thread either way.
+SPLIT_RAYS_PER_SM = 340
 
 
-def _split_rays(device: torch.device, threads: int) -> bool:
-    """Whether a forward launch of ``threads`` (ray, segment) pairs on ``device`` runs one thread per pair."""
-    return device.type == "cuda" and threads <= SPLIT_MAX_THREADS
+@functools.lru_cache(maxsize=16)
+def _multiprocessors(device: torch.device) -> int:
+    return torch.cuda.get_device_properties(device).multi_processor_count
+
+
+def _split_rays(device: torch.device, rays: int) -> bool:
+    """Whether a forward of ``rays`` rays on ``device`` runs one thread per (ray, segment)."""
+    return device.type == "cuda" and rays <= SPLIT_RAYS_PER_SM * _multiprocessors(device)
 
 
 class _WarpDRR(torch.autograd.Function):
@@ -225,8 +233,8 @@ class _WarpDRR(torch.autograd.Function):
         ray_args = _ray_args(spacing_xyz, poses, geometry)
         volume_args = [padded_d, texture_d, occupancy_d, float(cell)]
         pixels = kernels.pixel_threads(geometry.height, geometry.width)
-        segments = kernels.segments_per_ray(tuple(values_c.shape), tuple(spacing), float(geometry.step))
-        if _split_rays(device, batch * pixels * segments):
+        if _split_rays(device, batch * pixels):
+            segments = kernels.segments_per_ray(tuple(values_c.shape), tuple(spacing), float(geometry.step))
             sums = torch.empty((batch, segments, pixels), dtype=torch.float32, device=device)
             sums_d = a(sums)
             launcher.launch(
