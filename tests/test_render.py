@@ -3,15 +3,10 @@
 Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the GPU machine).
 """
 
-import importlib
-
 import pytest
 import torch
 
 import warpdrr as wd
-
-# The module, which the package's `render` function shadows as an attribute.
-render_module = importlib.import_module("warpdrr.render")
 
 # A small detector and volume so that all of this runs in seconds on one CPU core.
 GEOMETRY = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5)
@@ -515,45 +510,6 @@ def test_skipping_matches_dense_march_for_any_cell(device, sampler):
         else:
             torch.testing.assert_close(image, dense_image, rtol=1e-6, atol=1e-6)
             torch.testing.assert_close(grad, dense_grad, rtol=1e-5, atol=1e-6)
-
-
-@pytest.mark.parametrize("sampler", ["exact", "texture"])
-@pytest.mark.parametrize("skip", [False, True])
-def test_rays_split_into_segments_give_the_same_image(device, sampler, skip, monkeypatch):
-    """Small CUDA launches sum each ray's segments in separate threads: bit for bit the image of one
-    thread per ray, so an image does not depend on the batch it is rendered in."""
-    # Rough values (not the smooth blob: summed in another order, a sixth of the pixels would differ
-    # in their last bits, so the equality below tests the order) with two slabs of air to skip.
-    values = torch.rand((20, 18, 22), generator=torch.Generator().manual_seed(3))
-    values[:6] = 0.0
-    values[:, :, :6] = 0.0
-    volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
-    geometry = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=0.3)
-    segments = wd.kernels.segments_per_ray(volume.shape, volume.spacing, geometry.step)
-    assert segments >= 3  # several segments per ray, or this would test nothing
-    pose = random_poses(3, seed=21, dtype=torch.float32, device=device)
-
-    def run(split):
-        monkeypatch.setattr(render_module, "_split_rays", lambda device, rays: split)
-        return wd.render(volume, pose, geometry, sampler=sampler, skip_empty=skip, cell=2)
-
-    assert 0.0 < volume.occupancy(2).float().mean() < 0.9
-    whole, split = run(False), run(True)
-    assert whole.abs().max() > 0.1
-    assert torch.equal(split, whole)
-    # With fewer segments than a ray needs, the last one keeps the rest of the ray: same image up to
-    # the order of the additions, nothing lost.
-    monkeypatch.setattr(wd.kernels, "segments_per_ray", lambda *args: 1)
-    torch.testing.assert_close(run(True), whole, rtol=1e-5, atol=1e-6)
-
-
-def test_segments_cover_the_longest_ray():
-    """segments_per_ray bounds every ray's samples: rays along the support box's diagonal, the
-    longest chord, have no more samples than the segments hold."""
-    shape, spacing, step = (20, 18, 22), (2.0, 2.5, 1.8), 0.3
-    box = torch.tensor([(n + 1) * d for n, d in zip(shape, spacing)], dtype=torch.float64)
-    samples = int((box.norm() / step).floor()) + 1  # at most this many (k + 0.5) * step in the chord
-    assert samples <= wd.kernels.segments_per_ray(shape, spacing, step) * wd.kernels.SEGMENT
 
 
 def test_samples_at_the_support_edges(device):

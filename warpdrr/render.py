@@ -187,25 +187,6 @@ def _ray_args(spacing_xyz, poses, geometry):
     ]
 
 
-# Rays per streaming multiprocessor below which a CUDA forward runs a thread per (ray, segment)
-# (kernels.forward_segments_kernel) instead of one per ray: a third of the 1024 threads an SM holds
-# of the forward kernel (4 blocks of 256). Measured on an H200 (bench/results/drr_speed.md): a batch-1
-# forward synchronised after each call was 1.10-1.36x faster split at 128 x 128 and 200 x 200 and
-# 1.09x at batch 2 of 128 x 128; at 65,536 rays (batch 4 of 128 x 128) no faster, beyond that slower.
-# On the CPU Warp runs one thread either way.
-SPLIT_RAYS_PER_SM = 340
-
-
-@functools.lru_cache(maxsize=16)
-def _multiprocessors(device: torch.device) -> int:
-    return torch.cuda.get_device_properties(device).multi_processor_count
-
-
-def _split_rays(device: torch.device, rays: int) -> bool:
-    """Whether a forward of ``rays`` rays on ``device`` runs one thread per (ray, segment)."""
-    return device.type == "cuda" and rays <= SPLIT_RAYS_PER_SM * _multiprocessors(device)
-
-
 class _WarpDRR(torch.autograd.Function):
     """Image (B, H, W) from values and pose (B, 6). Backward: hand-written Warp adjoints.
 
@@ -231,20 +212,11 @@ class _WarpDRR(torch.autograd.Function):
         texture, texture_d = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
         padded_d, occupancy_d = a(padded), a(occupancy)
         ray_args = _ray_args(spacing_xyz, poses, geometry)
-        volume_args = [padded_d, texture_d, occupancy_d, float(cell)]
-        pixels = kernels.pixel_threads(geometry.height, geometry.width)
-        if _split_rays(device, batch * pixels):
-            segments = kernels.segments_per_ray(tuple(values_c.shape), tuple(spacing), float(geometry.step))
-            sums = torch.empty((batch, segments, pixels), dtype=torch.float32, device=device)
-            sums_d = a(sums)
-            launcher.launch(
-                kernels.forward_segments_kernel(sampler, skip_empty),
-                (batch, segments, pixels),
-                volume_args + ray_args + [geometry.height, geometry.width, sums_d],
-            )
-            launcher.launch(kernels.sum_segments, (batch, pixels), [sums_d, float(geometry.step), a(image)])
-        else:
-            launcher.launch(kernels.forward_kernel(sampler, skip_empty), (batch, pixels), volume_args + ray_args + [a(image)])
+        launcher.launch(
+            kernels.forward_kernel(sampler, skip_empty),
+            (batch, kernels.pixel_threads(geometry.height, geometry.width)),
+            [padded_d, texture_d, occupancy_d, float(cell)] + ray_args + [a(image)],
+        )
         ctx.save_for_backward(values_c, padded, pose32, occupancy)
         # The launcher and the descriptors of the saved tensors (valid while ctx holds them), kept for
         # the backward: on CUDA autograd runs it on its device thread, where the same Python took 3x as
