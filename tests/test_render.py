@@ -3,6 +3,9 @@
 Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the GPU machine).
 """
 
+import gc
+import weakref
+
 import pytest
 import torch
 
@@ -305,6 +308,19 @@ def test_a_later_render_leaves_an_earlier_ones_backward_alone(device):
         wd.render_reference(first, reference_pose, GEOMETRY).square().sum(), reference_pose
     )
     torch.testing.assert_close(grad.double(), reference_grad, rtol=1e-3, atol=1e-4)
+
+
+def test_renders_keep_no_tensor_alive(device):
+    # The bridge caches Warp descriptors of the tensors it launches on; images, gradients and poses
+    # must still be freed once the caller drops them (a cache holding them took 1.2 GB at batch 256).
+    volume = blob_volume(device)
+    pose = random_poses(3, seed=23, dtype=torch.float32, device=device).requires_grad_(True)
+    image = wd.render(volume, pose, GEOMETRY)
+    (grad,) = torch.autograd.grad(image.square().sum(), pose)
+    refs = [weakref.ref(t) for t in (image, grad)]
+    del image, grad
+    gc.collect()
+    assert all(ref() is None for ref in refs)
 
 
 def test_odd_detector_sizes_and_any_batch():

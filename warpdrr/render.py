@@ -65,6 +65,11 @@ class _Launcher:
             if len(_descriptors) >= 256:  # addresses come and go: keep the recent ones
                 _descriptors.clear()
             descriptor = wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+            # from_torch's descriptor keeps its tensor alive; a shared one must not, or the cache (and
+            # each recorded launch's last arguments) would keep every tensor it ever saw allocated. A
+            # descriptor is only passed for a live tensor at its address, held by the caller through
+            # the launch.
+            descriptor._ref = None
             _descriptors[key] = descriptor
         return descriptor
 
