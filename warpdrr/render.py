@@ -199,7 +199,8 @@ class _WarpDRR(torch.autograd.Function):
     it); gradients flow to ``values`` only. Each ray-march thread turns its pose into (R, t) itself, and
     the adjoint's dL/dR, dL/dt become dL/dpose in a Warp kernel (``kernels.pose``), not in torch: a
     batch-1 call is bound by per-call work, and torch would need some thirty launches for it. For
-    the same reason each tensor is wrapped for Warp once per call.
+    the same reason each tensor is wrapped for Warp at most once per call, through descriptors
+    shared between calls (``_Launcher.array``).
     """
 
     @staticmethod
@@ -303,7 +304,7 @@ class _FiniteTest:
         self.host_view = self.flag.numpy()
         # A descriptor is a bare pointer, shape and strides: on CUDA the kernel writes through the
         # pinned buffer's host address, which is also its device address (unified addressing).
-        self.descriptor = wp.from_torch(self.flag, requires_grad=False, return_ctype=True)
+        self.descriptor = _Launcher.array(self.flag)
         self.event = torch.cuda.Event() if on_cuda else None
 
     def queue(self, launcher: "_Launcher", batch: int, poses) -> None:
