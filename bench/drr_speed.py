@@ -68,13 +68,15 @@ import torch
 
 import warpdrr
 from bench.environment import machine_description, versions
-from warpdrr import Geometry, Volume, pose_to_rt, ray_directions, render, sample_poses
+from warpdrr import Geometry, GraphedRenderer, Volume, pose_to_rt, ray_directions, render, sample_poses
 
 ALL_RENDERERS = (
     "warpdrr",
     "warpdrr-noskip",
     "warpdrr-texture",
     "warpdrr-texture-noskip",
+    "warpdrr-graphed",
+    "warpdrr-texture-graphed",
     "nanodrr",
     "nanodrr-bf16-compile",
     "diffdrr-siddon",
@@ -323,6 +325,7 @@ class Renderer:
     note: str
     fn: object  # pose (B, 6) -> image (B, H, W)
     samples_per_ray: str
+    held_mb: dict = field(default_factory=dict)  # batch -> MB a renderer keeps between calls (graphed)
 
     def __call__(self, pose: torch.Tensor) -> torch.Tensor:
         return self.fn(pose)
@@ -341,12 +344,37 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             # Forward through a wp.Texture3D (hardware trilinear filter on CUDA); backward stays exact.
             options["sampler"] = "texture"
         described = ", ".join(f"{k}={v!r}" for k, v in options.items())
-        return Renderer(
+        if not name.endswith("-graphed"):
+            return Renderer(
+                name,
+                f"warpdrr.render(backend='warp', {described}), step {geometry.step:.4f} mm",
+                lambda pose: render(volume, pose, geometry, **options),
+                f"{samples} mean (fixed step)",
+            )
+        # One renderer per batch size, built (graphs captured) by the first call of that size: a warm-up.
+        graphed: dict = {}
+        renderer = Renderer(
             name,
-            f"warpdrr.render(backend='warp', {described}), step {geometry.step:.4f} mm",
-            lambda pose: render(volume, pose, geometry, **options),
+            f"warpdrr.GraphedRenderer(volume, geometry, B, {described}) (CUDA graphs of the same kernels, built "
+            f"per batch size in the warm-up), step {geometry.step:.4f} mm"
+            + (". The buffers and graphs it holds between calls are made in the warm-up, so they are not in "
+               "its peaks below (as torch.compile's graph pool is not in nanodrr-bf16-compile's); they hold"
+               if device.type == "cuda" else ""),
+            None,
             f"{samples} mean (fixed step)",
         )
+
+        def replay(pose):
+            batch = pose.shape[0]
+            if batch not in graphed:
+                before = torch.cuda.memory_allocated(device) if device.type == "cuda" else 0
+                graphed[batch] = GraphedRenderer(volume, geometry, batch, **options)
+                if device.type == "cuda":
+                    renderer.held_mb[batch] = (torch.cuda.memory_allocated(device) - before) / 2**20
+            return graphed[batch](pose)
+
+        renderer.fn = replay
+        return renderer
     if name.startswith("nanodrr"):
         try:
             from nanodrr.data import Subject
@@ -881,6 +909,7 @@ def main(argv=None) -> None:
     agreement: dict = {}
     unavailable: dict = {}
     stats: dict = {}
+    held_notes: dict = {}  # renderer -> what its graphed renderers hold, per size
     budget_hit = False
     base = Geometry(sdd=args.sdd, sid=args.sid, height=128, width=128, pixel_size=2.176)
     from warpdrr.render import DEFAULT_CELL
@@ -921,6 +950,12 @@ def main(argv=None) -> None:
                            + (f", peak {m.peak_mb:.0f} MB)" if m.peak_mb is not None else ")")),
                         flush=True,
                     )
+        for name, renderer in renderers.items():
+            if renderer.held_mb:
+                held = ", ".join(f"{mb:.1f} MB at B={b}" for b, mb in sorted(renderer.held_mb.items()))
+                held_notes.setdefault(name, []).append(f"{held} ({size} x {size})")
+    for name, held in held_notes.items():
+        notes[name] += " " + "; ".join(held)
     elapsed = time.perf_counter() - started
     report = write_report(args, results, notes, agreement, scene, stats, unavailable, elapsed, device)
     if budget_hit:

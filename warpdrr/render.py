@@ -192,80 +192,112 @@ def _ray_args(spacing_xyz, poses, geometry):
     ]
 
 
+class _RayMarch:
+    """The kernel launches of one volume, one float32 pose buffer (B, 6) and one geometry, with every
+    tensor wrapped for Warp once, queued on ``launcher``'s stream.
+
+    ``padded`` is the volume's values with ``kernels.VOLUME_PAD`` zero voxels on every side (what the
+    samplers read); ``spacing`` is in mm along the volume's axes (0, 1, 2). :class:`_WarpDRR` makes
+    one per call; :class:`warpdrr.GraphedRenderer` one over its fixed buffers, which it captures in
+    CUDA graphs. Holds the texture (``sampler="texture"``) while its launches may still read it.
+    """
+
+    def __init__(self, launcher, values, padded, occupancy, spacing, poses, geometry, cell, skip_empty, sampler):
+        a = launcher.array
+        self.launcher = launcher
+        self.batch = poses.shape[0]
+        self.threads = kernels.pixel_threads(geometry.height, geometry.width)
+        self.cell = float(cell)
+        self.skip_empty = skip_empty
+        self.sampler = sampler
+        self.poses = a(poses)
+        self.padded, self.occupancy = a(padded), a(occupancy)
+        self.texture, self.texture_d = _texture(values if sampler == "texture" else None, padded, launcher.wp_device)
+        self.ray_args = _ray_args((spacing[2], spacing[1], spacing[0]), self.poses, geometry)
+
+    def image(self, out: torch.Tensor) -> None:
+        """Queue the ray march writing the (B, H, W) float32 line integrals into ``out``."""
+        self.launcher.launch(
+            kernels.forward_kernel(self.sampler, self.skip_empty),
+            (self.batch, self.threads),
+            [self.padded, self.texture_d, self.occupancy, self.cell] + self.ray_args + [self.launcher.array(out)],
+        )
+
+    def pose_gradient(self, grad_image: torch.Tensor) -> torch.Tensor:
+        """Queue dL/dpose (B, 6) float32 for dL/dimage ``grad_image`` (B, H, W float32 contiguous).
+
+        Deterministic: each block's partial sums are added in a fixed order (no float atomics).
+        """
+        launcher, a = self.launcher, self.launcher.array
+        device = grad_image.device
+        block = kernels.ADJOINT_BLOCK if device.type == "cuda" else 1
+        blocks = (self.threads + block - 1) // block
+        partials = torch.empty((self.batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
+        partials_d = a(partials)
+        launcher.launch(
+            kernels.pose_adjoint_kernel(self.skip_empty),
+            (self.batch, blocks),
+            [self.padded, self.occupancy, self.cell] + self.ray_args + [a(grad_image), partials_d],
+            block_dim=block,
+        )
+        grad_pose = torch.empty((self.batch, 6), dtype=torch.float32, device=device)
+        launcher.launch(kernels.pose_gradient, self.batch, [self.poses, partials_d, a(grad_pose)])
+        return grad_pose
+
+    def volume_gradient(self, values: torch.Tensor, grad_image: torch.Tensor) -> torch.Tensor:
+        """Queue dL/dvalues (D, H, W) float32 for ``grad_image``; ``values`` (unpadded, contiguous)
+        gives the shape. Float atomics: summation order, and so the last bits, vary between runs."""
+        a = self.launcher.array
+        grad_values = torch.zeros_like(values)
+        self.launcher.launch(
+            kernels.drr_volume_adjoint,
+            (self.batch, self.threads),
+            [a(values)] + self.ray_args + [a(grad_image), a(grad_values)],
+        )
+        return grad_values
+
+
 class _WarpDRR(torch.autograd.Function):
     """Image (B, H, W) from values and pose (B, 6). Backward: hand-written Warp adjoints.
 
-    ``padded`` is ``values`` with ``kernels.VOLUME_PAD`` zero voxels on every side (the samplers read
-    it); gradients flow to ``values`` only. Each ray-march thread turns its pose into (R, t) itself, and
-    the adjoint's dL/dR, dL/dt become dL/dpose in a Warp kernel (``kernels.pose``), not in torch: a
-    batch-1 call is bound by per-call work, and torch would need some thirty launches for it. For
-    the same reason each tensor is wrapped for Warp at most once per call, through descriptors
-    shared between calls (``_Launcher.array``).
+    Gradients flow to ``values`` only (``padded`` is its padded copy, see :class:`_RayMarch`). Each
+    ray-march thread turns its pose into (R, t) itself, and the adjoint's dL/dR, dL/dt become dL/dpose
+    in a Warp kernel (``kernels.pose``), not in torch: a batch-1 call is bound by per-call work, and
+    torch would need some thirty launches for it. For the same reason each tensor is wrapped for Warp
+    at most once per call, through descriptors shared between calls (``_Launcher.array``).
     """
 
     @staticmethod
     def forward(ctx, values, padded, pose, occupancy, spacing, geometry, cell, skip_empty, sampler, finite_test):
-        device = values.device
         values_c = values.detach().contiguous()
         pose32 = pose.detach().to(torch.float32).contiguous()
-        spacing_xyz = (spacing[2], spacing[1], spacing[0])
-        batch = pose32.shape[0]
-        image = torch.empty((batch, geometry.height, geometry.width), dtype=torch.float32, device=device)
-        launcher = _Launcher(device)
-        a = launcher.array
-        poses = a(pose32)
-        finite_test.queue(launcher, batch, poses)
-        texture, texture_d = _texture(values_c if sampler == "texture" else None, padded, launcher.wp_device)
-        padded_d, occupancy_d = a(padded), a(occupancy)
-        ray_args = _ray_args(spacing_xyz, poses, geometry)
-        launcher.launch(
-            kernels.forward_kernel(sampler, skip_empty),
-            (batch, kernels.pixel_threads(geometry.height, geometry.width)),
-            [padded_d, texture_d, occupancy_d, float(cell)] + ray_args + [a(image)],
+        shape = (pose32.shape[0], geometry.height, geometry.width)
+        image = torch.empty(shape, dtype=torch.float32, device=values.device)
+        march = _RayMarch(
+            _Launcher(values.device), values_c, padded, occupancy, spacing, pose32, geometry, cell, skip_empty, sampler
         )
+        finite_test.queue(march.launcher, march.batch, march.poses)
+        march.image(image)
         ctx.save_for_backward(values_c, padded, pose32, occupancy)
-        # The launcher and the descriptors of the saved tensors (valid while ctx holds them), kept for
-        # the backward: on CUDA autograd runs it on its device thread, where the same Python took 3x as
-        # long as on the calling thread (bench/results/drr_speed.md). The backward is queued on the
-        # forward's stream, which is also the stream autograd makes current for it.
-        ctx.launch_state = (launcher, padded_d, occupancy_d, poses, ray_args)
-        ctx.settings = (cell, skip_empty, pose.dtype)
+        # The march (its launcher and the descriptors of the saved tensors, valid while ctx holds
+        # them) is kept for the backward: on CUDA autograd runs it on its device thread, where the
+        # same Python took 3x as long as on the calling thread (bench/results/drr_speed.md). The
+        # backward is queued on the forward's stream, which is also the stream autograd makes current
+        # for it.
+        ctx.march = march
+        ctx.pose_dtype = pose.dtype
         return image
 
     @staticmethod
     def backward(ctx, grad_image):
         values_c, padded, pose32, occupancy = ctx.saved_tensors  # also autograd's in-place check
-        launcher, padded_d, occupancy_d, poses, ray_args = ctx.launch_state
-        cell, skip_empty, dtype = ctx.settings
-        device = values_c.device
         # Contiguous float32 (an incoming gradient may be expanded or of the pose's dtype); only read.
         grad_image = grad_image.to(torch.float32).contiguous()
-        batch, height, width = grad_image.shape
         grad_values = grad_pose = None
-        a = launcher.array
-        grad_image_d = a(grad_image)
         if ctx.needs_input_grad[2]:
-            block = kernels.ADJOINT_BLOCK if device.type == "cuda" else 1
-            blocks = (kernels.pixel_threads(height, width) + block - 1) // block
-            partials = torch.empty((batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
-            partials_d = a(partials)
-            launcher.launch(
-                kernels.pose_adjoint_kernel(skip_empty),
-                (batch, blocks),
-                [padded_d, occupancy_d, float(cell)] + ray_args + [grad_image_d, partials_d],
-                block_dim=block,
-            )
-            # Deterministic: the blocks are summed in a fixed order, no float atomics.
-            grad_pose = torch.empty((batch, 6), dtype=torch.float32, device=device)
-            launcher.launch(kernels.pose_gradient, batch, [poses, partials_d, a(grad_pose)])
-            grad_pose = grad_pose.to(dtype)
+            grad_pose = ctx.march.pose_gradient(grad_image).to(ctx.pose_dtype)
         if ctx.needs_input_grad[0]:
-            grad_values = torch.zeros_like(values_c)
-            launcher.launch(
-                kernels.drr_volume_adjoint,
-                (batch, kernels.pixel_threads(height, width)),
-                [a(values_c)] + ray_args + [grad_image_d, a(grad_values)],
-            )
+            grad_values = ctx.march.volume_gradient(values_c, grad_image)
         return grad_values, None, grad_pose, None, None, None, None, None, None, None
 
 

@@ -1,0 +1,146 @@
+"""GraphedRenderer: render()'s images and pose gradients bit for bit, from fixed buffers and (on CUDA)
+CUDA graphs; the buffers never leak one call's pose or image into another's results.
+
+Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the GPU machine), where
+the graphs are captured and replayed.
+"""
+
+import pytest
+import torch
+
+import warpdrr as wd
+from test_render import GEOMETRY, blob_volume, random_poses
+
+
+def image_and_grad(render, pose):
+    leaf = pose.clone().requires_grad_(True)
+    image = render(leaf)
+    (grad,) = torch.autograd.grad((image * image.detach().flip(-1)).sum(), leaf)
+    return image.detach(), grad
+
+
+@pytest.mark.parametrize("sampler", ["exact", "texture"])
+@pytest.mark.parametrize("skip_empty", [True, False])
+def test_images_and_pose_gradients_are_renders_bit_for_bit(device, sampler, skip_empty):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 3, skip_empty=skip_empty, sampler=sampler)
+    options = dict(skip_empty=skip_empty, sampler=sampler)
+    for seed, dtype in [(30, torch.float32), (31, torch.float64), (32, torch.float32)]:
+        pose = random_poses(3, seed=seed, dtype=dtype, device=device)
+        image, grad = image_and_grad(renderer, pose)
+        expected_image, expected_grad = image_and_grad(lambda p: wd.render(volume, p, GEOMETRY, **options), pose)
+        assert image.dtype == torch.float32 and grad.dtype == dtype
+        assert image.abs().sum() > 0 and grad.abs().sum() > 0
+        assert torch.equal(image, expected_image)
+        assert torch.equal(grad, expected_grad)
+        with torch.no_grad():
+            assert torch.equal(renderer(pose), expected_image)
+
+
+def test_each_call_returns_its_own_image(device):
+    # The graph writes into one buffer; a call's image must not change when a later call runs.
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
+    first_pose, second_pose = random_poses(2, seed=33, device=device), random_poses(2, seed=34, device=device)
+    first = renderer(first_pose)
+    kept = first.clone()
+    second = renderer(second_pose)
+    assert not torch.equal(first, second)
+    assert torch.equal(first, kept)
+    assert torch.equal(first, wd.render(volume, first_pose, GEOMETRY))
+
+
+def test_a_backward_after_a_later_call_uses_its_own_pose(device):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
+    poses = [random_poses(2, seed=s, dtype=torch.float32, device=device).requires_grad_(True) for s in (35, 36)]
+    images = [renderer(p) for p in poses]
+    # Backward of the first call after the second has filled the pose buffer, then of the second.
+    grads = [torch.autograd.grad(image.square().sum(), p)[0] for image, p in zip(images, poses)]
+    for pose, grad in zip(poses, grads):
+        (expected,) = torch.autograd.grad(wd.render(volume, pose, GEOMETRY).square().sum(), pose)
+        assert torch.equal(grad, expected)
+
+
+def test_repeated_backward_and_retain_graph(device):
+    renderer = wd.GraphedRenderer(blob_volume(device), GEOMETRY, 2)
+    pose = random_poses(2, seed=37, dtype=torch.float32, device=device).requires_grad_(True)
+    loss = renderer(pose).square().sum()
+    loss.backward(retain_graph=True)
+    first = pose.grad.clone()
+    loss.backward()
+    torch.testing.assert_close(pose.grad, 2 * first)
+    pose.grad = None
+    renderer(pose).square().sum().backward()
+    assert torch.equal(pose.grad, first)
+
+
+def test_non_finite_poses_raise_naming_the_rows(device):
+    renderer = wd.GraphedRenderer(blob_volume(device), GEOMETRY, 3)
+    pose = random_poses(3, seed=38, device=device)
+    pose[1, 4] = float("nan")
+    with pytest.raises(ValueError, match=r"NaN or infinity \(batch rows \[1\]\)"):
+        renderer(pose)
+    pose[1, 4] = 1e39  # finite in float64, infinite in the float32 the kernels compute in
+    with pytest.raises(ValueError, match="beyond float32's range"):
+        renderer(pose)
+    pose[1, 4] = 0.0
+    assert torch.equal(renderer(pose), wd.render(renderer.volume, pose, GEOMETRY))  # still usable
+
+
+def test_a_changed_volume_is_refused(device):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 1)
+    pose = random_poses(1, seed=39, device=device)
+    renderer(pose)
+    volume.values.mul_(2.0)
+    with pytest.raises(ValueError, match="values changed since this GraphedRenderer was built"):
+        renderer(pose)
+    volume.values = volume.values.clone()
+    with pytest.raises(ValueError, match="values changed"):
+        renderer(pose)
+
+
+def test_bad_calls_and_options_are_rejected(device):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
+    with pytest.raises(ValueError, match="batches of 2 poses, got 3"):
+        renderer(random_poses(3, seed=40, device=device))
+    with pytest.raises(ValueError, match=r"shape \(B, 6\)"):
+        renderer(torch.zeros((2, 5), device=device))
+    with pytest.raises(TypeError, match="floating point"):
+        renderer(torch.zeros((2, 6), dtype=torch.int64, device=device))
+    if device == "cpu":
+        with pytest.raises(ValueError, match="pose is on meta"):
+            renderer(torch.zeros((2, 6), device="meta"))
+    for batch_size in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match="batch_size must be a positive number"):
+            wd.GraphedRenderer(volume, GEOMETRY, batch_size)
+    with pytest.raises(ValueError, match="unknown sampler"):
+        wd.GraphedRenderer(volume, GEOMETRY, 1, sampler="nearest")
+    with pytest.raises(ValueError, match="cell must be"):
+        wd.GraphedRenderer(volume, GEOMETRY, 1, cell=0)
+    with pytest.raises(TypeError, match="geometry must be"):
+        wd.GraphedRenderer(volume, None, 1)
+    with pytest.raises(TypeError, match="volume must be"):
+        wd.GraphedRenderer(volume.values, GEOMETRY, 1)
+    trainable = wd.Volume(volume.values.clone().requires_grad_(True), volume.spacing)
+    with pytest.raises(ValueError, match="pose only"):
+        wd.GraphedRenderer(trainable, GEOMETRY, 1)
+
+
+@pytest.mark.cuda
+def test_cuda_calls_replay_graphs_on_the_current_stream():
+    volume = blob_volume("cuda")
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 4)
+    assert "CUDA graphs" in repr(renderer)
+    pose = random_poses(4, seed=41, dtype=torch.float32, device="cuda")
+    expected_image, expected_grad = image_and_grad(lambda p: wd.render(volume, p, GEOMETRY), pose)
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        torch.cuda._sleep(50_000_000)  # keeps the stream busy: work queued elsewhere would run first
+        image, grad = image_and_grad(renderer, pose)
+    torch.cuda.current_stream().wait_stream(stream)
+    assert torch.equal(image, expected_image)
+    assert torch.equal(grad, expected_grad)
