@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import warpdrr as wd
-from test_render import GEOMETRY, blob_volume, random_poses
+from test_render import GEOMETRY, blob_volume, force_segments, random_poses, rough_volume
 
 
 def image_and_grad(render, pose):
@@ -35,6 +35,25 @@ def test_images_and_pose_gradients_are_renders_bit_for_bit(device, sampler, skip
         assert torch.equal(grad, expected_grad)
         with torch.no_grad():
             assert torch.equal(renderer(pose), expected_image)
+
+
+@pytest.mark.parametrize("sampler", ["exact", "texture"])
+@pytest.mark.parametrize("skip", [False, True])
+def test_rays_split_into_segments_give_renders_image(device, sampler, skip, monkeypatch):
+    """The forward graph of a small batch runs a thread per (ray, segment) and adds the segments'
+    sums in order: bit for bit render()'s image of one thread per ray, so an image does not depend on
+    how it was rendered. With fewer segments than a ray needs, the last one takes the rest."""
+    volume, geometry = rough_volume(device)
+    pose = random_poses(3, seed=21, dtype=torch.float32, device=device)
+    options = dict(sampler=sampler, skip_empty=skip, cell=2)
+    force_segments(monkeypatch, 1)
+    whole = wd.render(volume, pose, geometry, **options)
+    assert whole.abs().max() > 0.1
+    force_segments(monkeypatch, None)
+    assert wd.GraphedRenderer(volume, geometry, 3, **options)._march.segments >= 3
+    assert torch.equal(wd.GraphedRenderer(volume, geometry, 3, **options)(pose), whole)
+    force_segments(monkeypatch, 2)
+    torch.testing.assert_close(wd.GraphedRenderer(volume, geometry, 3, **options)(pose), whole, rtol=1e-5, atol=1e-6)
 
 
 def test_each_call_returns_its_own_image(device):

@@ -4,12 +4,16 @@ Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the G
 """
 
 import gc
+import importlib
 import weakref
 
 import pytest
 import torch
 
 import warpdrr as wd
+
+# The module, which the package's `render` function shadows as an attribute.
+render_module = importlib.import_module("warpdrr.render")
 
 # A small detector and volume so that all of this runs in seconds on one CPU core.
 GEOMETRY = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5)
@@ -526,6 +530,77 @@ def test_skipping_matches_dense_march_for_any_cell(device, sampler):
         else:
             torch.testing.assert_close(image, dense_image, rtol=1e-6, atol=1e-6)
             torch.testing.assert_close(grad, dense_grad, rtol=1e-5, atol=1e-6)
+
+
+def rough_volume(device):
+    """Rough values (not the smooth blob: summed in another order, many pixels would differ in their
+    last bits, so equality tests the order) with two slabs of air to skip, and a geometry whose rays
+    have several segments of samples."""
+    values = torch.rand((20, 18, 22), generator=torch.Generator().manual_seed(3))
+    values[:6] = 0.0
+    values[:, :, :6] = 0.0
+    volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
+    geometry = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=0.3)
+    assert wd.kernels.segments_per_ray(volume.shape, volume.spacing, geometry.step) >= 3
+    assert 0.0 < volume.occupancy(2).float().mean() < 0.9
+    return volume, geometry
+
+
+def force_segments(monkeypatch, segments):
+    """Make every launch split its rays into ``segments`` (None: the volume's segments_per_ray)."""
+    def policy(device, rays, shape, spacing, step):
+        return wd.kernels.segments_per_ray(tuple(shape), spacing, step) if segments is None else segments
+
+    monkeypatch.setattr(render_module, "_segments", policy)
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_pose_adjoint_split_into_segments_sums_the_same_terms(device, skip, monkeypatch):
+    """Small CUDA launches march the pose adjoint a block per (pixel block, segment): the same terms
+    as one thread per ray, added in another order, so equal to float rounding, and close to the
+    torch reference's gradient. With fewer segments than a ray needs, the last one takes the rest."""
+    volume, geometry = rough_volume(device)
+    pose = random_poses(3, seed=24, dtype=torch.float32, device=device)
+
+    def pose_grad():
+        leaf = pose.clone().requires_grad_(True)
+        image = wd.render(volume, leaf, geometry, skip_empty=skip, cell=2)
+        return torch.autograd.grad((image * image.detach().flip(-1)).sum(), leaf)[0]
+
+    force_segments(monkeypatch, 1)
+    whole = pose_grad()
+    force_segments(monkeypatch, None)
+    split = pose_grad()
+    force_segments(monkeypatch, 2)
+    two = pose_grad()
+    assert whole.abs().max() > 1e-3
+    assert not torch.equal(split, whole)  # the split did run: another order of additions
+    # float32 sums of some thousand terms in another order: a few 1e-5 relative.
+    torch.testing.assert_close(split, whole, rtol=5e-5, atol=1e-5)
+    torch.testing.assert_close(two, whole, rtol=5e-5, atol=1e-5)
+    reference_pose = pose.double().requires_grad_(True)
+    reference = wd.render_reference(volume, reference_pose, geometry)
+    (reference_grad,) = torch.autograd.grad((reference * reference.detach().flip(-1)).sum(), reference_pose)
+    torch.testing.assert_close(split.double(), reference_grad, rtol=1e-3, atol=1e-3)
+
+
+def test_segments_cover_the_longest_ray():
+    """segments_per_ray bounds every ray's samples: rays along the support box's diagonal, the
+    longest chord, have no more samples than the segments hold."""
+    shape, spacing, step = (20, 18, 22), (2.0, 2.5, 1.8), 0.3
+    box = torch.tensor([(n + 1) * d for n, d in zip(shape, spacing)], dtype=torch.float64)
+    samples = int((box.norm() / step).floor()) + 1  # at most this many (k + 0.5) * step in the chord
+    assert samples <= wd.kernels.segments_per_ray(shape, spacing, step) * wd.kernels.SEGMENT
+
+
+def test_only_small_cuda_launches_split_their_rays():
+    shape, spacing, step = (20, 18, 22), (2.0, 2.5, 1.8), 0.3
+    assert render_module._segments(torch.device("cpu"), 1, shape, spacing, step) == 1
+    if torch.cuda.is_available():
+        cuda = torch.device("cuda")
+        per_sm = render_module.SPLIT_RAYS_PER_SM * render_module._sm_count(cuda)
+        assert render_module._segments(cuda, per_sm, shape, spacing, step) == wd.kernels.segments_per_ray(shape, spacing, step)
+        assert render_module._segments(cuda, per_sm + 1, shape, spacing, step) == 1
 
 
 def test_samples_at_the_support_edges(device):

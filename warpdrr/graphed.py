@@ -106,11 +106,12 @@ class GraphedRenderer:
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
             self._march = march_on_current_stream()
-            self._march.image(self._image)
+            self._march.image(self._image, split=True)
             self._march.pose_gradient(self._grad_image)
             self._forward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._forward_graph, stream=side):
-                self._march.image(self._image)
+                # A small batch's rays split into segments: the second launch is free in a graph.
+                self._march.image(self._image, split=True)
             self._backward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._backward_graph, stream=side, pool=self._forward_graph.pool()):
                 self._grad_pose = self._march.pose_gradient(self._grad_image)
@@ -145,7 +146,7 @@ class GraphedRenderer:
             image = self._image.clone()
         else:
             image = torch.empty_like(self._image)
-            self._march.image(image)
+            self._march.image(image, split=True)
         finite_test.raise_unless_finite(pose)
         return image
 

@@ -192,6 +192,25 @@ def _ray_args(spacing_xyz, poses, geometry):
     ]
 
 
+# CUDA launches with at most this many rays per SM split each ray into segments of kernels.SEGMENT
+# samples, a thread per (ray, segment): fewer rays leave most of an SM's thread slots idle, and the
+# launch takes as long as its longest rays (a batch-1 render of 128 x 128 rays fills 64 blocks of 256
+# threads on 132 SMs). Measured: bench/results/drr_speed.md.
+SPLIT_RAYS_PER_SM = 340
+
+
+@functools.lru_cache(maxsize=16)
+def _sm_count(device: torch.device) -> int:
+    return torch.cuda.get_device_properties(device).multi_processor_count
+
+
+def _segments(device: torch.device, rays: int, shape: tuple, spacing: tuple, step: float) -> int:
+    """Segments per ray of a launch of ``rays`` rays (1: a thread per ray)."""
+    if device.type != "cuda" or rays > SPLIT_RAYS_PER_SM * _sm_count(device):
+        return 1
+    return kernels.segments_per_ray(tuple(shape), tuple(spacing), float(step))
+
+
 class _RayMarch:
     """The kernel launches of one volume, one float32 pose buffer (B, 6) and one geometry, with every
     tensor wrapped for Warp once, queued on ``launcher``'s stream.
@@ -207,6 +226,8 @@ class _RayMarch:
         self.launcher = launcher
         self.batch = poses.shape[0]
         self.threads = kernels.pixel_threads(geometry.height, geometry.width)
+        rays = self.batch * geometry.height * geometry.width
+        self.segments = _segments(values.device, rays, values.shape, spacing, geometry.step)
         self.cell = float(cell)
         self.skip_empty = skip_empty
         self.sampler = sampler
@@ -215,23 +236,43 @@ class _RayMarch:
         self.texture, self.texture_d = _texture(values if sampler == "texture" else None, padded, launcher.wp_device)
         self.ray_args = _ray_args((spacing[2], spacing[1], spacing[0]), self.poses, geometry)
 
-    def image(self, out: torch.Tensor) -> None:
-        """Queue the ray march writing the (B, H, W) float32 line integrals into ``out``."""
-        self.launcher.launch(
-            kernels.forward_kernel(self.sampler, self.skip_empty),
-            (self.batch, self.threads),
-            [self.padded, self.texture_d, self.occupancy, self.cell] + self.ray_args + [self.launcher.array(out)],
+    def image(self, out: torch.Tensor, split: bool = False) -> None:
+        """Queue the ray march writing the (B, H, W) float32 line integrals into ``out``.
+
+        ``split``: a small launch (``self.segments`` > 1) runs a thread per (ray, segment) and a second
+        kernel adding the segments' sums, for the bit-identical image in less GPU time but with a
+        second launch and a buffer (kernels.raymarch, "Segments"): for CUDA-graph replays.
+        """
+        launcher, a = self.launcher, self.launcher.array
+        volume_args = [self.padded, self.texture_d, self.occupancy, self.cell]
+        if not (split and self.segments > 1):
+            launcher.launch(
+                kernels.forward_kernel(self.sampler, self.skip_empty),
+                (self.batch, self.threads),
+                volume_args + self.ray_args + [a(out)],
+            )
+            return
+        height, width = out.shape[1], out.shape[2]
+        sums = torch.empty((self.batch, self.segments, self.threads), dtype=torch.float32, device=out.device)
+        sums_d = a(sums)
+        launcher.launch(
+            kernels.forward_segments_kernel(self.sampler, self.skip_empty),
+            (self.batch, self.segments, self.threads),
+            volume_args + self.ray_args + [height, width, sums_d],
         )
+        launcher.launch(kernels.sum_segments, (self.batch, self.threads), [sums_d, self.ray_args[-1], a(out)])
 
     def pose_gradient(self, grad_image: torch.Tensor) -> torch.Tensor:
         """Queue dL/dpose (B, 6) float32 for dL/dimage ``grad_image`` (B, H, W float32 contiguous).
 
-        Deterministic: each block's partial sums are added in a fixed order (no float atomics).
+        Deterministic: each block's partial sums are added in a fixed order (no float atomics). A
+        small launch marches its rays in ``self.segments`` segments, a block per (pixel block,
+        segment), which only adds partials (no extra launch).
         """
         launcher, a = self.launcher, self.launcher.array
         device = grad_image.device
         block = kernels.ADJOINT_BLOCK if device.type == "cuda" else 1
-        blocks = (self.threads + block - 1) // block
+        blocks = (self.threads + block - 1) // block * self.segments
         partials = torch.empty((self.batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
         partials_d = a(partials)
         launcher.launch(
@@ -241,7 +282,7 @@ class _RayMarch:
             block_dim=block,
         )
         grad_pose = torch.empty((self.batch, 6), dtype=torch.float32, device=device)
-        launcher.launch(kernels.pose_gradient, self.batch, [self.poses, partials_d, a(grad_pose)])
+        launcher.launch(kernels.pose_gradient, (self.batch,), [self.poses, partials_d, a(grad_pose)], block_dim=block)
         return grad_pose
 
     def volume_gradient(self, values: torch.Tensor, grad_image: torch.Tensor) -> torch.Tensor:

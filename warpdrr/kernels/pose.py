@@ -67,14 +67,22 @@ def pose_gradient(
     partials: wp.array3d(dtype=wp.float32),
     grad_poses: wp.array2d(dtype=wp.float32),
 ):
-    """One thread per pose: sum the pose adjoint's per-block partials (dL/dR row-major, then dL/dt)
-    in block order, so the result is deterministic, and chain dL/dR to the three angles (per degree).
-    """
-    b = wp.tid()
-    g = vec12()
-    for block in range(partials.shape[1]):
+    """One block per pose (launched tiled): sum the pose adjoint's per-block partials (dL/dR
+    row-major, then dL/dt), thread ``lane`` taking blocks lane, lane + block_dim, ... in order and a
+    block-wide tile sum adding the threads' sums, so the result is deterministic; then chain dL/dR
+    to the three angles (per degree). A single thread adding hundreds of blocks' partials took 24 us
+    at 200 x 200, batch 1 (bench/results/drr_speed.md)."""
+    b, lane = wp.tid()
+    own = vec12()
+    block = lane
+    while block < partials.shape[1]:
         for n in range(POSE_ADJOINT_SIZE):
-            g[n] += partials[b, block, n]
+            own[n] += partials[b, block, n]
+        block += wp.block_dim()
+    sums = wp.tile_sum(wp.tile(own), axis=1)
+    g = vec12()
+    for n in range(POSE_ADJOINT_SIZE):  # every thread, as tile operations need the whole block
+        g[n] = wp.tile_extract(sums, n)
     grad_r = wp.mat33(g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8])
     c, s = _cos_sin(poses, b)
     cx, cy, cz = c[0], c[1], c[2]
@@ -84,6 +92,8 @@ def pose_gradient(
     drx = wp.mat33(0.0, 0.0, 0.0, 0.0, -sx, -cx, 0.0, cx, -sx)
     dry = wp.mat33(-sy, 0.0, cy, 0.0, 0.0, 0.0, -cy, 0.0, -sy)
     drz = wp.mat33(-sz, -cz, 0.0, cz, -sz, 0.0, 0.0, 0.0, 0.0)
+    if lane != 0:
+        return
     grad_poses[b, 0] = _frobenius(grad_r, drx * ry * rz) * _DEG
     grad_poses[b, 1] = _frobenius(grad_r, rx * dry * rz) * _DEG
     grad_poses[b, 2] = _frobenius(grad_r, rx * ry * drz) * _DEG

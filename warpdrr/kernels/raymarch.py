@@ -34,10 +34,27 @@ pose gradient, because a sample in an empty cell has all 8 trilinear neighbours 
 gradient exactly 0), and the non-zero samples are evaluated and summed in the dense march's order
 (on CPU the two give bit-identical images and pose gradients; tests/test_render.py).
 
+Segments: one thread per ray leaves most of the GPU idle when a launch has few rays (a batch-1
+render of 128 x 128 rays fills 64 blocks of 256 threads, on 132 SMs) and takes as long as its longest
+rays. So a ray can also be marched in segments of ``SEGMENT`` samples counted from its first sample,
+a thread per (ray, segment):
+
+* the forward: every forward kernel sums a ray segment by segment and the pixel is the sum of the
+  segments' sums in order, whether one thread does it all (``drr_forward``) or one thread per segment
+  writes its sum and ``sum_segments`` adds them (``drr_forward_segments``): bit for bit the same
+  image either way. The split costs a second launch and a buffer, so only CUDA-graph replays
+  (``warpdrr.GraphedRenderer``), where those cost the host nothing, use it.
+* the pose adjoint: a block per (pixel block, segment) adds its samples' terms to the partials the
+  pose-gradient kernel sums anyway (no second launch), so every small CUDA launch uses it. The terms
+  are added in another order than by one thread per ray: the pose gradient depends on the split in
+  its last bits (float32 rounding: up to about 1e-5 relative), and is deterministic for a given launch.
+
 Sampler (exact / texture) and skipping are compile-time choices: ``forward_kernel`` and
 ``pose_adjoint_kernel`` return kernels specialised with ``wp.static``, so no per-sample branch on
 them remains in the generated code.
 """
+
+import functools
 
 import warp as wp
 
@@ -59,6 +76,11 @@ _TILE_H = wp.constant(TILE_H)
 VOLUME_PAD = 2
 _PAD = wp.constant(VOLUME_PAD)
 _PAD_F = wp.constant(float(VOLUME_PAD))
+
+# Samples per ray segment: a launch with few rays gives each (ray, segment) its own thread, so that
+# its threads fill the GPU (see "Segments" above).
+SEGMENT = 64
+_SEGMENT = wp.constant(SEGMENT)
 
 
 @wp.func
@@ -311,6 +333,12 @@ def tiled_pixel(p: int, height: int, width: int):
     return ty * _TILE_H + row_in_tile, tx * _TILE_W + lane - row_in_tile * _TILE_W
 
 
+@wp.func
+def pixel_threads_of(height: int, width: int):
+    """``pixel_threads`` in a kernel."""
+    return ((width + _TILE_W - 1) // _TILE_W) * ((height + _TILE_H - 1) // _TILE_H) * _TILE_W * _TILE_H
+
+
 def pixel_threads(height: int, width: int) -> int:
     """Threads per pose of a per-pixel kernel: whole 8 x 4 tiles covering the image."""
     return ((width + TILE_W - 1) // TILE_W) * ((height + TILE_H - 1) // TILE_H) * TILE_W * TILE_H
@@ -325,8 +353,44 @@ FORWARD_OPTIONS = {"grid_stride": False}
 POSE_ADJOINT_OPTIONS = {"cuda_max_registers": 64}
 
 
-def _make_forward(sampler: str, skip: bool, **options):
+def _make_segment_sum(sampler: str, skip: bool):
+    """The sum of mu over one ray segment's samples, for ``sampler`` and skipping: the one loop every
+    forward kernel runs, so a ray summed whole and a ray summed by separate threads per segment add
+    the same numbers in the same order."""
     value_at = texture_trilinear if sampler == "texture" else exact_trilinear
+
+    @wp.func
+    def segment_sum(
+        padded: wp.array3d(dtype=wp.float32),
+        texture: wp.Texture3D,
+        occupancy: wp.array3d(dtype=wp.uint8),
+        cell: float,
+        u0: wp.vec3,
+        du: wp.vec3,
+        k: int,
+        k_stop: int,
+        step: float,
+    ):
+        total = float(0.0)
+        if wp.static(skip):
+            while k < k_stop:
+                occupied, k_next = cell_segment(occupancy, u0, du, k, k_stop, cell, step)
+                if occupied:
+                    while k < k_next:
+                        total += wp.static(value_at)(padded, texture, sample_point(u0, du, k, step))
+                        k += 1
+                k = k_next
+        else:
+            while k < k_stop:
+                total += wp.static(value_at)(padded, texture, sample_point(u0, du, k, step))
+                k += 1
+        return total
+
+    return segment_sum
+
+
+def _make_forward(sampler: str, skip: bool, **options):
+    segment_sum = _make_segment_sum(sampler, skip)
     name = f"drr_forward_{sampler}" + ("_skip" if skip else "") + options.pop("suffix", "")
 
     @wp.kernel(name=name, enable_backward=False, **{**FORWARD_OPTIONS, **options})
@@ -343,6 +407,7 @@ def _make_forward(sampler: str, skip: bool, **options):
         step: float,
         image: wp.array3d(dtype=wp.float32),
     ):
+        """One thread per ray: the pixel is the sum of its segments' sums, in segment order."""
         height = image.shape[1]
         width = image.shape[2]
         b, p = wp.tid()
@@ -354,21 +419,71 @@ def _make_forward(sampler: str, skip: bool, **options):
             i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
         )
         total = float(0.0)
-        if wp.static(skip):
-            while k < k_end:
-                occupied, k_next = cell_segment(occupancy, u0, du, k, k_end, cell, step)
-                if occupied:
-                    while k < k_next:
-                        total += wp.static(value_at)(padded, texture, sample_point(u0, du, k, step))
-                        k += 1
-                k = k_next
-        else:
-            while k < k_end:
-                total += wp.static(value_at)(padded, texture, sample_point(u0, du, k, step))
-                k += 1
+        while k < k_end:
+            k_stop = wp.min(k + _SEGMENT, k_end)
+            total += wp.static(segment_sum)(padded, texture, occupancy, cell, u0, du, k, k_stop, step)
+            k = k_stop
         image[b, i, j] = total * step
 
     return drr_forward
+
+
+def _make_forward_segments(sampler: str, skip: bool, **options):
+    segment_sum = _make_segment_sum(sampler, skip)
+    name = f"drr_forward_segments_{sampler}" + ("_skip" if skip else "") + options.pop("suffix", "")
+
+    @wp.kernel(name=name, enable_backward=False, **{**FORWARD_OPTIONS, **options})
+    def drr_forward_segments(
+        padded: wp.array3d(dtype=wp.float32),
+        texture: wp.Texture3D,
+        occupancy: wp.array3d(dtype=wp.uint8),
+        cell: float,
+        spacing: wp.vec3,
+        poses: wp.array2d(dtype=wp.float32),
+        sid: float,
+        sdd: float,
+        pixel_size: float,
+        step: float,
+        height: int,
+        width: int,
+        segment_sums: wp.array3d(dtype=wp.float32),
+    ):
+        """One thread per (ray, segment): segment_sums[b, s, p] is segment s's sum for the ray of
+        thread p of pose b (0 past the ray's last segment); ``sum_segments`` adds them up."""
+        b, s, p = wp.tid()
+        i, j = tiled_pixel(p, height, width)
+        if i >= height or j >= width:
+            return
+        rot, trans = pose_rt(poses, b)
+        direction, u0, du, k, k_end = ray_samples(
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+        )
+        k_start = k + s * _SEGMENT
+        k_stop = wp.min(k_start + _SEGMENT, k_end)
+        # The launch has a segment for every sample a ray through the volume's box can have
+        # (segments_per_ray), so this never applies; if it did, the last segment keeps the rest of
+        # the ray rather than losing it.
+        if s == segment_sums.shape[1] - 1:
+            k_stop = k_end
+        total = float(0.0)
+        if k_start < k_stop:
+            total = wp.static(segment_sum)(padded, texture, occupancy, cell, u0, du, k_start, k_stop, step)
+        segment_sums[b, s, p] = total
+
+    return drr_forward_segments
+
+
+@wp.kernel
+def sum_segments(segment_sums: wp.array3d(dtype=wp.float32), step: float, image: wp.array3d(dtype=wp.float32)):
+    """image[b] from ``drr_forward_segments``' sums, added in segment order as ``drr_forward`` adds them."""
+    b, p = wp.tid()
+    i, j = tiled_pixel(p, image.shape[1], image.shape[2])
+    if i >= image.shape[1] or j >= image.shape[2]:
+        return
+    total = float(0.0)
+    for s in range(segment_sums.shape[1]):
+        total += segment_sums[b, s, p]
+    image[b, i, j] = total * step
 
 
 def _make_pose_adjoint(skip: bool, **options):
@@ -388,7 +503,9 @@ def _make_pose_adjoint(skip: bool, **options):
         grad_image: wp.array3d(dtype=wp.float32),
         partials: wp.array3d(dtype=wp.float32),
     ):
-        """Per-block partial sums of dL/dR (row-major) and dL/dt for pose b; launched tiled over pixels.
+        """Per-block partial sums of dL/dR (row-major) and dL/dt for pose b; launched tiled over pixels,
+        ``partials.shape[1]`` blocks per pose: each ray's samples split into that many / (pixel blocks)
+        segments of ``SEGMENT`` samples (the last takes the rest), a thread per (ray, segment).
 
         For q_k = R^T (p_k - t): dI/dR[n, m] = step * sum_k (p_k - t)[n] * dmu/dq[m] and
         dI/dt = -step * R * sum_k dmu/dq, with dmu/dq = (dmu/du) / spacing. The arm p_k - t is
@@ -401,22 +518,30 @@ def _make_pose_adjoint(skip: bool, **options):
         b, block, lane = wp.tid()
         height = grad_image.shape[1]
         width = grad_image.shape[2]
-        pixel = block * wp.block_dim() + lane
+        # Block `block` covers segment `segment` of the rays of pixel block `block - segment * blocks`.
+        blocks = (pixel_threads_of(height, width) + wp.block_dim() - 1) // wp.block_dim()
+        segments = partials.shape[1] // blocks
+        segment = block // blocks
+        pixel = (block - segment * blocks) * wp.block_dim() + lane
         contribution = vec12()
         i, j = tiled_pixel(pixel, height, width)
         if i < height and j < width:
             weight = grad_image[b, i, j] * step
             if weight != 0.0:
                 rot, trans = pose_rt(poses, b)
-                direction, u0, du, k, k_end = ray_samples(
+                direction, u0, du, k_first, k_end = ray_samples(
                     i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
                 )
-                k_ref = (k + k_end) // 2
+                k_ref = (k_first + k_end) // 2  # of the whole ray, so that segments' sums add up
+                k = k_first + segment * _SEGMENT
+                k_stop = k_end
+                if segment < segments - 1:  # the last segment takes the rest of the ray
+                    k_stop = wp.min(k + _SEGMENT, k_end)
                 g_sum = wp.vec3()
                 h_sum = wp.vec3()
                 if wp.static(skip):
-                    while k < k_end:
-                        occupied, k_next = cell_segment(occupancy, u0, du, k, k_end, cell, step)
+                    while k < k_stop:
+                        occupied, k_next = cell_segment(occupancy, u0, du, k, k_stop, cell, step)
                         if occupied:
                             while k < k_next:
                                 g = trilinear_gradient(padded, sample_point(u0, du, k, step))
@@ -425,7 +550,7 @@ def _make_pose_adjoint(skip: bool, **options):
                                 k += 1
                         k = k_next
                 else:
-                    while k < k_end:
+                    while k < k_stop:
                         g = trilinear_gradient(padded, sample_point(u0, du, k, step))
                         g_sum += g
                         h_sum += float(k - k_ref) * g
@@ -445,8 +570,23 @@ def _make_pose_adjoint(skip: bool, **options):
     return drr_pose_adjoint
 
 
+@functools.lru_cache(maxsize=64)
+def segments_per_ray(shape: tuple, spacing: tuple, step: float) -> int:
+    """Segments of ``SEGMENT`` samples that cover every ray's samples in a volume of ``shape`` voxels
+    (D, H, W) and ``spacing`` mm: a ray's samples lie on its chord through the support box (n + 1
+    voxels along an axis of n, see ``support_interval``), no longer than the box's diagonal; one
+    sample more covers the rounding of the chord's ends. (The last segment of a launch takes the
+    rest of a ray in any case, so this bounds the work per thread and never loses samples.)"""
+    diagonal = sum(((n + 1) * d) ** 2 for n, d in zip(shape, spacing)) ** 0.5
+    samples = int(diagonal / step) + 2
+    return max(1, -(-samples // SEGMENT))
+
+
 # Built at import so all specialisations share this module's single compile.
 _FORWARD = {(sampler, skip): _make_forward(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)}
+_FORWARD_SEGMENTS = {
+    (sampler, skip): _make_forward_segments(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)
+}
 _POSE_ADJOINT = {skip: _make_pose_adjoint(skip) for skip in (False, True)}
 # Threads per block of the pose adjoint, whose per-block sums the pose gradient kernel adds up.
 ADJOINT_BLOCK = 256
@@ -455,6 +595,11 @@ ADJOINT_BLOCK = 256
 def forward_kernel(sampler: str, skip_empty: bool):
     """The forward kernel specialised for ``sampler`` ("exact" or "texture") and skipping."""
     return _FORWARD[(sampler, bool(skip_empty))]
+
+
+def forward_segments_kernel(sampler: str, skip_empty: bool):
+    """The per-(ray, segment) forward kernel for ``sampler`` and skipping; ``sum_segments`` finishes it."""
+    return _FORWARD_SEGMENTS[(sampler, bool(skip_empty))]
 
 
 def pose_adjoint_kernel(skip_empty: bool):
