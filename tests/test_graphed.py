@@ -1,5 +1,5 @@
-"""GraphedRenderer: render()'s images and pose gradients bit for bit, from fixed buffers and (on CUDA)
-CUDA graphs; the buffers never leak one call's pose or image into another's results.
+"""GraphedRenderer: render()'s images and pose gradients, from fixed buffers and (on CUDA) CUDA graphs;
+the buffers never leak one call's pose or image into another's results.
 
 Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the GPU machine), where
 the graphs are captured and replayed.
@@ -13,15 +13,27 @@ from test_render import GEOMETRY, blob_volume, force_segments, random_poses, rou
 
 
 def image_and_grad(render, pose):
+    """The image and the pose gradient of sum(w * image), w fixed (not of the image: a gradient
+    comparison must not inherit an image's last-bit differences)."""
     leaf = pose.clone().requires_grad_(True)
     image = render(leaf)
-    (grad,) = torch.autograd.grad((image * image.detach().flip(-1)).sum(), leaf)
+    weights = torch.rand(image.shape, generator=torch.Generator().manual_seed(5)).to(image.device)
+    (grad,) = torch.autograd.grad((image * weights).sum(), leaf)
     return image.detach(), grad
+
+
+def assert_same_image(image, expected, renderer):
+    """Bit for bit, unless the renderer's forward graph splits rays into segments (a small CUDA
+    batch), whose pixels add the same samples in another order."""
+    if renderer._march.segments == 1:
+        assert torch.equal(image, expected)
+    else:
+        torch.testing.assert_close(image, expected, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("sampler", ["exact", "texture"])
 @pytest.mark.parametrize("skip_empty", [True, False])
-def test_images_and_pose_gradients_are_renders_bit_for_bit(device, sampler, skip_empty):
+def test_images_and_pose_gradients_are_renders(device, sampler, skip_empty):
     volume = blob_volume(device)
     renderer = wd.GraphedRenderer(volume, GEOMETRY, 3, skip_empty=skip_empty, sampler=sampler)
     options = dict(skip_empty=skip_empty, sampler=sampler)
@@ -31,18 +43,19 @@ def test_images_and_pose_gradients_are_renders_bit_for_bit(device, sampler, skip
         expected_image, expected_grad = image_and_grad(lambda p: wd.render(volume, p, GEOMETRY, **options), pose)
         assert image.dtype == torch.float32 and grad.dtype == dtype
         assert image.abs().sum() > 0 and grad.abs().sum() > 0
-        assert torch.equal(image, expected_image)
-        assert torch.equal(grad, expected_grad)
+        assert_same_image(image, expected_image, renderer)
+        assert torch.equal(grad, expected_grad)  # the same adjoint launches
         with torch.no_grad():
-            assert torch.equal(renderer(pose), expected_image)
+            assert torch.equal(renderer(pose), image)
 
 
 @pytest.mark.parametrize("sampler", ["exact", "texture"])
 @pytest.mark.parametrize("skip", [False, True])
 def test_rays_split_into_segments_give_renders_image(device, sampler, skip, monkeypatch):
     """The forward graph of a small batch runs a thread per (ray, segment) and adds the segments'
-    sums in order: bit for bit render()'s image of one thread per ray, so an image does not depend on
-    how it was rendered. With fewer segments than a ray needs, the last one takes the rest."""
+    sums: render()'s image of one thread per ray to float rounding (the same samples added in
+    another order), the same image every call. With fewer segments than a ray needs, the last one
+    takes the rest."""
     volume, geometry = rough_volume(device)
     pose = random_poses(3, seed=21, dtype=torch.float32, device=device)
     options = dict(sampler=sampler, skip_empty=skip, cell=2)
@@ -50,10 +63,14 @@ def test_rays_split_into_segments_give_renders_image(device, sampler, skip, monk
     whole = wd.render(volume, pose, geometry, **options)
     assert whole.abs().max() > 0.1
     force_segments(monkeypatch, None)
-    assert wd.GraphedRenderer(volume, geometry, 3, **options)._march.segments >= 3
-    assert torch.equal(wd.GraphedRenderer(volume, geometry, 3, **options)(pose), whole)
+    renderer = wd.GraphedRenderer(volume, geometry, 3, **options)
+    assert renderer._march.segments >= 3
+    split = renderer(pose)
+    assert not torch.equal(split, whole)  # the split did run: another order of additions
+    torch.testing.assert_close(split, whole, rtol=1e-6, atol=1e-6)
+    assert torch.equal(renderer(pose), split)
     force_segments(monkeypatch, 2)
-    torch.testing.assert_close(wd.GraphedRenderer(volume, geometry, 3, **options)(pose), whole, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(wd.GraphedRenderer(volume, geometry, 3, **options)(pose), whole, rtol=1e-6, atol=1e-6)
 
 
 def test_each_call_returns_its_own_image(device):
@@ -66,18 +83,19 @@ def test_each_call_returns_its_own_image(device):
     second = renderer(second_pose)
     assert not torch.equal(first, second)
     assert torch.equal(first, kept)
-    assert torch.equal(first, wd.render(volume, first_pose, GEOMETRY))
+    assert_same_image(first, wd.render(volume, first_pose, GEOMETRY), renderer)
 
 
 def test_a_backward_after_a_later_call_uses_its_own_pose(device):
     volume = blob_volume(device)
     renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
     poses = [random_poses(2, seed=s, dtype=torch.float32, device=device).requires_grad_(True) for s in (35, 36)]
+    weights = torch.rand((2, GEOMETRY.height, GEOMETRY.width), generator=torch.Generator().manual_seed(6)).to(device)
     images = [renderer(p) for p in poses]
     # Backward of the first call after the second has filled the pose buffer, then of the second.
-    grads = [torch.autograd.grad(image.square().sum(), p)[0] for image, p in zip(images, poses)]
+    grads = [torch.autograd.grad((image * weights).sum(), p)[0] for image, p in zip(images, poses)]
     for pose, grad in zip(poses, grads):
-        (expected,) = torch.autograd.grad(wd.render(volume, pose, GEOMETRY).square().sum(), pose)
+        (expected,) = torch.autograd.grad((wd.render(volume, pose, GEOMETRY) * weights).sum(), pose)
         assert torch.equal(grad, expected)
 
 
@@ -104,7 +122,7 @@ def test_non_finite_poses_raise_naming_the_rows(device):
     with pytest.raises(ValueError, match="beyond float32's range"):
         renderer(pose)
     pose[1, 4] = 0.0
-    assert torch.equal(renderer(pose), wd.render(renderer.volume, pose, GEOMETRY))  # still usable
+    assert_same_image(renderer(pose), wd.render(renderer.volume, pose, GEOMETRY), renderer)  # still usable
 
 
 def test_a_changed_volume_is_refused(device):
@@ -161,5 +179,5 @@ def test_cuda_calls_replay_graphs_on_the_current_stream():
         torch.cuda._sleep(50_000_000)  # keeps the stream busy: work queued elsewhere would run first
         image, grad = image_and_grad(renderer, pose)
     torch.cuda.current_stream().wait_stream(stream)
-    assert torch.equal(image, expected_image)
+    assert_same_image(image, expected_image, renderer)
     assert torch.equal(grad, expected_grad)

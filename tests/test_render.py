@@ -694,7 +694,7 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
 
     g = torch.Generator().manual_seed(11)
     pose = ((torch.rand((7, 6), generator=g) * 2 - 1) * torch.tensor([170.0, 85.0, 170.0, 50.0, 50.0, 200.0])).to(device)
-    blocks = 3
+    blocks = 300  # more than a CUDA block's threads: each thread adds several blocks' partials
     partials = torch.randn((7, blocks, kernels.POSE_ADJOINT_SIZE), generator=g).to(device)
     rotations = torch.empty((7, 3, 3), device=device)
     translations = torch.empty((7, 3), device=device)
@@ -702,7 +702,8 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     launcher = _Launcher(pose.device)
     a = launcher.array
     launcher.launch(convert, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
-    launcher.launch(kernels.pose_gradient, 7, [a(pose), a(partials), a(grad_pose)])
+    block = kernels.ADJOINT_BLOCK if device == "cuda" else 1  # as the bridge launches it (tiled)
+    launcher.launch(kernels.pose_gradient, (7,), [a(pose), a(partials), a(grad_pose)], block_dim=block)
     pose64 = pose.double().requires_grad_(True)
     r_ref, t_ref = wd.pose_to_rt(pose64)
     torch.testing.assert_close(rotations.double(), r_ref.detach(), atol=2e-6, rtol=0)

@@ -6,8 +6,11 @@ batches what bounds it is the host's work per call (input checks, cache look-ups
 Warp, setting kernel arguments, launching), not the GPU's. This renderer does that work once: it
 wraps fixed pose, image and gradient buffers, captures the ray march and the pose adjoint into two
 CUDA graphs (``torch.cuda.CUDAGraph``; the Warp kernels are launched on the capturing stream), and a
-call copies the pose in, replays, and returns a copy of the image. Images and pose gradients are
-render()'s bit for bit: the same kernels with the same arguments (tests/test_graphed.py).
+call copies the pose in, replays, and returns a copy of the image. A graph's second launch costs
+the host nothing, so a small batch's forward graph also marches each ray in segments, a thread per
+(ray, segment), which fills the GPU (kernels.raymarch, "Segments"). Pose gradients are render()'s
+bit for bit (the same launches); images too, except where the forward splits rays, whose pixels add
+the same samples in another order: equal to float rounding (tests/test_graphed.py).
 """
 
 from __future__ import annotations

@@ -240,8 +240,9 @@ class _RayMarch:
         """Queue the ray march writing the (B, H, W) float32 line integrals into ``out``.
 
         ``split``: a small launch (``self.segments`` > 1) runs a thread per (ray, segment) and a second
-        kernel adding the segments' sums, for the bit-identical image in less GPU time but with a
-        second launch and a buffer (kernels.raymarch, "Segments"): for CUDA-graph replays.
+        kernel adding the segments' sums: less GPU time, but a second launch and a buffer, and pixels
+        equal to float rounding rather than bit for bit (kernels.raymarch, "Segments"). For CUDA-graph
+        replays.
         """
         launcher, a = self.launcher, self.launcher.array
         volume_args = [self.padded, self.texture_d, self.occupancy, self.cell]

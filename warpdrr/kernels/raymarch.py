@@ -39,11 +39,12 @@ render of 128 x 128 rays fills 64 blocks of 256 threads, on 132 SMs) and takes a
 rays. So a ray can also be marched in segments of ``SEGMENT`` samples counted from its first sample,
 a thread per (ray, segment):
 
-* the forward: every forward kernel sums a ray segment by segment and the pixel is the sum of the
-  segments' sums in order, whether one thread does it all (``drr_forward``) or one thread per segment
-  writes its sum and ``sum_segments`` adds them (``drr_forward_segments``): bit for bit the same
-  image either way. The split costs a second launch and a buffer, so only CUDA-graph replays
-  (``warpdrr.GraphedRenderer``), where those cost the host nothing, use it.
+* the forward: a thread per segment writes its segment's sum and ``sum_segments`` adds them in
+  order (``drr_forward_segments``). The split costs a second launch and a buffer, so only CUDA-graph
+  replays (``warpdrr.GraphedRenderer``), where those cost the host nothing, use it. Its pixels add
+  the same samples as ``drr_forward`` in another order: equal to float rounding (about 1e-7
+  relative), not bit for bit. (Summing segment by segment in ``drr_forward`` too would make them
+  bit-identical, but cost that kernel 10-13 % at batches 16 and 256: bench/results/drr_speed.md.)
 * the pose adjoint: a block per (pixel block, segment) adds its samples' terms to the partials the
   pose-gradient kernel sums anyway (no second launch), so every small CUDA launch uses it. The terms
   are added in another order than by one thread per ray: the pose gradient depends on the split in
@@ -354,9 +355,8 @@ POSE_ADJOINT_OPTIONS = {"cuda_max_registers": 64}
 
 
 def _make_segment_sum(sampler: str, skip: bool):
-    """The sum of mu over one ray segment's samples, for ``sampler`` and skipping: the one loop every
-    forward kernel runs, so a ray summed whole and a ray summed by separate threads per segment add
-    the same numbers in the same order."""
+    """The sum of mu over samples [k, k_stop) of a ray, for ``sampler`` and skipping: the one loop
+    of every forward kernel (over a whole ray, or over one segment of it)."""
     value_at = texture_trilinear if sampler == "texture" else exact_trilinear
 
     @wp.func
@@ -407,7 +407,7 @@ def _make_forward(sampler: str, skip: bool, **options):
         step: float,
         image: wp.array3d(dtype=wp.float32),
     ):
-        """One thread per ray: the pixel is the sum of its segments' sums, in segment order."""
+        """One thread per ray."""
         height = image.shape[1]
         width = image.shape[2]
         b, p = wp.tid()
@@ -418,12 +418,7 @@ def _make_forward(sampler: str, skip: bool, **options):
         direction, u0, du, k, k_end = ray_samples(
             i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
         )
-        total = float(0.0)
-        while k < k_end:
-            k_stop = wp.min(k + _SEGMENT, k_end)
-            total += wp.static(segment_sum)(padded, texture, occupancy, cell, u0, du, k, k_stop, step)
-            k = k_stop
-        image[b, i, j] = total * step
+        image[b, i, j] = wp.static(segment_sum)(padded, texture, occupancy, cell, u0, du, k, k_end, step) * step
 
     return drr_forward
 
@@ -475,7 +470,7 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
 
 @wp.kernel
 def sum_segments(segment_sums: wp.array3d(dtype=wp.float32), step: float, image: wp.array3d(dtype=wp.float32)):
-    """image[b] from ``drr_forward_segments``' sums, added in segment order as ``drr_forward`` adds them."""
+    """image[b] from ``drr_forward_segments``' sums, added in segment order."""
     b, p = wp.tid()
     i, j = tiled_pixel(p, image.shape[1], image.shape[2])
     if i >= image.shape[1] or j >= image.shape[2]:
