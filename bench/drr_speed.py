@@ -27,6 +27,10 @@ kernels convert it themselves, per thread (``warpdrr/kernels/pose.py``), part of
 Before timing, each renderer's identity-pose and random-pose images are compared with warpdrr's
 (relative L2 difference) so the comparison is between renderers computing the same image.
 
+The ``-graphed`` warpdrr rows render through ``warpdrr.GraphedRenderer`` (one per batch size, its CUDA
+graphs captured by the first call, a warm-up); the buffers it holds between calls are made then and so
+are outside the peaks, and the report's renderer notes give their size.
+
 Timing: warm-up calls first (Warp and Triton compile kernels on first launch, torch.compile traces;
 ``--warmup`` calls, one if a call is slower than ``--min-time``), then repeated calls until ``--min-time``
 seconds and ``--repeats`` calls are reached (whichever is later, at most ``--max-repeats``, and no more
