@@ -44,8 +44,10 @@ class GraphedRenderer:
     render does, before the call returns.
 
     On CUDA the ray march and the pose adjoint are CUDA graphs captured at construction (a few
-    milliseconds) over buffers the renderer keeps for its lifetime (pose, image, incoming gradient,
-    the adjoint's block sums and the pose gradient: about 2 x B x H x W floats). Calls replay them on
+    milliseconds) over buffers the renderer keeps for its lifetime (pose, image, incoming gradient and
+    pose gradient: about 2 x B x H x W floats; the graphs' scratch, segment and block sums, in their
+    private memory pool: 12 floats per 256 rays, and the segment sums of a split forward, one float
+    per ray and segment). Calls replay them on
     torch's current stream: calls from other streams need the usual stream synchronisation, and
     one renderer serves one thread at a time. On the CPU there are no graphs: the same launches run
     from the same buffers.
