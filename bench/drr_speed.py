@@ -362,8 +362,8 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             f"warpdrr.GraphedRenderer(volume, geometry, B, {described}) (CUDA graphs of the same kernels, built "
             f"per batch size in the warm-up), step {geometry.step:.4f} mm"
             + (". The buffers and graphs it holds between calls are made in the warm-up, so they are not in "
-               "its peaks below (as torch.compile's graph pool is not in nanodrr-bf16-compile's); its tensors (not the graphs' scratch in their private "
-               "pool) hold"
+               "its peaks below (as torch.compile's graph pool is not in nanodrr-bf16-compile's); its "
+               "tensors (not the graphs' scratch in their private pool) hold"
                if device.type == "cuda" else ""),
             None,
             f"{samples} mean (fixed step)",

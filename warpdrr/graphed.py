@@ -19,9 +19,17 @@ import itertools
 
 import torch
 
-from . import kernels
-from .geometry import Geometry, Volume, check_pose
-from .render import DEFAULT_CELL, _check_inputs, _finite_test, _Launcher, _RayMarch
+from .geometry import Geometry, Volume
+from .render import (
+    DEFAULT_CELL,
+    _check_inputs,
+    _check_march_options,
+    _check_scene,
+    _finite_test,
+    _Launcher,
+    _RayMarch,
+    _volume_buffers,
+)
 
 __all__ = ["GraphedRenderer"]
 
@@ -68,25 +76,20 @@ class GraphedRenderer:
     ):
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive number of poses, got {batch_size!r}")
-        device = volume.device if isinstance(volume, Volume) else None
-        _check_inputs(volume, torch.zeros((batch_size, 6), device=device), geometry)
+        _check_scene(volume, geometry)
         if volume.values.requires_grad:
             raise ValueError(
                 "GraphedRenderer differentiates with respect to the pose only, but the volume's values "
                 "require grad: use warpdrr.render for volume gradients, or a Volume of detached values"
             )
-        if sampler not in ("exact", "texture"):
-            raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
-        if not isinstance(cell, int) or cell < 1:
-            raise ValueError(f"cell must be a positive number of voxels, got {cell!r}")
+        _check_march_options(sampler, cell)
         self.volume, self.geometry, self.batch_size = volume, geometry, batch_size
-        self.device = device
+        self.device = device = volume.device
         values = volume.values.detach().contiguous()
         # The values' tensor, version counter and address, as Volume's own caches key them.
         self._values_state = (volume.values, volume.values._version, volume.values.data_ptr())
         skip = bool(skip_empty)
-        occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=device)
-        padded = volume._padded_values(kernels.VOLUME_PAD)
+        occupancy, padded = _volume_buffers(volume, cell, skip)
         image_shape = (batch_size, geometry.height, geometry.width)
         self._pose = torch.zeros((batch_size, 6), dtype=torch.float32, device=device)
         self._image = torch.zeros(image_shape, dtype=torch.float32, device=device)
@@ -124,11 +127,9 @@ class GraphedRenderer:
 
     def __call__(self, pose: torch.Tensor) -> torch.Tensor:
         """(B, H, W) float32 DRRs at ``pose`` (B, 6) (see the class docstring)."""
-        check_pose(pose, finite=False)  # the kernels test the values (render's _FiniteTest)
+        _check_inputs(self.volume, pose, self.geometry, finite=False)  # the kernels test the values
         if pose.shape[0] != self.batch_size:
             raise ValueError(f"this GraphedRenderer renders batches of {self.batch_size} poses, got {pose.shape[0]}")
-        if pose.device != self.device:
-            raise ValueError(f"pose is on {pose.device} but the renderer's volume is on {self.device}")
         values, version, address = self._values_state
         current = self.volume.values
         if current is not values or current._version != version or current.data_ptr() != address:

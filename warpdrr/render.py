@@ -343,16 +343,37 @@ class _WarpDRR(torch.autograd.Function):
         return grad_values, None, grad_pose, None, None, None, None, None, None, None
 
 
-def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry, finite: bool = True) -> None:
+def _check_scene(volume: Volume, geometry: Geometry) -> None:
     if not isinstance(volume, Volume):
         raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
     if not isinstance(geometry, Geometry):
         raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
+
+
+def _check_inputs(volume: Volume, pose: torch.Tensor, geometry: Geometry, finite: bool = True) -> None:
+    _check_scene(volume, geometry)
     if isinstance(pose, torch.Tensor) and pose.device != volume.device:
         raise ValueError(
             f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)"
         )
     check_pose(pose, finite=finite)
+
+
+def _check_march_options(sampler: str, cell: int) -> None:
+    if sampler not in ("exact", "texture"):
+        raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
+    if not isinstance(cell, int) or cell < 1:
+        raise ValueError(f"cell must be a positive number of voxels, got {cell!r}")
+
+
+def _volume_buffers(volume: Volume, cell: int, skip: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the ray march reads of ``volume``: its occupancy map (a one-cell placeholder when not
+    skipping) and its zero-padded values, both cached by the Volume until its values change."""
+    if skip:
+        occupancy = volume.occupancy(cell)
+    else:
+        occupancy = torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
+    return occupancy, volume._padded_values(kernels.VOLUME_PAD)
 
 
 class _FiniteTest:
@@ -457,13 +478,9 @@ def render(
     if backend != "warp":
         raise ValueError(f"unknown backend {backend!r}: choose 'warp' or 'torch'")
     _check_inputs(volume, pose, geometry, finite=False)  # the kernels test the values (_FiniteTest)
-    if sampler not in ("exact", "texture"):
-        raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
-    if not isinstance(cell, int) or cell < 1:
-        raise ValueError(f"cell must be a positive number of voxels, got {cell!r}")
+    _check_march_options(sampler, cell)
     skip = bool(skip_empty) and not volume.values.requires_grad
-    occupancy = volume.occupancy(cell) if skip else torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
-    padded = volume._padded_values(kernels.VOLUME_PAD)
+    occupancy, padded = _volume_buffers(volume, cell, skip)
     finite_test = _finite_test(pose.device)
     image = _WarpDRR.apply(
         volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler, finite_test
