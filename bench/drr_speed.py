@@ -29,7 +29,10 @@ Before timing, each renderer's identity-pose and random-pose images are compared
 
 The ``-graphed`` warpdrr rows render through ``warpdrr.GraphedRenderer`` (one per batch size, its CUDA
 graphs captured by the first call, a warm-up); the buffers it holds between calls are made then and so
-are outside the peaks, and the report's renderer notes give their size.
+are outside the peaks, and the report's renderer notes give their size. The ``warpdrr-graphed-loss``
+row has forward+backward only: the whole step, ``sum(g * I)`` and its pose gradient, is one replay of
+``GraphedRenderer.graph_loss`` (render, loss, the loss's backward and the pose adjoint in one CUDA
+graph), which returns the gradient instead of accumulating it through autograd's ``.backward()``.
 
 Timing: warm-up calls first (Warp and Triton compile kernels on first launch, torch.compile traces;
 ``--warmup`` calls, one if a call is slower than ``--min-time``), then repeated calls until ``--min-time``
@@ -55,6 +58,7 @@ only for file loaders and annotations: nanodrr's ``Subject`` is built here from 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import math
@@ -81,6 +85,7 @@ ALL_RENDERERS = (
     "warpdrr-texture-noskip",
     "warpdrr-graphed",
     "warpdrr-texture-graphed",
+    "warpdrr-graphed-loss",
     "nanodrr",
     "nanodrr-bf16-compile",
     "diffdrr-siddon",
@@ -330,6 +335,9 @@ class Renderer:
     fn: object  # pose (B, 6) -> image (B, H, W)
     samples_per_ray: str
     held_mb: dict = field(default_factory=dict)  # batch -> MB a renderer keeps between calls (graphed)
+    # (pose (B, 6), weights (B, H, W)) -> d sum(w * I) / d pose, for renderers that give the gradient
+    # themselves rather than through autograd; they have no forward rows.
+    gradient: object = None
 
     def __call__(self, pose: torch.Tensor) -> torch.Tensor:
         return self.fn(pose)
@@ -348,6 +356,8 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             # Forward through a wp.Texture3D (hardware trilinear filter on CUDA); backward stays exact.
             options["sampler"] = "texture"
         described = ", ".join(f"{k}={v!r}" for k, v in options.items())
+        if name.endswith("-graphed-loss"):
+            return graphed_loss_renderer(name, volume, geometry, samples, device, options, described)
         if not name.endswith("-graphed"):
             return Renderer(
                 name,
@@ -355,16 +365,18 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
                 lambda pose: render(volume, pose, geometry, **options),
                 f"{samples} mean (fixed step)",
             )
+        held_note = (
+            ". The buffers and graphs it holds between calls are made in the warm-up, so they are not in "
+            "its peaks below (as torch.compile's graph pool is not in nanodrr-bf16-compile's); its "
+            "tensors (not the graphs' scratch in their private pool) hold"
+            if device.type == "cuda" else ""
+        )
         # One renderer per batch size, built (graphs captured) by the first call of that size: a warm-up.
         graphed: dict = {}
         renderer = Renderer(
             name,
             f"warpdrr.GraphedRenderer(volume, geometry, B, {described}) (CUDA graphs of the same kernels, built "
-            f"per batch size in the warm-up), step {geometry.step:.4f} mm"
-            + (". The buffers and graphs it holds between calls are made in the warm-up, so they are not in "
-               "its peaks below (as torch.compile's graph pool is not in nanodrr-bf16-compile's); its "
-               "tensors (not the graphs' scratch in their private pool) hold"
-               if device.type == "cuda" else ""),
+            f"per batch size in the warm-up), step {geometry.step:.4f} mm" + held_note,
             None,
             f"{samples} mean (fixed step)",
         )
@@ -372,10 +384,8 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
         def replay(pose):
             batch = pose.shape[0]
             if batch not in graphed:
-                before = torch.cuda.memory_allocated(device) if device.type == "cuda" else 0
-                graphed[batch] = GraphedRenderer(volume, geometry, batch, **options)
-                if device.type == "cuda":
-                    renderer.held_mb[batch] = (torch.cuda.memory_allocated(device) - before) / 2**20
+                with held_memory(renderer, batch, device):
+                    graphed[batch] = GraphedRenderer(volume, geometry, batch, **options)
             return graphed[batch](pose)
 
         renderer.fn = replay
@@ -484,6 +494,56 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
     raise ValueError(f"unknown renderer {name!r}: choose from {', '.join(ALL_RENDERERS)}")
 
 
+
+@contextlib.contextmanager
+def held_memory(renderer: Renderer, batch: int, device: torch.device):
+    """Add the CUDA memory allocated inside the block to ``renderer.held_mb[batch]``."""
+    before = torch.cuda.memory_allocated(device) if device.type == "cuda" else 0
+    yield
+    if device.type == "cuda":
+        held = (torch.cuda.memory_allocated(device) - before) / 2**20
+        renderer.held_mb[batch] = renderer.held_mb.get(batch, 0.0) + held
+
+
+def graphed_loss_renderer(name, volume, geometry, samples, device, options, described) -> Renderer:
+    """The ``-graphed-loss`` row: the benchmark's whole forward+backward step, ``sum(w * I)`` and its
+    pose gradient, as one replay of ``GraphedRenderer.graph_loss`` (built per batch size, and per
+    ``w``, in the warm-up)."""
+    renderers: dict = {}  # batch -> GraphedRenderer
+    steps: dict = {}  # batch -> (weights, GraphedLoss)
+    renderer = Renderer(
+        name,
+        f"warpdrr.GraphedRenderer(volume, geometry, B, {described}).graph_loss(lambda image: (image * w).sum()): "
+        "forward+backward only, the ray march, the loss, its backward and the pose adjoint in one CUDA graph "
+        "(torch's whole-network capture), the pose gradient returned rather than accumulated by autograd; "
+        f"step {geometry.step:.4f} mm"
+        + (". Built per batch size in the warm-up; its renderer's tensors and the loss graph's memory pool hold"
+           if device.type == "cuda" else ""),
+        None,
+        f"{samples} mean (fixed step)",
+    )
+
+    def graphed(batch):
+        if batch not in renderers:
+            with held_memory(renderer, batch, device):
+                renderers[batch] = GraphedRenderer(volume, geometry, batch, **options)
+        return renderers[batch]
+
+    def gradient(pose, weights):
+        batch = pose.shape[0]
+        cached = steps.get(batch)
+        if cached is None or cached[0] is not weights:
+            graphed(batch)
+            with held_memory(renderer, batch, device):
+                step = renderers[batch].graph_loss(lambda image: (image * weights).sum())
+            cached = steps[batch] = (weights, step)
+        return cached[1](pose)[1]
+
+    renderer.fn = lambda pose: graphed(pose.shape[0])(pose)  # for the agreement check's images only
+    renderer.gradient = gradient
+    return renderer
+
+
 # ---------------------------------------------------------------------------------------------- timing
 
 
@@ -567,6 +627,8 @@ def forward_step(renderer: Renderer, pose: torch.Tensor):
 
 def backward_step(renderer: Renderer, pose: torch.Tensor, weights: torch.Tensor):
     leaf = pose.detach().clone().requires_grad_(True)
+    if renderer.gradient is not None:
+        return lambda: renderer.gradient(leaf, weights)
 
     def step():
         image = renderer(leaf)
@@ -780,12 +842,15 @@ def agreement_check(volume, geometry, names, renderers, samples, poses) -> dict:
         marker_reference = image_centroid(render(marker, poses, geometry, skip_empty=False).float())
     weights = torch.rand((1,) + reference.shape[1:], generator=torch.Generator().manual_seed(7)).to(device)
 
-    def pose_gradient(fn):
+    def pose_gradient(renderer: Renderer):
         leaf = poses[1:2].clone().requires_grad_(True)
-        (fn(leaf).float() * weights).sum().backward()
+        if renderer.gradient is not None:
+            return renderer.gradient(leaf, weights)[0]
+        (renderer(leaf).float() * weights).sum().backward()
         return leaf.grad[0]
 
-    grad_reference = pose_gradient(lambda p: render(volume, p, geometry, skip_empty=False))
+    dense = Renderer("dense", "", lambda p: render(volume, p, geometry, skip_empty=False), "")
+    grad_reference = pose_gradient(dense)
     for name in names:
         try:
             with torch.no_grad():
@@ -942,6 +1007,8 @@ def main(argv=None) -> None:
             weights = torch.rand((batch, size, size), generator=weights_gen).to(device)
             for name, renderer in renderers.items():
                 for mode in args.modes:
+                    if mode == "fwd" and renderer.gradient is not None:
+                        continue  # a gradient-only row: its forward is another row's
                     if args.time_budget is not None and time.perf_counter() - started > args.time_budget:
                         results[(name, size, batch, mode)] = Measurement(error="skipped (time budget)")
                         budget_hit = True

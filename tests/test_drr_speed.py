@@ -1,4 +1,7 @@
-"""bench.drr_speed's "how close to the limit" arithmetic: which samples count against which limit."""
+"""bench.drr_speed: the "how close to the limit" arithmetic (which samples count against which limit),
+the back-to-back timing, and what the gradient-only row computes."""
+
+import torch
 
 from bench.drr_speed import L1_BANDWIDTH, TEXTURE_PEAK_SAMPLES, limits_summary
 
@@ -60,3 +63,21 @@ def test_back_to_back_timing_reports_time_per_call_of_whole_groups():
     assert 0.004 < m.seconds < 0.015  # one call's time, not a group's (>= 0.02 s)
     with pytest.raises(SystemExit):
         parse_args(["--back-to-back", "0"])
+
+
+def test_graphed_loss_row_gives_the_pose_gradient_of_the_timed_loss():
+    """The gradient-only row must compute what the other rows' forward+backward computes:
+    d sum(w * I) / d pose, here against autograd through render()."""
+    import warpdrr as wd
+    from bench.drr_speed import backward_step, make_renderer
+    from test_render import GEOMETRY, blob_volume, random_poses
+
+    volume = blob_volume()
+    row = make_renderer("warpdrr-graphed-loss", volume, GEOMETRY, 32, torch.device("cpu"))
+    pose = random_poses(2, seed=60, dtype=torch.float32)
+    weights = torch.rand((2, GEOMETRY.height, GEOMETRY.width), generator=torch.Generator().manual_seed(9))
+    leaf = pose.clone().requires_grad_(True)
+    (wd.render(volume, leaf, GEOMETRY) * weights).sum().backward()
+    torch.testing.assert_close(row.gradient(pose, weights), leaf.grad, rtol=1e-5, atol=1e-7)
+    assert torch.equal(row(pose), wd.render(volume, pose, GEOMETRY))
+    backward_step(row, pose, weights)()  # the timed step runs the same gradient

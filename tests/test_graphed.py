@@ -181,3 +181,131 @@ def test_cuda_calls_replay_graphs_on_the_current_stream():
     torch.cuda.current_stream().wait_stream(stream)
     assert_same_image(image, expected_image, renderer)
     assert torch.equal(grad, expected_grad)
+
+
+# ------------------------------------------------------------------------------------ GraphedLoss
+
+
+def weighted_sums(device, batch, seed=8):
+    """A per-pose loss sum(w * image) with a fixed random w, and that w."""
+    weights = torch.rand((batch, GEOMETRY.height, GEOMETRY.width), generator=torch.Generator().manual_seed(seed))
+    weights = weights.to(device)
+    return (lambda image: (image * weights).sum((1, 2))), weights
+
+
+def render_loss_and_grad(volume, loss, pose, **options):
+    leaf = pose.clone().requires_grad_(True)
+    value = loss(wd.render(volume, leaf, GEOMETRY, **options))
+    (grad,) = torch.autograd.grad(value.sum(), leaf)
+    return value.detach(), grad
+
+
+@pytest.mark.parametrize("sampler", ["exact", "texture"])
+def test_graph_loss_gives_renders_loss_and_pose_gradient(device, sampler):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 3, sampler=sampler)
+    target = wd.render(volume, random_poses(3, seed=50, device=device), GEOMETRY)
+    linear, _ = weighted_sums(device, 3)
+    losses = {"linear": linear, "grad_ncc": lambda image: wd.similarity.grad_ncc(image, target)}
+    for name, loss in losses.items():
+        step = renderer.graph_loss(loss)
+        for seed, dtype in [(51, torch.float32), (52, torch.float64)]:
+            pose = random_poses(3, seed=seed, dtype=dtype, device=device)
+            value, grad = step(pose)
+            expected_value, expected_grad = render_loss_and_grad(volume, loss, pose, sampler=sampler)
+            assert value.shape == (3,) and grad.shape == (3, 6) and grad.dtype == dtype, name
+            assert grad.abs().min() > 0, name  # every pose parameter moves the loss
+            # The split forward of a small CUDA batch adds a ray's samples in another order.
+            torch.testing.assert_close(value, expected_value, rtol=1e-5, atol=1e-6, msg=name)
+            torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_graph_loss_gives_each_pose_its_own_gradient(device):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 3)
+    loss, _ = weighted_sums(device, 3)
+    step = renderer.graph_loss(loss)
+    pose = random_poses(3, seed=53, dtype=torch.float32, device=device)
+    _, grad = step(pose)
+    moved = pose.clone()
+    moved[0] += torch.tensor([5.0, -3.0, 2.0, 10.0, -8.0, 20.0], device=device)
+    _, grad_moved = step(moved)
+    assert not torch.allclose(grad_moved[0], grad[0])
+    torch.testing.assert_close(grad_moved[1:], grad[1:], rtol=1e-6, atol=1e-7)
+
+
+def test_graph_loss_and_renderer_calls_share_buffers_safely(device):
+    """A renderer backward pending across a loss step still uses its own pose, and each call's
+    results stay its own."""
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
+    loss, weights = weighted_sums(device, 2)
+    step = renderer.graph_loss(loss)
+    first = random_poses(2, seed=54, dtype=torch.float32, device=device).requires_grad_(True)
+    second = random_poses(2, seed=55, dtype=torch.float32, device=device)
+    image = renderer(first)
+    kept = image.detach().clone()
+    value, grad = step(second)
+    (first_grad,) = torch.autograd.grad((image * weights).sum(), first)
+    expected_value, expected_grad = render_loss_and_grad(volume, loss, second)
+    torch.testing.assert_close(value, expected_value, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-6)
+    (expected_first,) = torch.autograd.grad((wd.render(volume, first, GEOMETRY) * weights).sum(), first)
+    assert torch.equal(first_grad, expected_first)
+    assert torch.equal(image, kept)
+    assert first.grad is None  # the step returns gradients, it does not accumulate them
+    later_value, _ = step(first.detach())
+    assert not torch.equal(later_value, value)  # the earlier value is a copy, not the graph's buffer
+    torch.testing.assert_close(value, expected_value, rtol=1e-5, atol=1e-6)
+
+
+def test_graph_loss_reads_in_place_updates_of_its_tensors(device):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 1)
+    target = wd.render(volume, random_poses(1, seed=56, device=device), GEOMETRY)
+    step = renderer.graph_loss(lambda image: wd.similarity.ncc(image, target))
+    pose = random_poses(1, seed=57, device=device)
+    before, _ = step(pose)
+    target.copy_(wd.render(volume, pose, GEOMETRY))  # the target becomes this pose's own image
+    after, grad = step(pose)
+    assert before.item() > 1e-3 and after.abs().item() < 1e-5
+
+
+def test_graph_loss_rejects_bad_losses_and_poses(device):
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
+    with pytest.raises(TypeError, match="loss must be a function"):
+        renderer.graph_loss(None)
+    with pytest.raises(TypeError, match="floating-point tensor, got float"):
+        renderer.graph_loss(lambda image: 1.0)
+    with pytest.raises(TypeError, match="floating-point tensor, got a torch.int64 tensor"):
+        renderer.graph_loss(lambda image: (image > 0).sum())
+    with pytest.raises(ValueError, match="does not depend on the image"):
+        renderer.graph_loss(lambda image: torch.ones(2, device=image.device))
+    with pytest.raises(TypeError, match="must be a warpdrr.GraphedRenderer"):
+        wd.GraphedLoss(volume, lambda image: image.sum())
+    loss, _ = weighted_sums(device, 2)
+    step = renderer.graph_loss(loss)
+    pose = random_poses(2, seed=58, device=device)
+    pose[1, 2] = float("inf")
+    with pytest.raises(ValueError, match=r"NaN or infinity \(batch rows \[1\]\)"):
+        step(pose)
+    with pytest.raises(ValueError, match="batches of 2 poses, got 1"):
+        step(pose[:1])
+    pose[1, 2] = 0.0
+    expected_value, _ = render_loss_and_grad(volume, loss, pose)
+    torch.testing.assert_close(step(pose)[0], expected_value, rtol=1e-5, atol=1e-6)  # still usable
+    volume.values.mul_(2.0)
+    with pytest.raises(ValueError, match="values changed"):
+        step(pose)
+
+
+@pytest.mark.cuda
+def test_cuda_graph_loss_that_synchronises_is_refused():
+    volume = blob_volume("cuda")
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 1)
+    assert renderer.graph_loss(lambda image: image.sum())._graph is not None
+    with pytest.raises(ValueError, match="could not be captured in a CUDA graph"):
+        renderer.graph_loss(lambda image: image.sum() * float(image.max().item() > 0))
+    pose = random_poses(1, seed=59, device="cuda")
+    assert_same_image(renderer(pose), wd.render(volume, pose, GEOMETRY), renderer)  # the device still works

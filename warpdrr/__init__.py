@@ -16,7 +16,7 @@ from .geometry import (
     sample_poses,
 )
 from .render import ray_directions, render, render_reference
-from .graphed import GraphedRenderer
+from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
 from . import metrics, similarity
@@ -32,6 +32,7 @@ __all__ = [
     "Geometry",
     "Volume",
     "render",
+    "GraphedLoss",
     "GraphedRenderer",
     "render_reference",
     "ray_directions",

@@ -16,6 +16,7 @@ the same samples in another order: equal to float rounding (tests/test_graphed.p
 from __future__ import annotations
 
 import itertools
+from typing import Callable
 
 import torch
 
@@ -31,7 +32,7 @@ from .render import (
     _volume_buffers,
 )
 
-__all__ = ["GraphedRenderer"]
+__all__ = ["GraphedRenderer", "GraphedLoss"]
 
 
 class GraphedRenderer:
@@ -106,11 +107,12 @@ class GraphedRenderer:
 
         if device.type != "cuda":
             self._march = march_on_current_stream()
-            self._forward_graph = self._backward_graph = None
+            self._forward_graph = self._backward_graph = self._capture_stream = None
             return
         # Capture on a side stream, after a warm-up there: the first launch of a kernel loads its
-        # module and records its launch, neither of which may happen inside a capture.
-        side = torch.cuda.Stream(device)
+        # module and records its launch, neither of which may happen inside a capture. The march's
+        # launches go to that stream, so later captures (graph_loss) use it too.
+        side = self._capture_stream = torch.cuda.Stream(device)
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
             self._march = march_on_current_stream()
@@ -127,6 +129,17 @@ class GraphedRenderer:
 
     def __call__(self, pose: torch.Tensor) -> torch.Tensor:
         """(B, H, W) float32 DRRs at ``pose`` (B, 6) (see the class docstring)."""
+        self._check(pose)
+        if pose.requires_grad and torch.is_grad_enabled():
+            return _GraphedDRR.apply(pose, self)
+        return self._render(pose)
+
+    def graph_loss(self, loss: Callable[[torch.Tensor], torch.Tensor]) -> "GraphedLoss":
+        """``loss(image)`` and its gradient with respect to the pose, as one CUDA graph replay per
+        call: see :class:`GraphedLoss`."""
+        return GraphedLoss(self, loss)
+
+    def _check(self, pose: torch.Tensor) -> None:
         _check_inputs(self.volume, pose, self.geometry, finite=False)  # the kernels test the values
         if pose.shape[0] != self.batch_size:
             raise ValueError(f"this GraphedRenderer renders batches of {self.batch_size} poses, got {pose.shape[0]}")
@@ -137,16 +150,19 @@ class GraphedRenderer:
                 "the volume's values changed since this GraphedRenderer was built (its graphs read the "
                 "old ones): build a new renderer"
             )
-        if pose.requires_grad and torch.is_grad_enabled():
-            return _GraphedDRR.apply(pose, self)
-        return self._render(pose)
 
-    def _render(self, pose: torch.Tensor) -> torch.Tensor:
+    def _load(self, pose: torch.Tensor):
+        """Copy ``pose`` into the pose buffer and queue its finite test; returns the test, whose
+        answer the caller reads once its work is queued."""
         self._pose.copy_(pose.detach())
         self._pose_of_call = next(self._calls)
         finite_test = _finite_test(self.device)
         launcher = _Launcher(self.device) if self.device.type == "cuda" else self._march.launcher
         finite_test.queue(launcher, self.batch_size, self._march.poses)
+        return finite_test
+
+    def _render(self, pose: torch.Tensor) -> torch.Tensor:
+        finite_test = self._load(pose)
         if self._forward_graph is not None:
             self._forward_graph.replay()
             image = self._image.clone()
@@ -170,6 +186,106 @@ class GraphedRenderer:
     def __repr__(self) -> str:
         graphs = "CUDA graphs" if self._forward_graph is not None else "no graphs (CPU)"
         return f"GraphedRenderer(batch_size={self.batch_size}, {self.geometry}, {self.volume}, {graphs})"
+
+
+class GraphedLoss:
+    """``loss(render(pose))`` and its gradient with respect to the pose, from one CUDA graph replay.
+
+    Made by :meth:`GraphedRenderer.graph_loss`. A registration or benchmark step (render, compare
+    with the target, backward) is a few dozen small GPU operations at batch 1, and queueing them
+    (torch's autograd engine included) takes the host longer than the GPU takes to run them. This
+    captures the whole step, the ray march, ``loss``'s torch operations, their backward (to the
+    image) and the pose adjoint, into one graph, so a call costs the host one pose copy, the finite
+    test and one replay. It is torch's "whole network capture" recipe applied to the renderer.
+
+    Args:
+        renderer: the :class:`GraphedRenderer` whose volume, geometry, batch size and buffers the
+            step uses (its calls and this step's may alternate).
+        loss: a function of the (B, H, W) float32 image returning a floating-point tensor of any
+            shape, on the renderer's device, differentiable in the image; the gradient is that of
+            its sum, so per-pose losses (B,) give each pose its own gradient. It is run twice on the
+            renderer's capture stream at construction (warm-up), then captured. On CUDA it must be
+            capturable: no host synchronisation (``.item()``, printing values, data-dependent shapes
+            or branches). Tensors it closes over are read at their addresses at every replay, so an
+            in-place update (``target.copy_(new)``) is seen; rebinding a name, or any Python value,
+            is fixed at capture.
+
+    Calling it with a (B, 6) pose (rx, ry, rz degrees; tx, ty, tz mm; float32 or float64) returns
+    ``(value, grad)``: ``loss``'s value (new tensor, detached) and d sum(value) / d pose (B, 6) in the
+    pose's dtype. These are plain tensors, not an autograd graph: the pose's ``.grad`` is not set.
+    A pose that is not finite raises ValueError naming its rows, as :func:`warpdrr.render` does. On
+    the CPU there is no graph: the same computation runs eagerly.
+    """
+
+    def __init__(self, renderer: GraphedRenderer, loss: Callable[[torch.Tensor], torch.Tensor]):
+        if not isinstance(renderer, GraphedRenderer):
+            raise TypeError(f"renderer must be a warpdrr.GraphedRenderer, got {type(renderer).__name__}")
+        if not callable(loss):
+            raise TypeError(f"loss must be a function of the image, got {type(loss).__name__}")
+        self.renderer, self.loss = renderer, loss
+        self._graph = None
+        device = renderer.device
+        if device.type != "cuda":
+            self._step()  # checks what loss returns now rather than at the first call
+            return
+        side = renderer._capture_stream
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):
+            # Warm-up before capture, as torch asks of autograd and of lazily initialised operations.
+            for _ in range(2):
+                self._step()
+            graph = torch.cuda.CUDAGraph()
+            try:
+                with torch.cuda.graph(graph, stream=side):
+                    self._value, self._grad_pose = self._step()
+            except RuntimeError as error:
+                first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+                raise ValueError(
+                    f"the loss could not be captured in a CUDA graph ({first_line}): it must run on the GPU "
+                    "without host synchronisation (no .item(), no data-dependent shapes or branches)"
+                ) from error
+        torch.cuda.current_stream(device).wait_stream(side)
+        self._graph = graph
+
+    def _step(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Queue the march at the pose buffer, the loss, its backward and the pose adjoint."""
+        renderer = self.renderer
+        renderer._march.image(renderer._image, split=True)
+        image = renderer._image.detach().requires_grad_(True)
+        with torch.enable_grad():
+            value = self.loss(image)
+        if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+            raise TypeError(f"loss must return a floating-point tensor, got {_describe(value)}")
+        if value.device != renderer.device:
+            raise ValueError(f"loss returned a tensor on {value.device}, the renderer is on {renderer.device}")
+        if not value.requires_grad:
+            raise ValueError("loss's value does not depend on the image (no gradient flows back to it)")
+        (grad_image,) = torch.autograd.grad(value.sum(), image)
+        grad_pose = renderer._march.pose_gradient(grad_image.to(torch.float32).contiguous())
+        return value.detach(), grad_pose
+
+    def __call__(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loss value, d sum(value) / d pose) at ``pose`` (B, 6) (see the class docstring)."""
+        renderer = self.renderer
+        renderer._check(pose)
+        finite_test = renderer._load(pose)
+        if self._graph is not None:
+            self._graph.replay()
+            value, grad_pose = self._value, self._grad_pose.clone()
+        else:
+            value, grad_pose = self._step()
+        value = value.clone()  # the graph's output buffer, or on the CPU maybe a view of the image buffer
+        finite_test.raise_unless_finite(pose)
+        return value, grad_pose.to(pose.dtype)
+
+    def __repr__(self) -> str:
+        return f"GraphedLoss({getattr(self.loss, '__name__', type(self.loss).__name__)}, {self.renderer})"
+
+
+def _describe(value) -> str:
+    if isinstance(value, torch.Tensor):
+        return f"a {value.dtype} tensor"
+    return type(value).__name__
 
 
 class _GraphedDRR(torch.autograd.Function):
