@@ -83,6 +83,8 @@ def pose_gradient(
     g = vec12()
     for n in range(POSE_ADJOINT_SIZE):  # every thread, as tile operations need the whole block
         g[n] = wp.tile_extract(sums, n)
+    if lane != 0:  # the chain rule is one thread's work
+        return
     grad_r = wp.mat33(g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8])
     c, s = _cos_sin(poses, b)
     cx, cy, cz = c[0], c[1], c[2]
@@ -92,8 +94,6 @@ def pose_gradient(
     drx = wp.mat33(0.0, 0.0, 0.0, 0.0, -sx, -cx, 0.0, cx, -sx)
     dry = wp.mat33(-sy, 0.0, cy, 0.0, 0.0, 0.0, -cy, 0.0, -sy)
     drz = wp.mat33(-sz, -cz, 0.0, cz, -sz, 0.0, 0.0, 0.0, 0.0)
-    if lane != 0:
-        return
     grad_poses[b, 0] = _frobenius(grad_r, drx * ry * rz) * _DEG
     grad_poses[b, 1] = _frobenius(grad_r, rx * dry * rz) * _DEG
     grad_poses[b, 2] = _frobenius(grad_r, rx * ry * drz) * _DEG
