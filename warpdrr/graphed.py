@@ -11,6 +11,10 @@ the host nothing, so a small batch's forward graph also marches each ray in segm
 (ray, segment), which fills the GPU (kernels.raymarch, "Segments"). Pose gradients are render()'s
 bit for bit (the same launches); images too, except where the forward splits rays, whose pixels add
 the same samples in another order: equal to float rounding (tests/test_graphed.py).
+
+``GraphedLoss`` (``GraphedRenderer.graph_loss``) goes one step further for a loop that needs a loss's
+gradient rather than an image: the ray march, the loss, the loss's backward to the image and the pose
+adjoint are one graph, so the host does not queue the loss's operations or run autograd's engine.
 """
 
 from __future__ import annotations
