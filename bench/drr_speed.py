@@ -371,8 +371,6 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             "tensors (not the graphs' scratch in their private pool) hold"
             if device.type == "cuda" else ""
         )
-        # One renderer per batch size, built (graphs captured) by the first call of that size: a warm-up.
-        graphed: dict = {}
         renderer = Renderer(
             name,
             f"warpdrr.GraphedRenderer(volume, geometry, B, {described}) (CUDA graphs of the same kernels, built "
@@ -380,15 +378,8 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             None,
             f"{samples} mean (fixed step)",
         )
-
-        def replay(pose):
-            batch = pose.shape[0]
-            if batch not in graphed:
-                with held_memory(renderer, batch, device):
-                    graphed[batch] = GraphedRenderer(volume, geometry, batch, **options)
-            return graphed[batch](pose)
-
-        renderer.fn = replay
+        of_batch = graphed_renderers(renderer, volume, geometry, device, options)
+        renderer.fn = lambda pose: of_batch(pose.shape[0])(pose)
         return renderer
     if name.startswith("nanodrr"):
         try:
@@ -494,7 +485,6 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
     raise ValueError(f"unknown renderer {name!r}: choose from {', '.join(ALL_RENDERERS)}")
 
 
-
 @contextlib.contextmanager
 def held_memory(renderer: Renderer, batch: int, device: torch.device):
     """Add the CUDA memory allocated inside the block to ``renderer.held_mb[batch]``."""
@@ -505,11 +495,24 @@ def held_memory(renderer: Renderer, batch: int, device: torch.device):
         renderer.held_mb[batch] = renderer.held_mb.get(batch, 0.0) + held
 
 
+def graphed_renderers(renderer: Renderer, volume, geometry, device, options):
+    """batch -> the row's GraphedRenderer of that batch size, built (graphs captured) by the first call
+    of that size, a warm-up; what it allocates is counted in ``renderer.held_mb``."""
+    built: dict = {}
+
+    def of_batch(batch: int) -> GraphedRenderer:
+        if batch not in built:
+            with held_memory(renderer, batch, device):
+                built[batch] = GraphedRenderer(volume, geometry, batch, **options)
+        return built[batch]
+
+    return of_batch
+
+
 def graphed_loss_renderer(name, volume, geometry, samples, device, options, described) -> Renderer:
     """The ``-graphed-loss`` row: the benchmark's whole forward+backward step, ``sum(w * I)`` and its
     pose gradient, as one replay of ``GraphedRenderer.graph_loss`` (built per batch size, and per
     ``w``, in the warm-up)."""
-    renderers: dict = {}  # batch -> GraphedRenderer
     steps: dict = {}  # batch -> (weights, GraphedLoss)
     renderer = Renderer(
         name,
@@ -523,23 +526,19 @@ def graphed_loss_renderer(name, volume, geometry, samples, device, options, desc
         f"{samples} mean (fixed step)",
     )
 
-    def graphed(batch):
-        if batch not in renderers:
-            with held_memory(renderer, batch, device):
-                renderers[batch] = GraphedRenderer(volume, geometry, batch, **options)
-        return renderers[batch]
+    of_batch = graphed_renderers(renderer, volume, geometry, device, options)
 
     def gradient(pose, weights):
         batch = pose.shape[0]
         cached = steps.get(batch)
         if cached is None or cached[0] is not weights:
-            graphed(batch)
+            graphed = of_batch(batch)
             with held_memory(renderer, batch, device):
-                step = renderers[batch].graph_loss(lambda image: (image * weights).sum())
+                step = graphed.graph_loss(lambda image: (image * weights).sum())
             cached = steps[batch] = (weights, step)
         return cached[1](pose)[1]
 
-    renderer.fn = lambda pose: graphed(pose.shape[0])(pose)  # for the agreement check's images only
+    renderer.fn = lambda pose: of_batch(pose.shape[0])(pose)  # for the agreement check's images only
     renderer.gradient = gradient
     return renderer
 
