@@ -300,12 +300,31 @@ def test_graph_loss_rejects_bad_losses_and_poses(device):
         step(pose)
 
 
+def synchronises_only_when_captured(image):
+    """Passes the warm-ups and fails the capture itself: the path where torch's capture fails."""
+    if torch.cuda.is_current_stream_capturing():
+        image.max().item()
+    return image.sum()
+
+
 @pytest.mark.cuda
-def test_cuda_graph_loss_that_synchronises_is_refused():
+@pytest.mark.parametrize(
+    "loss",
+    [lambda image: image.sum() * float(image.max().item() > 0), synchronises_only_when_captured],
+    ids=["refused-in-warm-up", "refused-in-capture"],
+)
+def test_cuda_graph_loss_that_synchronises_is_refused_and_the_device_still_works(loss):
     volume = blob_volume("cuda")
     renderer = wd.GraphedRenderer(volume, GEOMETRY, 1)
     assert renderer.graph_loss(lambda image: image.sum())._graph is not None
+    torch.cuda.manual_seed(60)
+    expected_random = torch.rand(4, device="cuda")
+    torch.cuda.manual_seed(60)
     with pytest.raises(ValueError, match="could not be captured in a CUDA graph"):
-        renderer.graph_loss(lambda image: image.sum() * float(image.max().item() > 0))
+        renderer.graph_loss(loss)
+    assert torch.cuda.get_sync_debug_mode() == 0
+    # A failed capture can leave torch's random generator unusable; it must work and continue its sequence.
+    torch.testing.assert_close(torch.rand(4, device="cuda"), expected_random, rtol=0, atol=0)
     pose = random_poses(1, seed=59, device="cuda")
-    assert_same_image(renderer(pose), wd.render(volume, pose, GEOMETRY), renderer)  # the device still works
+    assert_same_image(renderer(pose), wd.render(volume, pose, GEOMETRY), renderer)
+    assert renderer.graph_loss(lambda image: image.sum())._graph is not None

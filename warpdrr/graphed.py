@@ -19,6 +19,7 @@ adjoint are one graph, so the host does not queue the loss's operations or run a
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 from typing import Callable
 
@@ -210,7 +211,9 @@ class GraphedLoss:
             its sum, so per-pose losses (B,) give each pose its own gradient. It is run twice on the
             renderer's capture stream at construction (warm-up), then captured. On CUDA it must be
             capturable: no host synchronisation (``.item()``, printing values, data-dependent shapes
-            or branches). Tensors it closes over are read at their addresses at every replay, so an
+            or branches). The second warm-up runs with torch's sync debug mode set to "error", so
+            such a loss raises ValueError before any capture begins; one that fails in the capture
+            itself raises ValueError too, and the device's random generator is left usable. Tensors it closes over are read at their addresses at every replay, so an
             in-place update (``target.copy_(new)``) is seen; rebinding a name, or any Python value,
             is fixed at capture.
 
@@ -235,14 +238,19 @@ class GraphedLoss:
         side = renderer._capture_stream
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
-            # Warm-up before capture, as torch asks of autograd and of lazily initialised operations.
-            for _ in range(2):
-                self._step()
+            # Two warm-ups before capture, as torch asks of autograd and of lazily initialised
+            # operations. The first lets the loss's own errors surface as they are; the second makes a
+            # host synchronisation an error, so the usual uncapturable loss is refused before a capture
+            # begins (a failed capture leaves state behind: see _recover_generator).
+            self._step()
             graph = torch.cuda.CUDAGraph()
             try:
+                with _synchronisation_raises():
+                    self._step()
                 with torch.cuda.graph(graph, stream=side):
                     self._value, self._grad_pose = self._step()
             except RuntimeError as error:
+                _recover_generator(device)
                 first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
                 raise ValueError(
                     f"the loss could not be captured in a CUDA graph ({first_line}): it must run on the GPU "
@@ -284,6 +292,37 @@ class GraphedLoss:
 
     def __repr__(self) -> str:
         return f"GraphedLoss({getattr(self.loss, '__name__', type(self.loss).__name__)}, {self.renderer})"
+
+
+@contextlib.contextmanager
+def _synchronisation_raises():
+    """torch's CUDA operations that synchronise with the host raise RuntimeError inside this block."""
+    previous = torch.cuda.get_sync_debug_mode()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        yield
+    finally:
+        torch.cuda.set_sync_debug_mode(previous)
+
+
+def _recover_generator(device: torch.device) -> None:
+    """Make the device's default random generator usable again after a failed capture.
+
+    In the torch releases whose generator state has a single "capturing" flag (2.x up to at least
+    2.11), a capture that fails leaves the flag set, and from then on every random operation on the
+    device raises "Offset increment outside graph capture encountered unexpectedly". This gives such
+    a generator a fresh copy of its own state (the same seed and offset, flag clear). A generator that
+    still works is left as it is (other graphs may hold its state), and its offset is restored after
+    the probe either way, so the user's random sequence continues where it was.
+    """
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    generator = torch.cuda.default_generators[index]
+    state = generator.get_state()
+    try:
+        torch.empty(1, device=device).uniform_(generator=generator)
+    except RuntimeError:
+        generator.graphsafe_set_state(generator.clone_state())
+    generator.set_state(state)
 
 
 def _describe(value) -> str:
