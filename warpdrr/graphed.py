@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import warnings
 from typing import Callable
 
 import torch
@@ -298,7 +299,11 @@ class GraphedLoss:
 def _synchronisation_raises():
     """torch's CUDA operations that synchronise with the host raise RuntimeError inside this block."""
     previous = torch.cuda.get_sync_debug_mode()
-    torch.cuda.set_sync_debug_mode("error")
+    with warnings.catch_warnings():
+        # torch warns that the mode is a prototype that misses some synchronisations; the capture
+        # after this block still refuses those, so the warning would only worry the user.
+        warnings.filterwarnings("ignore", message="Synchronization debug mode is a prototype")
+        torch.cuda.set_sync_debug_mode("error")
     try:
         yield
     finally:
