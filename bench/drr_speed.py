@@ -60,6 +60,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import gc
 import json
 import math
 import os
@@ -334,7 +335,8 @@ class Renderer:
     note: str
     fn: object  # pose (B, 6) -> image (B, H, W)
     samples_per_ray: str
-    held_mb: dict = field(default_factory=dict)  # batch -> MB a renderer keeps between calls (graphed)
+    # (batch, part) -> MB a renderer keeps between calls (graphed rows), measured as it was built
+    held_mb: dict = field(default_factory=dict)
     # (pose (B, 6), weights (B, H, W)) -> d sum(w * I) / d pose, for renderers that give the gradient
     # themselves rather than through autograd; they have no forward rows.
     gradient: object = None
@@ -486,13 +488,32 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
 
 
 @contextlib.contextmanager
-def held_memory(renderer: Renderer, batch: int, device: torch.device):
-    """Add the CUDA memory allocated inside the block to ``renderer.held_mb[batch]``."""
-    before = torch.cuda.memory_allocated(device) if device.type == "cuda" else 0
+def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str = "renderer"):
+    """Record the CUDA memory allocated inside the block as ``renderer.held_mb[(batch, part)]``
+    (replacing an earlier build of the same part). Garbage is collected first, so that what other
+    objects release during the block does not count against it; if something still does, the
+    difference is negative and the report says the size was not measured."""
+    if device.type != "cuda":
+        yield
+        return
+    gc.collect()
+    torch.cuda.synchronize(device)
+    before = torch.cuda.memory_allocated(device)
     yield
-    if device.type == "cuda":
-        held = (torch.cuda.memory_allocated(device) - before) / 2**20
-        renderer.held_mb[batch] = renderer.held_mb.get(batch, 0.0) + held
+    torch.cuda.synchronize(device)
+    renderer.held_mb[(batch, part)] = (torch.cuda.memory_allocated(device) - before) / 2**20
+
+
+def describe_held_memory(held_mb: dict) -> str:
+    """'0.3 MB at B=1, ...' from ``Renderer.held_mb``, the parts of each batch added up."""
+    described = []
+    for batch in sorted({b for b, _ in held_mb}):
+        parts = [mb for (b, _), mb in held_mb.items() if b == batch]
+        if min(parts) < 0:
+            described.append(f"not measured at B={batch} (memory was released elsewhere while it was built)")
+        else:
+            described.append(f"{sum(parts):.1f} MB at B={batch}")
+    return ", ".join(described)
 
 
 def graphed_renderers(renderer: Renderer, volume, geometry, device, options):
@@ -533,7 +554,10 @@ def graphed_loss_renderer(name, volume, geometry, samples, device, options, desc
         cached = steps.get(batch)
         if cached is None or cached[0] is not weights:
             graphed = of_batch(batch)
-            with held_memory(renderer, batch, device):
+            # Release the step this one replaces (both references) before measuring this one's memory.
+            steps.pop(batch, None)
+            cached = None
+            with held_memory(renderer, batch, device, part="loss graph"):
                 step = graphed.graph_loss(lambda image: (image * weights).sum())
             cached = steps[batch] = (weights, step)
         return cached[1](pose)[1]
@@ -1023,7 +1047,7 @@ def main(argv=None) -> None:
                     )
         for name, renderer in renderers.items():
             if renderer.held_mb:
-                held = ", ".join(f"{mb:.1f} MB at B={b}" for b, mb in sorted(renderer.held_mb.items()))
+                held = describe_held_memory(renderer.held_mb)
                 held_notes.setdefault(name, []).append(f"{held} ({size} x {size})")
     for name, held in held_notes.items():
         notes[name] += " " + "; ".join(held)

@@ -1,9 +1,9 @@
 """bench.drr_speed: the "how close to the limit" arithmetic (which samples count against which limit),
-the back-to-back timing, and what the gradient-only row computes."""
+the back-to-back timing, what the gradient-only row computes, and how held memory is reported."""
 
 import torch
 
-from bench.drr_speed import L1_BANDWIDTH, TEXTURE_PEAK_SAMPLES, limits_summary
+from bench.drr_speed import L1_BANDWIDTH, TEXTURE_PEAK_SAMPLES, describe_held_memory, limits_summary
 
 
 def _row(renderer, mode, rate=1e7):
@@ -81,3 +81,10 @@ def test_graphed_loss_row_gives_the_pose_gradient_of_the_timed_loss():
     torch.testing.assert_close(row.gradient(pose, weights), leaf.grad, rtol=1e-5, atol=1e-7)
     assert torch.equal(row(pose), wd.render(volume, pose, GEOMETRY))
     backward_step(row, pose, weights)()  # the timed step runs the same gradient
+
+
+def test_held_memory_adds_a_batchs_parts_and_refuses_to_report_a_negative_size():
+    held = {(1, "renderer"): 0.25, (1, "loss graph"): 0.5, (16, "renderer"): 2.0, (16, "loss graph"): -2.7}
+    assert describe_held_memory(held) == (
+        "0.8 MB at B=1, not measured at B=16 (memory was released elsewhere while it was built)"
+    )
