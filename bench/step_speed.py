@@ -112,6 +112,7 @@ def main(argv=None) -> None:
             expected_loss = grad_ncc(wd.render(volume, x, geometry), target)
             (expected_grad,) = torch.autograd.grad(expected_loss.sum(), x)
             loss, grad = ncc_step(pose)
+            expected_loss = expected_loss.detach()
             loss_diff = float(((loss - expected_loss) / expected_loss).abs().max())
             grad_diff = float(((grad - expected_grad).norm(dim=1) / expected_grad.norm(dim=1)).max())
             checks.append(f"- {size} x {size}, B = {batch}: grad_ncc value within {loss_diff:.1e}, "
