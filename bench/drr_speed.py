@@ -370,7 +370,7 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
         held_note = (
             ". The buffers and graphs it holds between calls are made in the warm-up, so they are not in "
             "its peaks below (as torch.compile's graph pool is not in nanodrr-bf16-compile's); its "
-            "tensors (not the graphs' scratch in their private pool) hold"
+            "tensors and its graphs' private memory pool hold"
             if device.type == "cuda" else ""
         )
         renderer = Renderer(
@@ -489,8 +489,10 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
 
 @contextlib.contextmanager
 def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str = "renderer"):
-    """Record the CUDA memory allocated inside the block as ``renderer.held_mb[(batch, part)]``
-    (replacing an earlier build of the same part). Garbage is collected first, so that what other
+    """Record as ``renderer.held_mb[(batch, part)]`` (replacing an earlier build of the same part)
+    the CUDA memory that what is built inside the block keeps: the tensors it allocates, and the
+    whole of any CUDA graph memory pool it creates (a graph's pool stays reserved for the graph,
+    though its temporaries are free inside it). Garbage is collected first, so that what other
     objects release during the block does not count against it; if something still does, the
     difference is negative and the report says the size was not measured."""
     if device.type != "cuda":
@@ -498,10 +500,28 @@ def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str 
         return
     gc.collect()
     torch.cuda.synchronize(device)
-    before = torch.cuda.memory_allocated(device)
+    pools_before = graph_pools(device)
+    allocated_before = torch.cuda.memory_allocated(device)
     yield
     torch.cuda.synchronize(device)
-    renderer.held_mb[(batch, part)] = (torch.cuda.memory_allocated(device) - before) / 2**20
+    new_pools = [usage for pool, usage in graph_pools(device).items() if pool not in pools_before]
+    held = (torch.cuda.memory_allocated(device) - allocated_before
+            - sum(allocated for _, allocated in new_pools) + sum(reserved for reserved, _ in new_pools))
+    renderer.held_mb[(batch, part)] = held / 2**20
+
+
+def graph_pools(device: torch.device) -> dict:
+    """CUDA graph memory pool id -> (bytes reserved, bytes allocated) on ``device``; the
+    allocator's default pool (id (0, 0)) is left out."""
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    pools: dict = {}
+    for segment in torch.cuda.memory_snapshot():
+        pool = tuple(segment["segment_pool_id"])
+        if segment["device"] != index or pool == (0, 0):
+            continue
+        reserved, allocated = pools.get(pool, (0, 0))
+        pools[pool] = (reserved + segment["total_size"], allocated + segment["allocated_size"])
+    return pools
 
 
 def describe_held_memory(held_mb: dict) -> str:
@@ -541,7 +561,7 @@ def graphed_loss_renderer(name, volume, geometry, samples, device, options, desc
         "forward+backward only, the ray march, the loss, its backward and the pose adjoint in one CUDA graph "
         "(torch's whole-network capture), the pose gradient returned rather than accumulated by autograd; "
         f"step {geometry.step:.4f} mm"
-        + (". Built per batch size in the warm-up; its renderer's tensors and the loss graph's memory pool hold"
+        + (". Built per batch size in the warm-up; its renderer's tensors and the private memory pools of its graphs and of the loss graph hold"
            if device.type == "cuda" else ""),
         None,
         f"{samples} mean (fixed step)",
