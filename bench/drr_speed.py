@@ -29,7 +29,9 @@ Before timing, each renderer's identity-pose and random-pose images are compared
 
 The ``-graphed`` warpdrr rows render through ``warpdrr.GraphedRenderer`` (one per batch size, its CUDA
 graphs captured by the first call, a warm-up); the buffers it holds between calls are made then and so
-are outside the peaks, and the report's renderer notes give their size. The ``warpdrr-graphed-loss``
+are outside the peaks, and the report's renderer notes give their size: what the warm-ups leave
+allocated plus the growth of the CUDA graph memory pools, measured the same way for
+``nanodrr-bf16-compile``, whose torch.compile graphs are recorded in its warm-ups too. The ``warpdrr-graphed-loss``
 row has forward+backward only: the whole step, ``sum(g * I)`` and its pose gradient, is one replay of
 ``GraphedRenderer.graph_loss`` (render, loss, the loss's backward and the pose adjoint in one CUDA
 graph), which returns the gradient instead of accumulating it through autograd's ``.backward()``.
@@ -60,6 +62,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import functools
 import gc
 import json
 import math
@@ -335,8 +338,10 @@ class Renderer:
     note: str
     fn: object  # pose (B, 6) -> image (B, H, W)
     samples_per_ray: str
-    # (batch, part) -> MB a renderer keeps between calls (graphed rows), measured as it was built
-    held_mb: dict = field(default_factory=dict)
+    # Rows that keep CUDA graphs (and buffers) between calls, made in their warm-ups: what the
+    # warm-ups leave held is measured and reported in the row's note (held_memory).
+    keeps_graphs: bool = False
+    held_mb: dict = field(default_factory=dict)  # (batch, mode) -> MB left held by that warm-up
     # (pose (B, 6), weights (B, H, W)) -> d sum(w * I) / d pose, for renderers that give the gradient
     # themselves rather than through autograd; they have no forward rows.
     gradient: object = None
@@ -369,7 +374,7 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             )
         held_note = (
             ". The buffers and graphs it holds between calls are made in the warm-up, so they are not in "
-            "its peaks below (as torch.compile's graph pool is not in nanodrr-bf16-compile's); its "
+            "its peaks below (nor is torch.compile's graph pool in nanodrr-bf16-compile's); its "
             "tensors and its graphs' private memory pool hold"
             if device.type == "cuda" else ""
         )
@@ -379,8 +384,9 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             f"per batch size in the warm-up), step {geometry.step:.4f} mm" + held_note,
             None,
             f"{samples} mean (fixed step)",
+            keeps_graphs=True,
         )
-        of_batch = graphed_renderers(renderer, volume, geometry, device, options)
+        of_batch = graphed_renderers(volume, geometry, options)
         renderer.fn = lambda pose: of_batch(pose.shape[0])(pose)
         return renderer
     if name.startswith("nanodrr"):
@@ -434,7 +440,12 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 64)
             nano = torch.compile(nano, mode="reduce-overhead", fullgraph=True)
             note += ", bfloat16 volume, torch.compile(mode='reduce-overhead', fullgraph=True) (its README's fastest)"
-        return Renderer(name, note, nano, f"{samples} per ray (on its chord)")
+        if half and fast:
+            note += (
+                ". Its CUDA graphs are recorded in the warm-up, so they are not in its peaks below; what the "
+                "warm-ups leave held (tensors, and the growth of torch's CUDA graph memory pool) is"
+            )
+        return Renderer(name, note, nano, f"{samples} per ray (on its chord)", keeps_graphs=half and fast)
     if name.startswith("diffdrr"):
         try:
             from diffdrr.drr import DRR
@@ -488,13 +499,13 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
 
 
 @contextlib.contextmanager
-def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str = "renderer"):
-    """Record as ``renderer.held_mb[(batch, part)]`` (replacing an earlier build of the same part)
-    the CUDA memory that what is built inside the block keeps: the tensors it allocates, and the
-    whole of any CUDA graph memory pool it creates (a graph's pool stays reserved for the graph,
-    though its temporaries are free inside it). Garbage is collected first, so that what other
-    objects release during the block does not count against it; if something still does, the
-    difference is negative and the report says the size was not measured."""
+def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str):
+    """Record as ``renderer.held_mb[(batch, part)]`` the CUDA memory that the block leaves held:
+    the tensors it leaves allocated outside CUDA graph memory pools, plus the growth of those pools
+    (a graph's pool stays reserved for the graph, though its temporaries are free inside it; this
+    covers GraphedRenderer's graphs and torch.compile's CUDA graph pool alike). Garbage is collected
+    first, so that what other objects release during the block does not count against it; if
+    something still does, the difference is negative and the report says the size was not measured."""
     if device.type != "cuda":
         yield
         return
@@ -504,9 +515,10 @@ def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str 
     allocated_before = torch.cuda.memory_allocated(device)
     yield
     torch.cuda.synchronize(device)
-    new_pools = [usage for pool, usage in graph_pools(device).items() if pool not in pools_before]
-    held = (torch.cuda.memory_allocated(device) - allocated_before
-            - sum(allocated for _, allocated in new_pools) + sum(reserved for reserved, _ in new_pools))
+    pools_after = graph_pools(device)
+    reserved_growth = sum(r for r, _ in pools_after.values()) - sum(r for r, _ in pools_before.values())
+    allocated_in_pools = sum(a for _, a in pools_after.values()) - sum(a for _, a in pools_before.values())
+    held = torch.cuda.memory_allocated(device) - allocated_before - allocated_in_pools + reserved_growth
     renderer.held_mb[(batch, part)] = held / 2**20
 
 
@@ -536,15 +548,14 @@ def describe_held_memory(held_mb: dict) -> str:
     return ", ".join(described)
 
 
-def graphed_renderers(renderer: Renderer, volume, geometry, device, options):
+def graphed_renderers(volume, geometry, options):
     """batch -> the row's GraphedRenderer of that batch size, built (graphs captured) by the first call
-    of that size, a warm-up; what it allocates is counted in ``renderer.held_mb``."""
+    of that size, a warm-up, so that held_memory counts it."""
     built: dict = {}
 
     def of_batch(batch: int) -> GraphedRenderer:
         if batch not in built:
-            with held_memory(renderer, batch, device):
-                built[batch] = GraphedRenderer(volume, geometry, batch, **options)
+            built[batch] = GraphedRenderer(volume, geometry, batch, **options)
         return built[batch]
 
     return of_batch
@@ -565,20 +576,20 @@ def graphed_loss_renderer(name, volume, geometry, samples, device, options, desc
            if device.type == "cuda" else ""),
         None,
         f"{samples} mean (fixed step)",
+        keeps_graphs=True,
     )
 
-    of_batch = graphed_renderers(renderer, volume, geometry, device, options)
+    of_batch = graphed_renderers(volume, geometry, options)
 
     def gradient(pose, weights):
         batch = pose.shape[0]
         cached = steps.get(batch)
         if cached is None or cached[0] is not weights:
             graphed = of_batch(batch)
-            # Release the step this one replaces (both references) before measuring this one's memory.
+            # Release the step this one replaces (both references) before building this one.
             steps.pop(batch, None)
             cached = None
-            with held_memory(renderer, batch, device, part="loss graph"):
-                step = graphed.graph_loss(lambda image: (image * weights).sum())
+            step = graphed.graph_loss(lambda image: (image * weights).sum())
             cached = steps[batch] = (weights, step)
         return cached[1](pose)[1]
 
@@ -616,16 +627,18 @@ class Measurement:
     extra: dict = field(default_factory=dict)
 
 
-def measure(step, device: torch.device, args) -> Measurement:
-    """Median seconds per ``step()`` after warm-up, and peak extra CUDA memory (MB)."""
+def measure(step, device: torch.device, args, warm_up_held=contextlib.nullcontext) -> Measurement:
+    """Median seconds per ``step()`` after warm-up, and peak extra CUDA memory (MB) after it.
+    ``warm_up_held()`` is the context the warm-up runs in (held_memory for rows that keep graphs)."""
     result = Measurement()
     try:
-        for _ in range(args.warmup):
-            begin = time.perf_counter()
-            step()
-            synchronize(device)
-            if time.perf_counter() - begin > args.min_time:
-                break  # slow configs: one warm-up call has compiled everything there is to compile
+        with warm_up_held():
+            for _ in range(args.warmup):
+                begin = time.perf_counter()
+                step()
+                synchronize(device)
+                if time.perf_counter() - begin > args.min_time:
+                    break  # slow configs: one warm-up call has compiled everything there is to compile
         if device.type == "cuda":
             torch.cuda.empty_cache()
             base = torch.cuda.memory_allocated(device)
@@ -1057,7 +1070,10 @@ def main(argv=None) -> None:
                         budget_hit = True
                         continue
                     step_fn = forward_step(renderer, pose) if mode == "fwd" else backward_step(renderer, pose, weights)
-                    m = measure(step_fn, device, args)
+                    held = contextlib.nullcontext
+                    if renderer.keeps_graphs:
+                        held = functools.partial(held_memory, renderer, batch, device, mode)
+                    m = measure(step_fn, device, args, held)
                     results[(name, size, batch, mode)] = m
                     print(
                         f"{name:22s} {size}x{size} B={batch:<4d} {mode}: "
