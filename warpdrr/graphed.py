@@ -223,10 +223,6 @@ class GraphedLoss:
     pose's dtype. These are plain tensors, not an autograd graph: the pose's ``.grad`` is not set.
     A pose that is not finite raises ValueError naming its rows, as :func:`warpdrr.render` does. On
     the CPU there is no graph: the same computation runs eagerly.
-
-    Memory: the graph's temporaries (the loss's intermediate images and their gradients) are
-    allocated at capture in the renderer's graph memory pool, which they share with its graphs, and
-    stay reserved for as long as this object lives.
     """
 
     def __init__(self, renderer: GraphedRenderer, loss: Callable[[torch.Tensor], torch.Tensor]):
@@ -252,9 +248,7 @@ class GraphedLoss:
             try:
                 with _synchronisation_raises():
                     self._step()
-                # The renderer's pool: the graphs replay one at a time on one stream and every output
-                # is copied out before the next replay, so one graph's temporaries may reuse another's.
-                with torch.cuda.graph(graph, stream=side, pool=renderer._forward_graph.pool()):
+                with torch.cuda.graph(graph, stream=side):
                     self._value, self._grad_pose = self._step()
             except RuntimeError as error:
                 _recover_generator(device)
