@@ -60,9 +60,9 @@ class GraphedRenderer:
 
     On CUDA the ray march and the pose adjoint are CUDA graphs captured at construction (a few
     milliseconds) over buffers the renderer keeps for its lifetime (pose, image, incoming gradient and
-    pose gradient: about 2 x B x H x W floats; the graphs' scratch, segment and block sums, in their
-    private memory pool: 12 floats per 256 rays, and the segment sums of a split forward, one float
-    per ray and segment). Calls replay them on
+    pose gradient: about 2 x B x H x W floats; at small batches the split forward's segment sums, one
+    float per ray and segment; and the graphs' scratch, block sums, in their private memory pool: 12
+    floats per 256 rays). Calls replay them on
     torch's current stream: calls from other streams need the usual stream synchronisation, and
     one renderer serves one thread at a time. On the CPU there are no graphs: the same launches run
     from the same buffers.
@@ -113,7 +113,7 @@ class GraphedRenderer:
 
         if device.type != "cuda":
             self._march = march_on_current_stream()
-            self._forward_graph = self._backward_graph = self._capture_stream = None
+            self._forward_graph = self._backward_graph = self._capture_stream = self._segment_sums = None
             return
         # Capture on a side stream, after a warm-up there: the first launch of a kernel loads its
         # module and records its launch, neither of which may happen inside a capture. The march's
@@ -122,12 +122,18 @@ class GraphedRenderer:
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
             self._march = march_on_current_stream()
-            self._march.image(self._image, split=True)
+            # A small batch's split forward sums its rays' segments in a buffer of its own, made
+            # here rather than in a graph's pool, whose allocator segments (20 MB for a buffer of
+            # 1-10 MB) no other tensor could share; the loss graphs of graph_loss use it too.
+            self._segment_sums = None
+            if self._march.segments > 1:
+                self._segment_sums = torch.empty(self._march.segment_sums_shape, dtype=torch.float32, device=device)
+            self._march.image(self._image, split=True, segment_sums=self._segment_sums)
             self._march.pose_gradient(self._grad_image)
             self._forward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._forward_graph, stream=side):
                 # A small batch's rays split into segments: the second launch is free in a graph.
-                self._march.image(self._image, split=True)
+                self._march.image(self._image, split=True, segment_sums=self._segment_sums)
             self._backward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._backward_graph, stream=side, pool=self._forward_graph.pool()):
                 self._grad_pose = self._march.pose_gradient(self._grad_image)
@@ -263,7 +269,7 @@ class GraphedLoss:
     def _step(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Queue the march at the pose buffer, the loss, its backward and the pose adjoint."""
         renderer = self.renderer
-        renderer._march.image(renderer._image, split=True)
+        renderer._march.image(renderer._image, split=True, segment_sums=renderer._segment_sums)
         image = renderer._image.detach().requires_grad_(True)
         with torch.enable_grad():
             value = self.loss(image)

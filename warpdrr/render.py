@@ -236,13 +236,13 @@ class _RayMarch:
         self.texture, self.texture_d = _texture(values if sampler == "texture" else None, padded, launcher.wp_device)
         self.ray_args = _ray_args((spacing[2], spacing[1], spacing[0]), self.poses, geometry)
 
-    def image(self, out: torch.Tensor, split: bool = False) -> None:
+    def image(self, out: torch.Tensor, split: bool = False, segment_sums: torch.Tensor | None = None) -> None:
         """Queue the ray march writing the (B, H, W) float32 line integrals into ``out``.
 
         ``split``: a small launch (``self.segments`` > 1) runs a thread per (ray, segment) and a second
         kernel adding the segments' sums: less GPU time, but a second launch and a buffer, and pixels
         equal to float rounding rather than bit for bit (kernels.raymarch, "Segments"). For CUDA-graph
-        replays.
+        replays. ``segment_sums`` is that buffer (``segment_sums_shape``), made here if not given.
         """
         launcher, a = self.launcher, self.launcher.array
         volume_args = [self.padded, self.texture_d, self.occupancy, self.cell]
@@ -254,14 +254,20 @@ class _RayMarch:
             )
             return
         height, width = out.shape[1], out.shape[2]
-        sums = torch.empty((self.batch, self.segments, self.threads), dtype=torch.float32, device=out.device)
-        sums_d = a(sums)
+        if segment_sums is None:
+            segment_sums = torch.empty(self.segment_sums_shape, dtype=torch.float32, device=out.device)
+        sums_d = a(segment_sums)
         launcher.launch(
             kernels.forward_segments_kernel(self.sampler, self.skip_empty),
             (self.batch, self.segments, self.threads),
             volume_args + self.ray_args + [height, width, sums_d],
         )
         launcher.launch(kernels.sum_segments, (self.batch, self.threads), [sums_d, self.ray_args[-1], a(out)])
+
+    @property
+    def segment_sums_shape(self) -> tuple:
+        """Shape of a split forward's float32 buffer of segment sums."""
+        return (self.batch, self.segments, self.threads)
 
     def pose_gradient(self, grad_image: torch.Tensor) -> torch.Tensor:
         """Queue dL/dpose (B, 6) float32 for dL/dimage ``grad_image`` (B, H, W float32 contiguous).
