@@ -220,6 +220,27 @@ def test_graph_loss_gives_renders_loss_and_pose_gradient(device, sampler):
             torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-6, msg=name)
 
 
+def test_graph_loss_with_rays_split_into_segments_gives_renders_loss_and_gradient(device, monkeypatch):
+    """The step marches a small batch's rays in segments, into the renderer's segment-sums buffer,
+    which its forward graph writes too: renderer calls and steps must not disturb each other."""
+    volume, geometry = rough_volume(device)
+    force_segments(monkeypatch, None)
+    renderer = wd.GraphedRenderer(volume, geometry, 2)
+    assert renderer._march.segments >= 3
+    target = wd.render(volume, random_poses(2, seed=56, device=device), geometry)
+    step = renderer.graph_loss(lambda image: wd.similarity.grad_ncc(image, target))
+    pose = random_poses(2, seed=57, dtype=torch.float64, device=device)
+    leaf = pose.clone().requires_grad_(True)
+    expected_value = wd.similarity.grad_ncc(wd.render(volume, leaf, geometry), target)
+    (expected_grad,) = torch.autograd.grad(expected_value.sum(), leaf)
+    other = random_poses(2, seed=58, device=device)
+    for _ in range(2):
+        value, grad = step(pose)
+        torch.testing.assert_close(value, expected_value.detach(), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(renderer(other), wd.render(volume, other, geometry), rtol=1e-6, atol=1e-6)
+
+
 def test_graph_loss_gives_each_pose_its_own_gradient(device):
     volume = blob_volume(device)
     renderer = wd.GraphedRenderer(volume, GEOMETRY, 3)

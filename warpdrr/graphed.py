@@ -111,9 +111,19 @@ class GraphedRenderer:
             return _RayMarch(_Launcher(device), values, padded, occupancy, volume.spacing, self._pose, geometry,
                              cell, skip, sampler)
 
+        def segment_sums_of(march):
+            # A small batch's split forward sums its rays' segments in a buffer of the renderer, made
+            # outside the captures: in a graph's pool the allocator would serve it from a segment
+            # (20 MB for a buffer of 1-10 MB) that no other tensor could share. graph_loss's graphs
+            # write the same buffer.
+            if march.segments == 1:
+                return None
+            return torch.empty(march.segment_sums_shape, dtype=torch.float32, device=device)
+
         if device.type != "cuda":
             self._march = march_on_current_stream()
-            self._forward_graph = self._backward_graph = self._capture_stream = self._segment_sums = None
+            self._segment_sums = segment_sums_of(self._march)
+            self._forward_graph = self._backward_graph = self._capture_stream = None
             return
         # Capture on a side stream, after a warm-up there: the first launch of a kernel loads its
         # module and records its launch, neither of which may happen inside a capture. The march's
@@ -122,12 +132,7 @@ class GraphedRenderer:
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
             self._march = march_on_current_stream()
-            # A small batch's split forward sums its rays' segments in a buffer of its own, made
-            # here rather than in a graph's pool, whose allocator segments (20 MB for a buffer of
-            # 1-10 MB) no other tensor could share; the loss graphs of graph_loss use it too.
-            self._segment_sums = None
-            if self._march.segments > 1:
-                self._segment_sums = torch.empty(self._march.segment_sums_shape, dtype=torch.float32, device=device)
+            self._segment_sums = segment_sums_of(self._march)
             self._march.image(self._image, split=True, segment_sums=self._segment_sums)
             self._march.pose_gradient(self._grad_image)
             self._forward_graph = torch.cuda.CUDAGraph()
@@ -180,7 +185,7 @@ class GraphedRenderer:
             image = self._image.clone()
         else:
             image = torch.empty_like(self._image)
-            self._march.image(image, split=True)
+            self._march.image(image, split=True, segment_sums=self._segment_sums)
         finite_test.raise_unless_finite(pose)
         return image
 
