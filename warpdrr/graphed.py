@@ -225,15 +225,20 @@ class GraphedLoss:
             capturable: no host synchronisation (``.item()``, printing values, data-dependent shapes
             or branches). The second warm-up runs with torch's sync debug mode set to "error", so
             such a loss raises ValueError before any capture begins; one that fails in the capture
-            itself raises ValueError too, and the device's random generator is left usable. Tensors it closes over are read at their addresses at every replay, so an
-            in-place update (``target.copy_(new)``) is seen; rebinding a name, or any Python value,
-            is fixed at capture.
+            itself raises ValueError too, and the device's random generator is left usable. Tensors
+            it closes over are read at their addresses at every replay, so an in-place update
+            (``target.copy_(new)``) is seen; rebinding a name, or any Python value, is fixed at
+            capture.
 
     Calling it with a (B, 6) pose (rx, ry, rz degrees; tx, ty, tz mm; float32 or float64) returns
     ``(value, grad)``: ``loss``'s value (new tensor, detached) and d sum(value) / d pose (B, 6) in the
     pose's dtype. These are plain tensors, not an autograd graph: the pose's ``.grad`` is not set.
     A pose that is not finite raises ValueError naming its rows, as :func:`warpdrr.render` does. On
     the CPU there is no graph: the same computation runs eagerly.
+
+    Memory: the graph's temporaries (the loss's intermediate images and their gradients) stay
+    reserved in its own memory pool for as long as this object lives; the ray march's buffers are
+    the renderer's.
     """
 
     def __init__(self, renderer: GraphedRenderer, loss: Callable[[torch.Tensor], torch.Tensor]):
