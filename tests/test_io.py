@@ -151,7 +151,6 @@ def test_oblique_affine_is_resampled_not_snapped(tmp_path):
 def _write_series(folder: Path, hu: np.ndarray, spacing=(0.8, 0.7), thickness=2.5, uid="1.2.3.4", slope=2.0,
                   intercept=-1024.0, description="synthetic", shuffle=True):
     """One axial LPS DICOM CT slice per file, stored values (hu - intercept) / slope."""
-    import pydicom
     from pydicom.dataset import FileDataset, FileMetaDataset
     from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 

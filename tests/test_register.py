@@ -1,7 +1,6 @@
 """Registration: convergence from a nearby start, the stopping rule, batching, extensibility, errors."""
 
 import math
-import warnings
 
 import pytest
 import torch

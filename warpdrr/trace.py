@@ -164,7 +164,6 @@ class RegistrationTracer:
             rec.log("world/bone", rr.Points3D(pts, radii=0.8, colors=[[230, 220, 190]]), static=True)
         except ValueError:
             pass  # an empty volume has no bone to show; the box is still there
-        g = self.geometry
         for c in self.cases:
             rec.log(f"case/{c}/target", rr.Image(_normalise_u8(target[c].detach().float().cpu().numpy())), static=True)
             for name in _POSE_NAMES:

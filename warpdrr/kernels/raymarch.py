@@ -59,7 +59,7 @@ import functools
 
 import warp as wp
 
-from .pose import POSE_ADJOINT_SIZE, pose_rt, vec12
+from .pose import pose_rt, vec12
 
 # Warp's start-up banner and per-module load messages are noise in a library; warnings still show.
 wp.config.log_level = wp.LOG_WARNING
