@@ -583,15 +583,11 @@ def graphed_loss_renderer(name, volume, geometry, samples, device, options, desc
 
     def gradient(pose, weights):
         batch = pose.shape[0]
-        cached = steps.get(batch)
-        if cached is None or cached[0] is not weights:
-            graphed = of_batch(batch)
-            # Release the step this one replaces (both references) before building this one.
-            steps.pop(batch, None)
-            cached = None
-            step = graphed.graph_loss(lambda image: (image * weights).sum())
-            cached = steps[batch] = (weights, step)
-        return cached[1](pose)[1]
+        if batch in steps and steps[batch][0] is not weights:
+            del steps[batch]  # releases the step of other weights before its replacement is built
+        if batch not in steps:
+            steps[batch] = (weights, of_batch(batch).graph_loss(lambda image: (image * weights).sum()))
+        return steps[batch][1](pose)[1]
 
     renderer.fn = lambda pose: of_batch(pose.shape[0])(pose)  # for the agreement check's images only
     renderer.gradient = gradient
@@ -1070,10 +1066,10 @@ def main(argv=None) -> None:
                         budget_hit = True
                         continue
                     step_fn = forward_step(renderer, pose) if mode == "fwd" else backward_step(renderer, pose, weights)
-                    held = contextlib.nullcontext
+                    warm_up_held = contextlib.nullcontext
                     if renderer.keeps_graphs:
-                        held = functools.partial(held_memory, renderer, batch, device, mode)
-                    m = measure(step_fn, device, args, held)
+                        warm_up_held = functools.partial(held_memory, renderer, batch, device, mode)
+                    m = measure(step_fn, device, args, warm_up_held)
                     results[(name, size, batch, mode)] = m
                     print(
                         f"{name:22s} {size}x{size} B={batch:<4d} {mode}: "
