@@ -84,7 +84,7 @@ def test_graphed_loss_row_gives_the_pose_gradient_of_the_timed_loss():
 
 
 def test_held_memory_adds_a_batchs_parts_and_refuses_to_report_a_negative_size():
-    held = {(1, "renderer"): 0.25, (1, "loss graph"): 0.5, (16, "renderer"): 2.0, (16, "loss graph"): -2.7}
+    held = {(1, "fwd"): 0.25, (1, "bwd"): 0.5, (16, "fwd"): 2.0, (16, "bwd"): -2.7}  # (batch, warm-up's mode)
     assert describe_held_memory(held) == (
         "0.8 MB at B=1, not measured at B=16 (memory was released elsewhere while it was built)"
     )

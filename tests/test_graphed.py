@@ -193,9 +193,9 @@ def weighted_sums(device, batch, seed=8):
     return (lambda image: (image * weights).sum((1, 2))), weights
 
 
-def render_loss_and_grad(volume, loss, pose, **options):
+def render_loss_and_grad(volume, loss, pose, geometry=GEOMETRY, **options):
     leaf = pose.clone().requires_grad_(True)
-    value = loss(wd.render(volume, leaf, GEOMETRY, **options))
+    value = loss(wd.render(volume, leaf, geometry, **options))
     (grad,) = torch.autograd.grad(value.sum(), leaf)
     return value.detach(), grad
 
@@ -228,15 +228,17 @@ def test_graph_loss_with_rays_split_into_segments_gives_renders_loss_and_gradien
     renderer = wd.GraphedRenderer(volume, geometry, 2)
     assert renderer._march.segments >= 3
     target = wd.render(volume, random_poses(2, seed=56, device=device), geometry)
-    step = renderer.graph_loss(lambda image: wd.similarity.grad_ncc(image, target))
+
+    def loss(image):
+        return wd.similarity.grad_ncc(image, target)
+
+    step = renderer.graph_loss(loss)
     pose = random_poses(2, seed=57, dtype=torch.float64, device=device)
-    leaf = pose.clone().requires_grad_(True)
-    expected_value = wd.similarity.grad_ncc(wd.render(volume, leaf, geometry), target)
-    (expected_grad,) = torch.autograd.grad(expected_value.sum(), leaf)
+    expected_value, expected_grad = render_loss_and_grad(volume, loss, pose, geometry)
     other = random_poses(2, seed=58, device=device)
     for _ in range(2):
         value, grad = step(pose)
-        torch.testing.assert_close(value, expected_value.detach(), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(value, expected_value, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-6)
         torch.testing.assert_close(renderer(other), wd.render(volume, other, geometry), rtol=1e-6, atol=1e-6)
 
