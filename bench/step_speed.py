@@ -21,6 +21,7 @@ one's median time per call. It first checks that ``graph_loss``'s grad_ncc value
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import shlex
 import statistics
@@ -101,8 +102,7 @@ def main(argv=None) -> None:
     checks = []
     for size in args.sizes:
         for batch in args.batches:
-            geometry = wd.Geometry(sdd=paper.sdd, sid=paper.sid, height=size, width=size,
-                                   pixel_size=paper.pixel_size * 128 / size, step=1.0018)
+            geometry = dataclasses.replace(paper.with_detector(size), step=1.0018)
             pose = wd.sample_poses(batch, "gao", torch.Generator().manual_seed(0)).to(device).float()
             target = wd.render(volume, wd.sample_poses(batch, "gao", torch.Generator().manual_seed(1)).to(device), geometry)
             weights = torch.rand((batch, size, size), generator=torch.Generator().manual_seed(2)).to(device)
