@@ -183,6 +183,28 @@ def test_cuda_calls_replay_graphs_on_the_current_stream():
     assert torch.equal(grad, expected_grad)
 
 
+def graph_pool_segments(pool) -> list:
+    """The CUDA caching allocator's segments in graph memory pool ``pool``."""
+    return [s for s in torch.cuda.memory_snapshot() if tuple(s["segment_pool_id"]) == tuple(pool)]
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("split", [True, False])  # the split forward writes a buffer of segment sums too
+def test_cuda_renderer_graphs_allocate_nothing(split, monkeypatch):
+    """Every buffer the graphs write is the renderer's, so their pool holds no allocator segment
+    (even a few KB would reserve a 2 MB segment there, for the renderer's lifetime)."""
+    force_segments(monkeypatch, 3 if split else 1)
+    volume = blob_volume("cuda")
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 3)
+    step = renderer.graph_loss(lambda image: image.sum())
+    pose = random_poses(3, seed=42, dtype=torch.float32, device="cuda")
+    image_and_grad(renderer, pose)
+    step(pose)
+    assert (renderer._march.segments > 1) == split
+    assert graph_pool_segments(renderer._forward_graph.pool()) == []
+    assert graph_pool_segments(step._graph.pool()) != []  # the loss's temporaries are the loss graph's
+
+
 # ------------------------------------------------------------------------------------ GraphedLoss
 
 

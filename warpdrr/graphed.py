@@ -59,10 +59,10 @@ class GraphedRenderer:
     render does, before the call returns.
 
     On CUDA the ray march and the pose adjoint are CUDA graphs captured at construction (a few
-    milliseconds) over buffers the renderer keeps for its lifetime (pose, image, incoming gradient and
-    pose gradient: about 2 x B x H x W floats; at small batches the split forward's segment sums, one
-    float per ray and segment; and the graphs' scratch, block sums, in their private memory pool: 12
-    floats per 256 rays). Calls replay them on
+    milliseconds) over buffers the renderer keeps for its lifetime: pose, image, incoming gradient and
+    pose gradient, about 2 x B x H x W floats; at small batches the split forward's segment sums, one
+    float per ray and segment; and the pose adjoint's block sums, 12 floats per 256 rays. The graphs
+    allocate nothing themselves, so their private memory pools stay empty. Calls replay them on
     torch's current stream: calls from other streams need the usual stream synchronisation, and
     one renderer serves one thread at a time. On the CPU there are no graphs: the same launches run
     from the same buffers.
@@ -111,18 +111,22 @@ class GraphedRenderer:
             return _RayMarch(_Launcher(device), values, padded, occupancy, volume.spacing, self._pose, geometry,
                              cell, skip, sampler)
 
-        def segment_sums_of(march):
-            # A small batch's split forward sums its rays' segments in a buffer of the renderer, made
-            # outside the captures: in a graph's pool the allocator would serve it from a segment
-            # (20 MB for a buffer of 1-10 MB) that no other tensor could share. graph_loss's graphs
-            # write the same buffer.
-            if march.segments == 1:
-                return None
-            return torch.empty(march.segment_sums_shape, dtype=torch.float32, device=device)
+        def make_scratch(march):
+            # Every buffer the launches write is the renderer's, made outside the captures, so the
+            # graphs allocate nothing and their private memory pools stay empty: in a pool the
+            # allocator would serve even these few KB from a segment of their own (2 MB, or 20 MB for
+            # a buffer of 1-10 MB) that no other tensor could share. graph_loss's graphs write the
+            # same buffers. A small batch's split forward adds its rays' segments in the first.
+            segment_sums = None
+            if march.segments > 1:
+                segment_sums = torch.empty(march.segment_sums_shape, dtype=torch.float32, device=device)
+            partials = torch.empty(march.adjoint_partials_shape, dtype=torch.float32, device=device)
+            self._segment_sums, self._adjoint_partials = segment_sums, partials
+            self._grad_pose = torch.empty((batch_size, 6), dtype=torch.float32, device=device)
 
         if device.type != "cuda":
             self._march = march_on_current_stream()
-            self._segment_sums = segment_sums_of(self._march)
+            make_scratch(self._march)
             self._forward_graph = self._backward_graph = self._capture_stream = None
             return
         # Capture on a side stream, after a warm-up there: the first launch of a kernel loads its
@@ -132,16 +136,15 @@ class GraphedRenderer:
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
             self._march = march_on_current_stream()
-            self._segment_sums = segment_sums_of(self._march)
-            self._march.image(self._image, split=True, segment_sums=self._segment_sums)
-            self._march.pose_gradient(self._grad_image)
+            make_scratch(self._march)
+            self._march_image()
+            self._march_pose_gradient(self._grad_image)
             self._forward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._forward_graph, stream=side):
-                # A small batch's rays split into segments: the second launch is free in a graph.
-                self._march.image(self._image, split=True, segment_sums=self._segment_sums)
+                self._march_image()
             self._backward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._backward_graph, stream=side, pool=self._forward_graph.pool()):
-                self._grad_pose = self._march.pose_gradient(self._grad_image)
+                self._march_pose_gradient(self._grad_image)
         torch.cuda.current_stream(device).wait_stream(side)
 
     def __call__(self, pose: torch.Tensor) -> torch.Tensor:
@@ -155,6 +158,15 @@ class GraphedRenderer:
         """``loss(image)`` and its gradient with respect to the pose, as one CUDA graph replay per
         call: see :class:`GraphedLoss`."""
         return GraphedLoss(self, loss)
+
+    def _march_image(self) -> None:
+        """Queue the march at the pose buffer into the image buffer. A small batch's rays split into
+        segments: the second launch is free in a graph."""
+        self._march.image(self._image, split=True, segment_sums=self._segment_sums)
+
+    def _march_pose_gradient(self, grad_image: torch.Tensor) -> torch.Tensor:
+        """Queue dL/dpose for ``grad_image`` at the pose buffer into the pose-gradient buffer."""
+        return self._march.pose_gradient(grad_image, partials=self._adjoint_partials, grad_pose=self._grad_pose)
 
     def _check(self, pose: torch.Tensor) -> None:
         _check_inputs(self.volume, pose, self.geometry, finite=False)  # the kernels test the values
@@ -184,8 +196,8 @@ class GraphedRenderer:
             self._forward_graph.replay()
             image = self._image.clone()
         else:
-            image = torch.empty_like(self._image)
-            self._march.image(image, split=True, segment_sums=self._segment_sums)
+            self._march_image()
+            image = self._image.clone()
         finite_test.raise_unless_finite(pose)
         return image
 
@@ -196,8 +208,9 @@ class GraphedRenderer:
             self._pose_of_call = call
         self._grad_image.copy_(grad_image)
         if self._backward_graph is None:
-            return self._march.pose_gradient(self._grad_image)
-        self._backward_graph.replay()
+            self._march_pose_gradient(self._grad_image)
+        else:
+            self._backward_graph.replay()
         return self._grad_pose.clone()
 
     def __repr__(self) -> str:
@@ -236,9 +249,10 @@ class GraphedLoss:
     A pose that is not finite raises ValueError naming its rows, as :func:`warpdrr.render` does. On
     the CPU there is no graph: the same computation runs eagerly.
 
-    Memory: the graph's temporaries (the loss's intermediate images and their gradients) stay
-    reserved in its own memory pool for as long as this object lives; the ray march's buffers are
-    the renderer's.
+    Memory: the ray march's buffers are the renderer's. The loss's temporaries (its intermediate
+    images and their gradients) stay reserved in the graph's own memory pool for as long as this
+    object lives, rounded up as torch's allocator rounds its segments: 2 MB while they are small,
+    20 MB for temporaries of 1-10 MB.
     """
 
     def __init__(self, renderer: GraphedRenderer, loss: Callable[[torch.Tensor], torch.Tensor]):
@@ -279,7 +293,7 @@ class GraphedLoss:
     def _step(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Queue the march at the pose buffer, the loss, its backward and the pose adjoint."""
         renderer = self.renderer
-        renderer._march.image(renderer._image, split=True, segment_sums=renderer._segment_sums)
+        renderer._march_image()
         image = renderer._image.detach().requires_grad_(True)
         with torch.enable_grad():
             value = self.loss(image)
@@ -290,7 +304,7 @@ class GraphedLoss:
         if not value.requires_grad:
             raise ValueError("loss's value does not depend on the image (no gradient flows back to it)")
         (grad_image,) = torch.autograd.grad(value.sum(), image)
-        grad_pose = renderer._march.pose_gradient(grad_image.to(torch.float32).contiguous())
+        grad_pose = renderer._march_pose_gradient(grad_image.to(torch.float32).contiguous())
         return value.detach(), grad_pose
 
     def __call__(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -300,10 +314,12 @@ class GraphedLoss:
         finite_test = renderer._load(pose)
         if self._graph is not None:
             self._graph.replay()
-            value, grad_pose = self._value, self._grad_pose.clone()
+            value, grad_pose = self._value, self._grad_pose
         else:
             value, grad_pose = self._step()
-        value = value.clone()  # the graph's output buffer, or on the CPU maybe a view of the image buffer
+        # Copies: the graph's output buffer, the renderer's pose-gradient buffer, and on the CPU maybe
+        # a view of the image buffer.
+        value, grad_pose = value.clone(), grad_pose.clone()
         finite_test.raise_unless_finite(pose)
         return value, grad_pose.to(pose.dtype)
 

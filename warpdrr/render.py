@@ -269,8 +269,27 @@ class _RayMarch:
         """Shape of a split forward's float32 buffer of segment sums."""
         return (self.batch, self.segments, self.threads)
 
-    def pose_gradient(self, grad_image: torch.Tensor) -> torch.Tensor:
-        """Queue dL/dpose (B, 6) float32 for dL/dimage ``grad_image`` (B, H, W float32 contiguous).
+    @property
+    def _adjoint_block(self) -> int:
+        return kernels.ADJOINT_BLOCK if self.launcher.wp_device != "cpu" else 1
+
+    @property
+    def adjoint_partials_shape(self) -> tuple:
+        """Shape of the pose adjoint's float32 buffer of per-block partial sums."""
+        block = self._adjoint_block
+        blocks = (self.threads + block - 1) // block * self.segments
+        return (self.batch, blocks, kernels.POSE_ADJOINT_SIZE)
+
+    def pose_gradient(
+        self,
+        grad_image: torch.Tensor,
+        partials: torch.Tensor | None = None,
+        grad_pose: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Queue dL/dpose (B, 6) float32 for dL/dimage ``grad_image`` (B, H, W float32 contiguous);
+        returns ``grad_pose``, the (B, 6) float32 buffer it writes (made here if not given), as is
+        ``partials`` (``adjoint_partials_shape``). CUDA-graph captures pass both, so that the graphs
+        allocate nothing (see warpdrr.GraphedRenderer).
 
         Deterministic: each block's partial sums are added in a fixed order (no float atomics). A
         small launch marches its rays in ``self.segments`` segments, a block per (pixel block,
@@ -278,17 +297,18 @@ class _RayMarch:
         """
         launcher, a = self.launcher, self.launcher.array
         device = grad_image.device
-        block = kernels.ADJOINT_BLOCK if device.type == "cuda" else 1
-        blocks = (self.threads + block - 1) // block * self.segments
-        partials = torch.empty((self.batch, blocks, kernels.POSE_ADJOINT_SIZE), dtype=torch.float32, device=device)
+        if partials is None:
+            partials = torch.empty(self.adjoint_partials_shape, dtype=torch.float32, device=device)
+        if grad_pose is None:
+            grad_pose = torch.empty((self.batch, 6), dtype=torch.float32, device=device)
         partials_d = a(partials)
+        block = self._adjoint_block
         launcher.launch(
             kernels.pose_adjoint_kernel(self.skip_empty),
-            (self.batch, blocks),
+            (self.batch, partials.shape[1]),
             [self.padded, self.occupancy, self.cell] + self.ray_args + [a(grad_image), partials_d],
             block_dim=block,
         )
-        grad_pose = torch.empty((self.batch, 6), dtype=torch.float32, device=device)
         launcher.launch(kernels.pose_gradient, (self.batch,), [self.poses, partials_d, a(grad_pose)], block_dim=block)
         return grad_pose
 
