@@ -342,6 +342,8 @@ class Renderer:
     # warm-ups leave held is measured and reported in the row's note (held_memory).
     keeps_graphs: bool = False
     held_mb: dict = field(default_factory=dict)  # (batch, mode) -> MB left held by that warm-up
+    # (batch, mode) -> (peak MB allocated during that warm-up, MB it left allocated): see call_needs_mb.
+    built_mb: dict = field(default_factory=dict)
     # (pose (B, 6), weights (B, H, W)) -> d sum(w * I) / d pose, for renderers that give the gradient
     # themselves rather than through autograd; they have no forward rows.
     gradient: object = None
@@ -505,7 +507,10 @@ def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str)
     (a graph's pool stays reserved for the graph, though its temporaries are free inside it; this
     covers GraphedRenderer's graphs and torch.compile's CUDA graph pool alike). Garbage is collected
     first, so that what other objects release during the block does not count against it; if
-    something still does, the difference is negative and the report says the size was not measured."""
+    something still does, the difference is negative and the report says the size was not measured.
+
+    Also records as ``renderer.built_mb[(batch, part)]`` the peak of allocated memory during the block
+    and what it leaves allocated, above what was allocated before it (see :func:`call_needs_mb`)."""
     if device.type != "cuda":
         yield
         return
@@ -513,13 +518,34 @@ def held_memory(renderer: Renderer, batch: int, device: torch.device, part: str)
     torch.cuda.synchronize(device)
     pools_before = graph_pools(device)
     allocated_before = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
     yield
     torch.cuda.synchronize(device)
     pools_after = graph_pools(device)
     reserved_growth = sum(r for r, _ in pools_after.values()) - sum(r for r, _ in pools_before.values())
     allocated_in_pools = sum(a for _, a in pools_after.values()) - sum(a for _, a in pools_before.values())
-    held = torch.cuda.memory_allocated(device) - allocated_before - allocated_in_pools + reserved_growth
-    renderer.held_mb[(batch, part)] = held / 2**20
+    allocated_growth = torch.cuda.memory_allocated(device) - allocated_before
+    renderer.held_mb[(batch, part)] = (allocated_growth - allocated_in_pools + reserved_growth) / 2**20
+    peak = torch.cuda.max_memory_allocated(device) - allocated_before
+    renderer.built_mb[(batch, part)] = (peak / 2**20, allocated_growth / 2**20)
+
+
+def call_needs_mb(renderer: Renderer, batch: int, part: str, peak_mb: float | None) -> float | None:
+    """MB of CUDA memory a call of this config needs, counted in allocated bytes as ``peak_mb`` (the
+    call's peak above what was allocated before it) is. A row that keeps graphs also needs what its
+    warm-ups at this batch left allocated (buffers, graph outputs) and its graphs' temporaries, which
+    stay theirs in their pools though freed there: the parts measured before ``part`` add what they
+    left, and ``part``'s own warm-up adds the larger of what it left plus ``peak_mb`` and its peak
+    while it ran (its eager warm-ups allocate what its graphs' temporaries are). None where not
+    measured (no peak, or a warm-up during which memory was released elsewhere)."""
+    if peak_mb is None or not renderer.keeps_graphs:
+        return peak_mb
+    parts = {p: mb for (b, p), mb in renderer.built_mb.items() if b == batch}
+    if part not in parts or min(left for _, left in parts.values()) < 0:
+        return None
+    built_peak, left = parts[part]
+    earlier = sum(left for p, (_, left) in parts.items() if p != part)
+    return earlier + max(built_peak, left + peak_mb)
 
 
 def graph_pools(device: torch.device) -> dict:
@@ -798,7 +824,57 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
                                 cells.append(f"{rate(mine, batch) / max(theirs):.1f}x")
                     tag = "" if ours == "warpdrr" else f" ({ours})"
                     lines.append(f"| {label}{tag} | {mode} | " + " | ".join(cells) + " |")
+    if device.type == "cuda":
+        lines += memory_section(args, results, names)
     return "\n".join(lines) + "\n"
+
+
+def memory_section(args, results, names) -> list[str]:
+    """The report's table of what a call needs (:func:`call_needs_mb`), and warpdrr's rows against the
+    lower of nanodrr's rows."""
+    configs = [(size, batch) for size in args.sizes for batch in args.batches]
+    header = "| {} | " + " | ".join(f"{s}x{s} B={b}" for s, b in configs) + " |"
+    rule = "|" + " --- |" * (1 + len(configs))
+
+    def needs(name, size, batch, mode):
+        m = results.get((name, size, batch, mode))
+        return None if m is None or m.error else m.extra.get("needs_mb")
+
+    def mb(value):
+        return "-" if value is None else f"{value:.2f}" if value < 10 else f"{value:.0f}"
+
+    lines = [
+        "", "### Memory a call needs, MB (forward / forward+backward)", "",
+        "A call's peak of allocated memory above what was allocated before it; for the rows that keep "
+        "graphs, plus the buffers they hold and their graphs' temporaries (`call_needs_mb`). Allocated "
+        "bytes, as torch counts them, for every row: the allocator's rounding of its segments (2 MB, or "
+        "20 MB for tensors of 1-10 MB) is in none of them. What the graph pools reserve, rounding "
+        "included, is in the renderer notes.", "",
+        header.format("renderer"), rule,
+    ]
+    for name in names:
+        cells = [" / ".join(mb(needs(name, s, b, mode)) for mode in ("fwd", "bwd")) for s, b in configs]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    nano = [n for n in names if n.startswith("nanodrr")]
+    ours = [n for n in names if n.startswith("warpdrr")]
+    if not (nano and ours):
+        return lines
+    lines += [
+        "", "warpdrr's memory divided by the lower of nanodrr's rows' (same config, forward / "
+        "forward+backward; at most 1: no more than nanodrr):", "",
+        header.format("renderer"), rule,
+    ]
+    for name in ours:
+        cells = []
+        for size, batch in configs:
+            pair = []
+            for mode in ("fwd", "bwd"):
+                mine = needs(name, size, batch, mode)
+                theirs = [v for v in (needs(n, size, batch, mode) for n in nano) if v is not None and v > 0]
+                pair.append("-" if mine is None or not theirs else f"{mine / min(theirs):.2f}")
+            cells.append(" / ".join(pair))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 # Reference limits of a GH100 chip (H100 SXM and H200 alike): its texture units filter about 500 G
@@ -1070,6 +1146,8 @@ def main(argv=None) -> None:
                     if renderer.keeps_graphs:
                         warm_up_held = functools.partial(held_memory, renderer, batch, device, mode)
                     m = measure(step_fn, device, args, warm_up_held)
+                    if device.type == "cuda":
+                        m.extra["needs_mb"] = call_needs_mb(renderer, batch, mode, m.peak_mb)
                     results[(name, size, batch, mode)] = m
                     print(
                         f"{name:22s} {size}x{size} B={batch:<4d} {mode}: "

@@ -3,7 +3,14 @@ the back-to-back timing, what the gradient-only row computes, and how held memor
 
 import torch
 
-from bench.drr_speed import L1_BANDWIDTH, TEXTURE_PEAK_SAMPLES, describe_held_memory, limits_summary
+from bench.drr_speed import (
+    L1_BANDWIDTH,
+    TEXTURE_PEAK_SAMPLES,
+    Renderer,
+    call_needs_mb,
+    describe_held_memory,
+    limits_summary,
+)
 
 
 def _row(renderer, mode, rate=1e7):
@@ -88,3 +95,19 @@ def test_held_memory_adds_a_batchs_parts_and_refuses_to_report_a_negative_size()
     assert describe_held_memory(held) == (
         "0.8 MB at B=1, not measured at B=16 (memory was released elsewhere while it was built)"
     )
+
+
+def test_a_call_needs_its_peak_plus_what_a_graph_row_holds_or_built():
+    plain = Renderer("peer", "", None, "")
+    assert call_needs_mb(plain, 1, "fwd", 3.0) == 3.0
+    graphed = Renderer("graphed", "", None, "", keeps_graphs=True)
+    # (batch, warm-up's mode) -> (peak while built, left allocated)
+    graphed.built_mb = {(1, "fwd"): (1.5, 0.5), (16, "fwd"): (2.0, 1.0)}
+    assert call_needs_mb(graphed, 1, "fwd", 0.25) == 1.5  # the build's peak: the graphs' temporaries
+    assert call_needs_mb(graphed, 16, "fwd", 1.5) == 2.5  # its buffers plus the call's own peak
+    graphed.built_mb[(1, "bwd")] = (0.75, 0.25)
+    assert call_needs_mb(graphed, 1, "bwd", 1.0) == 0.5 + 1.25  # the forward's buffers are needed too
+    assert call_needs_mb(graphed, 256, "fwd", 1.0) is None  # not built under measurement
+    graphed.built_mb[(16, "bwd")] = (0.5, -0.1)  # memory released elsewhere while it was built
+    assert call_needs_mb(graphed, 16, "bwd", 1.0) is None
+    assert call_needs_mb(graphed, 1, "fwd", None) is None
