@@ -12,6 +12,9 @@ What it measures, per renderer, detector size (square, pixels) and batch of pose
   so the counter sees it; the one exception is the ``warpdrr-texture`` rows' wp.Texture3D, a cached
   volume-sized copy (8 MB at 128^3 float32) that Warp allocates itself, part of the scene like the
   volume. On CPU: "n/a" (RSS cannot be reset per config).
+* what a call needs (CUDA, its own table): that peak, plus for the rows that keep CUDA graphs the
+  buffers they hold and their graphs' temporaries (:func:`call_needs_mb`), all in allocated bytes, so
+  that every row is counted alike; warpdrr's rows are divided by the lower of nanodrr's rows.
 
 The scene is the same for every renderer: a 128^3 float32 bone-masked pelvis volume (``warpdrr.pelvis_phantom``
 when the package has it, else the procedural stand-in :func:`synthetic_pelvis`), the paper's C-arm
@@ -957,10 +960,14 @@ def image_centroid(image: torch.Tensor) -> torch.Tensor:
     return torch.stack([(image.sum(2) * rows).sum(1) / mass, (image.sum(1) * cols).sum(1) / mass], -1)
 
 
-def agreement_check(volume, geometry, names, renderers, samples, poses) -> dict:
+def agreement_check(volume, geometry, names, samples, poses) -> dict:
     """Per renderer, a sentence comparing it with warpdrr (dense march) on the same rays:
     relative L2 image difference on the scene, centroid offset (pixels) of the marker's image at the same
-    poses, and the cosine between pose gradients of sum(w * I) at one random pose."""
+    poses, and the cosine between pose gradients of sum(w * I) at one random pose.
+
+    Each renderer is built for the check and dropped after it, not the timed one: a row that keeps
+    graphs would otherwise build some of them here (the gradient's batch of 1), and its warm-up at
+    that batch, which the held memory is measured around, would find them built or replace them."""
     device = volume.device
     poses = poses.to(device)
     marker = marker_volume(volume)
@@ -981,14 +988,15 @@ def agreement_check(volume, geometry, names, renderers, samples, poses) -> dict:
     grad_reference = pose_gradient(dense)
     for name in names:
         try:
+            checked = make_renderer(name, volume, geometry, samples, device)
             with torch.no_grad():
                 # A copy: a CUDA-graph renderer (torch.compile reduce-overhead) reuses its output memory
                 # on the next call, which here is the marker image's.
-                image = renderers[name](poses).float().clone()
+                image = checked(poses).float().clone()
                 on_marker = make_renderer(name, marker, geometry, samples, device)
                 offset = (image_centroid(on_marker(poses).float()) - marker_reference).norm(dim=-1)
             diff = (image - reference).flatten(1).norm(dim=1) / reference.flatten(1).norm(dim=1)
-            grad = pose_gradient(renderers[name])
+            grad = pose_gradient(checked)
             cosine = float(torch.nn.functional.cosine_similarity(grad, grad_reference, dim=0))
             # Rotations (deg) and translations (mm) have different units: compare them separately too.
             cos_r = float(torch.nn.functional.cosine_similarity(grad[:3], grad_reference[:3], dim=0))
@@ -1129,7 +1137,11 @@ def main(argv=None) -> None:
                 print(f"skip {name}: {why}", flush=True)
         if not args.no_check and size == args.sizes[0] and renderers:
             check_poses = torch.cat([torch.zeros(1, 6), pose_pool[:4]])
-            agreement.update(agreement_check(volume, geometry, list(renderers), renderers, args.samples, check_poses))
+            agreement.update(agreement_check(volume, geometry, list(renderers), args.samples, check_poses))
+            gc.collect()  # the check's renderers, and their graphs' pools, before the timed rows' warm-ups
+            synchronize(device)
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
         for batch in args.batches:
             pose = pose_pool[:batch].to(device)
             weights = torch.rand((batch, size, size), generator=weights_gen).to(device)
