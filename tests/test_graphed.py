@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import warpdrr as wd
+from bench.drr_speed import graph_pools
 from test_render import GEOMETRY, blob_volume, force_segments, random_poses, rough_volume
 
 
@@ -183,11 +184,6 @@ def test_cuda_calls_replay_graphs_on_the_current_stream():
     assert torch.equal(grad, expected_grad)
 
 
-def graph_pool_segments(pool) -> list:
-    """The CUDA caching allocator's segments in graph memory pool ``pool``."""
-    return [s for s in torch.cuda.memory_snapshot() if tuple(s["segment_pool_id"]) == tuple(pool)]
-
-
 @pytest.mark.cuda
 @pytest.mark.parametrize("split", [True, False])  # the split forward writes a buffer of segment sums too
 def test_cuda_renderer_graphs_allocate_nothing(split, monkeypatch):
@@ -201,8 +197,9 @@ def test_cuda_renderer_graphs_allocate_nothing(split, monkeypatch):
     image_and_grad(renderer, pose)
     step(pose)
     assert (renderer._march.segments > 1) == split
-    assert graph_pool_segments(renderer._forward_graph.pool()) == []
-    assert graph_pool_segments(step._graph.pool()) != []  # the loss's temporaries are the loss graph's
+    pools = graph_pools(torch.device("cuda"))  # the pools that hold allocator segments
+    assert tuple(renderer._forward_graph.pool()) not in pools
+    assert tuple(step._graph.pool()) in pools  # the loss's temporaries are the loss graph's
 
 
 # ------------------------------------------------------------------------------------ GraphedLoss
