@@ -74,6 +74,27 @@ def test_rays_split_into_segments_give_renders_image(device, sampler, skip, monk
     torch.testing.assert_close(wd.GraphedRenderer(volume, geometry, 3, **options)(pose), whole, rtol=1e-6, atol=1e-6)
 
 
+def test_renderer_keeps_one_image_of_buffer_and_the_segments_but_the_first(device, monkeypatch):
+    """The backward reads its incoming gradient from the buffer the forward wrote the image into (a
+    call returns a copy), and a split forward's first segment sums go there too: besides the pose
+    and adjoint buffers the renderer holds one image and (segments - 1) segment sums per ray, and
+    its images and gradients stay render()'s through alternating forwards and backwards."""
+    force_segments(monkeypatch, 3)
+    volume = blob_volume(device)
+    renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
+    image_floats = 2 * GEOMETRY.height * GEOMETRY.width
+    buffers = [v for v in vars(renderer).values() if isinstance(v, torch.Tensor)]
+    # The adjoint's partials are 12 floats per block of rays, and on the CPU a block is one ray.
+    large = sorted(v.numel() for v in buffers if v.numel() >= image_floats and v is not renderer._adjoint_partials)
+    assert large == sorted([image_floats, 2 * 2 * wd.kernels.pixel_threads(GEOMETRY.height, GEOMETRY.width)])
+    first, second = (random_poses(2, seed=seed, dtype=torch.float32, device=device) for seed in (60, 61))
+    for pose in (first, second, first):
+        image, grad = image_and_grad(renderer, pose)
+        expected_image, expected_grad = image_and_grad(lambda p: wd.render(volume, p, GEOMETRY), pose)
+        torch.testing.assert_close(image, expected_image, rtol=1e-6, atol=1e-6)
+        assert torch.equal(grad, expected_grad)
+
+
 def test_each_call_returns_its_own_image(device):
     # The graph writes into one buffer; a call's image must not change when a later call runs.
     volume = blob_volume(device)

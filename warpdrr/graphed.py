@@ -59,10 +59,11 @@ class GraphedRenderer:
     render does, before the call returns.
 
     On CUDA the ray march and the pose adjoint are CUDA graphs captured at construction (a few
-    milliseconds) over buffers the renderer keeps for its lifetime: pose, image, incoming gradient and
-    pose gradient, about 2 x B x H x W floats; at small batches the split forward's segment sums, one
-    float per ray and segment; and the pose adjoint's block sums, 12 floats per 256 rays. The graphs
-    allocate nothing themselves, so their private memory pools stay empty. Calls replay them on
+    milliseconds) over buffers the renderer keeps for its lifetime: pose, pose gradient, and one
+    B x H x W float buffer for the image and then the incoming gradient (a call returns a copy of the
+    image); at small batches the split forward's segment sums, one float per ray and segment but the
+    first (which the image buffer holds); and the pose adjoint's block sums, 12 floats per 256 rays.
+    The graphs allocate nothing themselves, so their private memory pools stay empty. Calls replay them on
     torch's current stream: calls from other streams need the usual stream synchronisation, and
     one renderer serves one thread at a time. On the CPU there are no graphs: the same launches run
     from the same buffers.
@@ -99,8 +100,9 @@ class GraphedRenderer:
         occupancy, padded = _volume_buffers(volume, cell, skip)
         image_shape = (batch_size, geometry.height, geometry.width)
         self._pose = torch.zeros((batch_size, 6), dtype=torch.float32, device=device)
+        # The forward graph writes the image here and a call returns a copy, so the backward graph
+        # reads its incoming gradient from the same buffer: one image of memory fewer.
         self._image = torch.zeros(image_shape, dtype=torch.float32, device=device)
-        self._grad_image = torch.zeros(image_shape, dtype=torch.float32, device=device)
         # The buffers the launches read, held for as long as the graphs may replay them.
         self._held = (values, padded, occupancy)
         # Which call's pose the pose buffer holds (see _pose_gradient).
@@ -138,13 +140,13 @@ class GraphedRenderer:
             self._march = march_on_current_stream()
             make_scratch(self._march)
             self._march_image()
-            self._march_pose_gradient(self._grad_image)
+            self._march_pose_gradient(self._image)
             self._forward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._forward_graph, stream=side):
                 self._march_image()
             self._backward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._backward_graph, stream=side, pool=self._forward_graph.pool()):
-                self._march_pose_gradient(self._grad_image)
+                self._march_pose_gradient(self._image)
         torch.cuda.current_stream(device).wait_stream(side)
 
     def __call__(self, pose: torch.Tensor) -> torch.Tensor:
@@ -206,9 +208,9 @@ class GraphedRenderer:
         if self._pose_of_call != call:  # a later call overwrote the pose buffer
             self._pose.copy_(pose.detach())
             self._pose_of_call = call
-        self._grad_image.copy_(grad_image)
+        self._image.copy_(grad_image)
         if self._backward_graph is None:
-            self._march_pose_gradient(self._grad_image)
+            self._march_pose_gradient(self._image)
         else:
             self._backward_graph.replay()
         return self._grad_pose.clone()

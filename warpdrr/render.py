@@ -253,21 +253,21 @@ class _RayMarch:
                 volume_args + self.ray_args + [a(out)],
             )
             return
-        height, width = out.shape[1], out.shape[2]
         if segment_sums is None:
             segment_sums = torch.empty(self.segment_sums_shape, dtype=torch.float32, device=out.device)
-        sums_d = a(segment_sums)
+        sums_d, out_d = a(segment_sums), a(out)
         launcher.launch(
             kernels.forward_segments_kernel(self.sampler, self.skip_empty),
             (self.batch, self.segments, self.threads),
-            volume_args + self.ray_args + [height, width, sums_d],
+            volume_args + self.ray_args + [sums_d, out_d],
         )
-        launcher.launch(kernels.sum_segments, (self.batch, self.threads), [sums_d, self.ray_args[-1], a(out)])
+        launcher.launch(kernels.sum_segments, (self.batch, self.threads), [sums_d, self.ray_args[-1], out_d])
 
     @property
     def segment_sums_shape(self) -> tuple:
-        """Shape of a split forward's float32 buffer of segment sums."""
-        return (self.batch, self.segments, self.threads)
+        """Shape of a split forward's float32 buffer of segment sums: every segment but the first,
+        whose sums the image buffer holds until they are added up."""
+        return (self.batch, self.segments - 1, self.threads)
 
     @property
     def _adjoint_block(self) -> int:

@@ -39,8 +39,9 @@ render of 128 x 128 rays fills 64 blocks of 256 threads, on 132 SMs) and takes a
 rays. So a ray can also be marched in segments of ``SEGMENT`` samples counted from its first sample,
 a thread per (ray, segment):
 
-* the forward: a thread per segment writes its segment's sum and ``sum_segments`` adds them in
-  order (``drr_forward_segments``). The split costs a second launch and a buffer, so only CUDA-graph
+* the forward: a thread per segment writes its segment's sum (the first into the image, the others
+  into a buffer) and ``sum_segments`` adds them in order (``drr_forward_segments``). The split costs
+  a second launch and a buffer, so only CUDA-graph
   replays (``warpdrr.GraphedRenderer``), where those cost the host nothing, use it. Its pixels add
   the same samples as ``drr_forward`` in another order: equal to float rounding (about 1e-7
   relative), not bit for bit. (Summing segment by segment in ``drr_forward`` too would make them
@@ -439,13 +440,15 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
         sdd: float,
         pixel_size: float,
         step: float,
-        height: int,
-        width: int,
         segment_sums: wp.array3d(dtype=wp.float32),
+        image: wp.array3d(dtype=wp.float32),
     ):
-        """One thread per (ray, segment): segment_sums[b, s, p] is segment s's sum for the ray of
-        thread p of pose b (0 past the ray's last segment); ``sum_segments`` adds them up."""
+        """One thread per (ray, segment) of ``segment_sums.shape[1] + 1`` segments: segment 0's sum for
+        the ray of thread p of pose b goes to its pixel of ``image`` and segment s's to
+        segment_sums[b, s - 1, p] (0 past the ray's last segment); ``sum_segments`` adds them up. The
+        image holds the first segment so that the buffer needs one segment fewer."""
         b, s, p = wp.tid()
+        height, width = image.shape[1], image.shape[2]
         i, j = tiled_pixel(p, height, width)
         if i >= height or j >= width:
             return
@@ -458,24 +461,27 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
         # The launch has a segment for every sample a ray through the volume's box can have
         # (segments_per_ray), so this never applies; if it did, the last segment keeps the rest of
         # the ray rather than losing it.
-        if s == segment_sums.shape[1] - 1:
+        if s == segment_sums.shape[1]:
             k_stop = k_end
         total = float(0.0)
         if k_start < k_stop:
             total = wp.static(segment_sum)(padded, texture, occupancy, cell, u0, du, k_start, k_stop, step)
-        segment_sums[b, s, p] = total
+        if s == 0:
+            image[b, i, j] = total
+        else:
+            segment_sums[b, s - 1, p] = total
 
     return drr_forward_segments
 
 
 @wp.kernel
 def sum_segments(segment_sums: wp.array3d(dtype=wp.float32), step: float, image: wp.array3d(dtype=wp.float32)):
-    """image[b] from ``drr_forward_segments``' sums, added in segment order."""
+    """image[b] from ``drr_forward_segments``' sums, added in segment order, the first from the image."""
     b, p = wp.tid()
     i, j = tiled_pixel(p, image.shape[1], image.shape[2])
     if i >= image.shape[1] or j >= image.shape[2]:
         return
-    total = float(0.0)
+    total = image[b, i, j]
     for s in range(segment_sums.shape[1]):
         total += segment_sums[b, s, p]
     image[b, i, j] = total * step
