@@ -233,48 +233,54 @@ def matched_step(volume: Volume, pose: torch.Tensor, geometry: Geometry, samples
 
 
 def skip_statistics(volume: Volume, pose: torch.Tensor, geometry: Geometry, cell: int) -> dict:
-    """What empty-space skipping saves on these rays, simulated in torch with the kernels' rules.
+    """What empty-space skipping saves on these rays, simulated in torch (float64) with the kernels'
+    rules (``kernels.raymarch.cell_segment``): a probe at each cell a ray enters; an occupied cell's
+    samples are evaluated, an empty cell's probe leaps to the exit of the cube of empty cells around
+    it that ``Volume.empty_space`` vouches for.
 
     Returns the mean dense samples per hit ray, the mean samples warpdrr evaluates in occupied cells,
-    and the mean numbers of empty and of occupied cells it enters (one occupancy probe each), per hit
-    ray.
+    and the mean numbers of probes of empty and of occupied cells, per hit ray.
     """
     dense = warp_samples_per_ray(volume, pose, geometry)
     near, far = support_chords(volume, pose, geometry)
     hit = far > near
     occupancy = volume.occupancy(cell).cpu()
+    distance = volume.empty_space(cell).cpu().long().reshape(-1)
     rotations, translations = pose_to_rt(pose.detach().cpu().to(torch.float64))
     grid = torch.tensor(volume.shape[::-1], dtype=torch.float64)
     spacing = torch.tensor(volume.spacing[::-1], dtype=torch.float64)
     centre = (grid - 1) / 2
     directions = ray_directions(geometry, torch.float64).reshape(-1, 3)
     source = torch.tensor([0.0, 0.0, -geometry.sid], dtype=torch.float64)
+    cells_xyz = torch.tensor(occupancy.shape[::-1])
+    step = geometry.step
     evaluated, probes, occupied_probes = [], [], []
-    n = int(dense.max())
     for b in range(pose.shape[0]):
         u0 = rotations[b].T @ (source - translations[b]) / spacing + centre
         du = directions @ rotations[b] / spacing
-        first = torch.ceil(near[b].reshape(-1) / geometry.step - 0.5)
-        k = first[:, None] + torch.arange(n, dtype=torch.float64)
-        valid = torch.arange(n)[None] < dense[b].reshape(-1, 1)
-        u = u0 + ((k + 0.5) * geometry.step)[..., None] * du[:, None]
-        cells = torch.floor((u + 1) / cell).long()
-        for a, size in enumerate(occupancy.shape[::-1]):
-            cells[..., a] = cells[..., a].clamp(0, size - 1)
-        flat = (cells[..., 2] * occupancy.shape[1] + cells[..., 1]) * occupancy.shape[2] + cells[..., 0]
-        occupied = occupancy.reshape(-1)[flat].bool() & valid
-        empty = ~occupancy.reshape(-1)[flat].bool() & valid
-        # One probe per run of consecutive samples in the same cell: the kernel jumps to an empty
-        # cell's exit and marches an occupied cell's samples without probing again.
-        new_cell = torch.ones_like(empty)
-        new_cell[:, 1:] = flat[:, 1:] != flat[:, :-1]
-        evaluated.append(occupied.sum(1).double())
-        probes.append((empty & new_cell).sum(1).double())
-        occupied_probes.append((occupied & new_cell).sum(1).double())
+        k = torch.ceil(near[b].reshape(-1) / step - 0.5)
+        k_end = k + dense[b].reshape(-1).to(torch.float64)
+        counts = [torch.zeros_like(k) for _ in range(3)]  # evaluated, empty probes, occupied probes
+        active = k < k_end
+        while bool(active.any()):
+            u = u0 + ((k + 0.5) * step)[:, None] * du
+            c = torch.floor((u + 1) / cell)
+            index = torch.minimum(c.clamp_min(0).long(), cells_xyz - 1)
+            d = distance[(index[:, 2] * occupancy.shape[1] + index[:, 1]) * occupancy.shape[2] + index[:, 0]]
+            reach = (d.clamp_min(1) - 1).to(torch.float64)[:, None]
+            bound = torch.where(du > 0, (c + 1 + reach) * cell - 1, (c - reach) * cell - 1)
+            s_exit = torch.where(du.abs() > 1e-12, (bound - u0) / du, torch.inf).min(1).values
+            k_next = torch.maximum(k + 1, torch.minimum(torch.ceil(s_exit / step - 0.5), k_end))
+            occupied = active & (d == 0)
+            counts[0] += torch.where(occupied, k_next - k, 0)
+            counts[1] += (active & (d > 0)).double()
+            counts[2] += occupied.double()
+            k = torch.where(active, k_next, k)
+            active = k < k_end
+        for total, count in zip((evaluated, probes, occupied_probes), counts):
+            total.append(count)
     hit_flat = hit.reshape(pose.shape[0], -1)
-    evaluated = torch.stack(evaluated)[hit_flat]
-    probes = torch.stack(probes)[hit_flat]
-    occupied_probes = torch.stack(occupied_probes)[hit_flat]
+    evaluated, probes, occupied_probes = (torch.stack(t)[hit_flat] for t in (evaluated, probes, occupied_probes))
     return {
         "dense_samples_per_ray": float(dense[hit].double().mean()),
         "evaluated_samples_per_ray": float(evaluated.mean()),
@@ -771,7 +777,7 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
             f"{100 * st['occupied_cells_fraction']:.0f} % occupied) it evaluates "
             f"{st['evaluated_samples_per_ray']:.1f} of them with {st['empty_cell_probes_per_ray']:.1f} "
             f"empty-cell and {st['occupied_cell_probes_per_ray']:.1f} occupied-cell probes per ray "
-            "(one per cell entered)."
+            "(one per occupied cell entered; an empty cell's probe leaps over the empty cells around it)."
         )
     lines += ["", "Renderers:", ""]
     for name, note in notes.items():

@@ -44,6 +44,8 @@ FORWARD_VARIANTS = {
     "shipped": {},
     "grid-stride loop": {"grid_stride": True},
     "cap 56 registers": {"cuda_max_registers": 56},
+    "cap 48 registers": {"cuda_max_registers": 48},
+    "cap 40 registers": {"cuda_max_registers": 40},
 }
 ADJOINT_VARIANTS = {
     "shipped": {},

@@ -1,6 +1,7 @@
 import math
 
 import pytest
+import numpy as np
 import torch
 
 import warpdrr as wd
@@ -105,6 +106,22 @@ def test_volume_validation():
         wd.Volume(torch.zeros(2, 2, 2), (1, 0, 1))
     v = wd.Volume(torch.zeros(3, 4, 5).numpy(), (1.0, 2.0, 3.0))
     assert v.shape == (3, 4, 5) and v.extent == (3.0, 8.0, 15.0)
+
+
+@pytest.mark.parametrize("cell", [1, 2, 4])
+def test_empty_space_is_the_chessboard_distance_to_occupied_cells(cell):
+    from scipy import ndimage
+
+    values = torch.zeros(30, 20, 26)
+    values[2, 3, 4] = 1.0
+    values[25, 15, 20] = 2.0
+    volume = wd.Volume(values, (1, 1, 1))
+    occupied = volume.occupancy(cell).numpy().astype(bool)
+    expected = ndimage.distance_transform_cdt(~occupied, metric="chessboard").clip(max=255)
+    distance = volume.empty_space(cell)
+    assert distance.dtype == torch.uint8 and distance.shape == occupied.shape
+    assert distance.max() >= 4  # far enough apart for leaps over several cells
+    assert np.array_equal(distance.numpy(), expected)
 
 
 def test_occupancy_marks_cells_that_touch_non_zero_voxels():

@@ -378,7 +378,7 @@ def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
     volume = blob_volume(device)
     poses = random_poses(3, seed=17, dtype=torch.float32, device=device)
     padded = volume._padded_values(wd.kernels.VOLUME_PAD)
-    occupancy = volume.occupancy(8)
+    occupancy = volume.empty_space(8)
     for column in range(6):
         broken = poses.clone()
         broken[1, column] = bad
@@ -523,6 +523,36 @@ def test_skipping_matches_dense_march_for_any_cell(device, sampler):
 
     dense_image, dense_grad = run(skip_empty=False)
     for cell in (1, 3, 8, 64):
+        image, grad = run(skip_empty=True, cell=cell)
+        if device == "cpu":
+            assert torch.equal(image, dense_image), cell
+            assert torch.equal(grad, dense_grad), cell
+        else:
+            torch.testing.assert_close(image, dense_image, rtol=1e-6, atol=1e-6)
+            torch.testing.assert_close(grad, dense_grad, rtol=1e-5, atol=1e-6)
+
+
+def test_leaps_over_empty_cells_keep_the_dense_march(device):
+    """A probe in an empty cell far from anything occupied leaps over the cube of empty cells around
+    it (Volume.empty_space): with small bodies scattered in air, at oblique poses, the image and the
+    pose gradient are still the dense march's, bit for bit on CPU."""
+    values = torch.zeros(28, 24, 30)
+    g = torch.Generator().manual_seed(4)
+    for z, y, x in ((3, 4, 5), (20, 6, 24), (12, 18, 10), (24, 20, 4)):
+        values[z : z + 2, y : y + 3, x : x + 2] = 0.05 + 0.1 * torch.rand((2, 3, 2), generator=g)
+    volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
+    assert volume.empty_space(1).max() >= 5
+    pose = random_poses(3, seed=19, dtype=torch.float32, device=device).requires_grad_(True)
+    weights = torch.randn(3, GEOMETRY.height, GEOMETRY.width, device=device)
+
+    def run(**options):
+        image = wd.render(volume, pose, GEOMETRY, **options)
+        (grad,) = torch.autograd.grad((image * weights).sum(), pose)
+        return image, grad
+
+    dense_image, dense_grad = run(skip_empty=False)
+    assert dense_image.max() > 0.1
+    for cell in (1, 2, 3):
         image, grad = run(skip_empty=True, cell=cell)
         if device == "cpu":
             assert torch.equal(image, dense_image), cell

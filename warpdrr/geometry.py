@@ -184,8 +184,34 @@ class Volume:
             padded = torch.nn.functional.pad(nonzero, pads)
             occ = torch.nn.functional.max_pool3d(padded, kernel_size=cell + 1, stride=cell)[0, 0]
             occ = occ.to(torch.uint8).contiguous()
-        self._occupancy_cache = {key: occ}
+        self._occupancy_cache = {key: occ}  # drops the maps of older values
         return occ
+
+    def empty_space(self, cell: int) -> torch.Tensor:
+        """What empty-space skipping reads: uint8 (nz, ny, nx) over the cells of :meth:`occupancy`,
+        0 for an occupied cell, else the Chebyshev distance in cells to the nearest occupied one
+        (255 at most). A value d > 0 says every cell within d - 1 cells of this one, on every axis, is
+        empty too, so a ray can leap to the exit of that (2d - 1)-cell cube with one probe instead of
+        probing each cell of it. Cached with the occupancy until ``values`` changes.
+        """
+        key = ("empty_space", cell, self.values._version, self.values.data_ptr())
+        cached = self._occupancy_cache.get(key)
+        if cached is not None:
+            return cached
+        occupied = self.occupancy(cell).bool()
+        with torch.no_grad():
+            far = torch.tensor(255, dtype=torch.uint8, device=occupied.device)
+            distance = torch.where(occupied, torch.zeros_like(far), far)
+            # After d dilations by a 3 x 3 x 3 max-pool, reached holds the cells within d of an
+            # occupied one; those first reached at step d are at distance d. No early exit: testing
+            # for one would synchronise with the host (the map is made once per cell size).
+            reached = occupied.to(torch.float32)[None, None]
+            for d in range(1, min(max(occupied.shape), 255)):
+                reached = torch.nn.functional.max_pool3d(reached, kernel_size=3, stride=1, padding=1)
+                distance = torch.where((reached[0, 0] > 0) & (distance == far), torch.full_like(far, d), distance)
+            distance = distance.contiguous()
+        self._occupancy_cache[key] = distance
+        return distance
 
     def _padded_values(self, margin: int) -> torch.Tensor:
         """The values with ``margin`` zero voxels on every side, float32 contiguous, detached: what

@@ -97,20 +97,20 @@ class GraphedRenderer:
         # The values' tensor, version counter and address, as Volume's own caches key them.
         self._values_state = (volume.values, volume.values._version, volume.values.data_ptr())
         skip = bool(skip_empty)
-        occupancy, padded = _volume_buffers(volume, cell, skip)
+        empty_space, padded = _volume_buffers(volume, cell, skip)
         image_shape = (batch_size, geometry.height, geometry.width)
         self._pose = torch.zeros((batch_size, 6), dtype=torch.float32, device=device)
         # The forward graph writes the image here and a call returns a copy, so the backward graph
         # reads its incoming gradient from the same buffer: one image of memory fewer.
         self._image = torch.zeros(image_shape, dtype=torch.float32, device=device)
         # The buffers the launches read, held for as long as the graphs may replay them.
-        self._held = (values, padded, occupancy)
+        self._held = (values, padded, empty_space)
         # Which call's pose the pose buffer holds (see _pose_gradient).
         self._calls = itertools.count(1)
         self._pose_of_call = 0
 
         def march_on_current_stream():
-            return _RayMarch(_Launcher(device), values, padded, occupancy, volume.spacing, self._pose, geometry,
+            return _RayMarch(_Launcher(device), values, padded, empty_space, volume.spacing, self._pose, geometry,
                              cell, skip, sampler)
 
         def make_scratch(march):

@@ -221,7 +221,7 @@ class _RayMarch:
     CUDA graphs. Holds the texture (``sampler="texture"``) while its launches may still read it.
     """
 
-    def __init__(self, launcher, values, padded, occupancy, spacing, poses, geometry, cell, skip_empty, sampler):
+    def __init__(self, launcher, values, padded, empty_space, spacing, poses, geometry, cell, skip_empty, sampler):
         a = launcher.array
         self.launcher = launcher
         self.batch = poses.shape[0]
@@ -232,7 +232,7 @@ class _RayMarch:
         self.skip_empty = skip_empty
         self.sampler = sampler
         self.poses = a(poses)
-        self.padded, self.occupancy = a(padded), a(occupancy)
+        self.padded, self.empty_space = a(padded), a(empty_space)
         self.texture, self.texture_d = _texture(values if sampler == "texture" else None, padded, launcher.wp_device)
         self.ray_args = _ray_args((spacing[2], spacing[1], spacing[0]), self.poses, geometry)
 
@@ -245,7 +245,7 @@ class _RayMarch:
         replays. ``segment_sums`` is that buffer (``segment_sums_shape``), made here if not given.
         """
         launcher, a = self.launcher, self.launcher.array
-        volume_args = [self.padded, self.texture_d, self.occupancy, self.cell]
+        volume_args = [self.padded, self.texture_d, self.empty_space, self.cell]
         if not (split and self.segments > 1):
             launcher.launch(
                 kernels.forward_kernel(self.sampler, self.skip_empty),
@@ -306,7 +306,7 @@ class _RayMarch:
         launcher.launch(
             kernels.pose_adjoint_kernel(self.skip_empty),
             (self.batch, partials.shape[1]),
-            [self.padded, self.occupancy, self.cell] + self.ray_args + [a(grad_image), partials_d],
+            [self.padded, self.empty_space, self.cell] + self.ray_args + [a(grad_image), partials_d],
             block_dim=block,
         )
         launcher.launch(kernels.pose_gradient, (self.batch,), [self.poses, partials_d, a(grad_pose)], block_dim=block)
@@ -336,17 +336,17 @@ class _WarpDRR(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, values, padded, pose, occupancy, spacing, geometry, cell, skip_empty, sampler, finite_test):
+    def forward(ctx, values, padded, pose, empty_space, spacing, geometry, cell, skip_empty, sampler, finite_test):
         values_c = values.detach().contiguous()
         pose32 = pose.detach().to(torch.float32).contiguous()
         shape = (pose32.shape[0], geometry.height, geometry.width)
         image = torch.empty(shape, dtype=torch.float32, device=values.device)
         march = _RayMarch(
-            _Launcher(values.device), values_c, padded, occupancy, spacing, pose32, geometry, cell, skip_empty, sampler
+            _Launcher(values.device), values_c, padded, empty_space, spacing, pose32, geometry, cell, skip_empty, sampler
         )
         finite_test.queue(march.launcher, march.batch, march.poses)
         march.image(image)
-        ctx.save_for_backward(values_c, padded, pose32, occupancy)
+        ctx.save_for_backward(values_c, padded, pose32, empty_space)
         # The march (its launcher and the descriptors of the saved tensors, valid while ctx holds
         # them) is kept for the backward: on CUDA autograd runs it on its device thread, where the
         # same Python took 3x as long as on the calling thread (bench/results/drr_speed.md). The
@@ -358,7 +358,7 @@ class _WarpDRR(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_image):
-        values_c, padded, pose32, occupancy = ctx.saved_tensors  # also autograd's in-place check
+        values_c, padded, pose32, empty_space = ctx.saved_tensors  # also autograd's in-place check
         # Contiguous float32 (an incoming gradient may be expanded or of the pose's dtype); only read.
         grad_image = grad_image.to(torch.float32).contiguous()
         grad_values = grad_pose = None
@@ -393,13 +393,14 @@ def _check_march_options(sampler: str, cell: int) -> None:
 
 
 def _volume_buffers(volume: Volume, cell: int, skip: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """What the ray march reads of ``volume``: its occupancy map (a one-cell placeholder when not
-    skipping) and its zero-padded values, both cached by the Volume until its values change."""
+    """What the ray march reads of ``volume``: its empty-space map (``Volume.empty_space``; a one-cell
+    placeholder, never read, when not skipping) and its zero-padded values, both cached by the Volume
+    until its values change."""
     if skip:
-        occupancy = volume.occupancy(cell)
+        empty_space = volume.empty_space(cell)
     else:
-        occupancy = torch.ones((1, 1, 1), dtype=torch.uint8, device=volume.device)
-    return occupancy, volume._padded_values(kernels.VOLUME_PAD)
+        empty_space = torch.zeros((1, 1, 1), dtype=torch.uint8, device=volume.device)
+    return empty_space, volume._padded_values(kernels.VOLUME_PAD)
 
 
 class _FiniteTest:
@@ -479,9 +480,9 @@ def render(
             ``pose`` picks the device ("cpu" or "cuda"); the volume must already be there.
         geometry: the C-arm (see :class:`warpdrr.Geometry`).
         backend: ``"warp"`` (fast kernels) or ``"torch"`` (reference, twice differentiable).
-        skip_empty: skip occupancy cells whose voxels are all zero (exact; warp backend only, and
+        skip_empty: skip cells whose voxels are all zero (exact; warp backend only, and
             only when the volume's values do not require grad).
-        cell: occupancy cell size in voxels.
+        cell: empty-space cell size in voxels.
         sampler: ``"exact"`` (trilinear from 8 loads, the function the gradients differentiate) or
             ``"texture"`` (forward reads a wp.Texture3D: hardware filtering on CUDA, faster, images
             within ~1e-3 relative of exact because the hardware keeps 8 fractional weight bits;
@@ -506,10 +507,10 @@ def render(
     _check_inputs(volume, pose, geometry, finite=False)  # the kernels test the values (_FiniteTest)
     _check_march_options(sampler, cell)
     skip = bool(skip_empty) and not volume.values.requires_grad
-    occupancy, padded = _volume_buffers(volume, cell, skip)
+    empty_space, padded = _volume_buffers(volume, cell, skip)
     finite_test = _finite_test(pose.device)
     image = _WarpDRR.apply(
-        volume.values, padded, pose, occupancy, volume.spacing, geometry, cell, skip, sampler, finite_test
+        volume.values, padded, pose, empty_space, volume.spacing, geometry, cell, skip, sampler, finite_test
     )
     # The kernels may already have run on a bad pose: a non-finite ray has no samples (see
     # kernels.raymarch.ray_samples), and the image is dropped here.

@@ -27,9 +27,11 @@ scatters with atomics. The forward kernel can read the volume through a wp.Textu
 bits of the interpolation weights, so images differ from the exact interpolant by ~1e-3 relative;
 on CPU Warp filters in software, exactly).
 
-Empty-space skipping (an occupancy grid of cells of C voxels) marches the ray cell by cell: one
-occupancy probe where the ray enters a cell, then either a jump to the cell's exit (empty) or a dense
-loop over the samples inside it with no further probes (occupied). It is exact for the image and the
+Empty-space skipping (a grid of cells of C voxels, ``Volume.empty_space``) marches the ray cell by
+cell: one probe where the ray enters a cell, then either a dense loop over the samples inside it
+with no further probes (occupied), or a leap past every empty cell the map vouches for: an empty
+cell at Chebyshev distance d from the nearest occupied one is the centre of a cube of 2d - 1 empty
+cells, and the ray jumps to that cube's exit (d = 1: the cell's own exit). It is exact for the image and the
 pose gradient, because a sample in an empty cell has all 8 trilinear neighbours zero (value and
 gradient exactly 0), and the non-zero samples are evaluated and summed in the dense march's order
 (on CPU the two give bit-identical images and pose gradients; tests/test_render.py).
@@ -236,7 +238,7 @@ def sample_point(u0: wp.vec3, du: wp.vec3, k: int, step: float):
 
 @wp.func
 def cell_segment(
-    occupancy: wp.array3d(dtype=wp.uint8),
+    empty_space: wp.array3d(dtype=wp.uint8),
     u0: wp.vec3,
     du: wp.vec3,
     k: int,
@@ -244,28 +246,32 @@ def cell_segment(
     cell: float,
     step: float,
 ):
-    """Probe the occupancy cell that holds sample k; return (occupied, k_next).
+    """Probe the empty-space map at the cell that holds sample k; return (occupied, k_next).
 
-    Samples k .. k_next - 1 lie in that cell (k_next is the first sample past the cell's exit, at
-    least k + 1, at most k_end).
+    An occupied cell (map value 0) spans samples k .. k_next - 1. An empty cell at Chebyshev distance
+    d from the nearest occupied one sits in a cube of 2d - 1 empty cells, and k_next is the first
+    sample past that cube's exit: one probe leaps over up to d - 1 more cells. k_next is at least
+    k + 1 and at most k_end.
     """
     u = sample_point(u0, du, k, step)
     cx = wp.floor((u[0] + 1.0) / cell)
     cy = wp.floor((u[1] + 1.0) / cell)
     cz = wp.floor((u[2] + 1.0) / cell)
+    ix = wp.clamp(int(cx), 0, empty_space.shape[2] - 1)
+    iy = wp.clamp(int(cy), 0, empty_space.shape[1] - 1)
+    iz = wp.clamp(int(cz), 0, empty_space.shape[0] - 1)
+    distance = int(empty_space[iz, iy, ix])
+    reach = float(wp.max(distance, 1) - 1)  # cells of the cube on each side of this one
     c = wp.vec3(cx, cy, cz)
     s_exit = float(1.0e30)
     for a in range(3):
         if du[a] > 1.0e-12:
-            s_exit = wp.min(s_exit, ((c[a] + 1.0) * cell - 1.0 - u0[a]) / du[a])
+            s_exit = wp.min(s_exit, ((c[a] + 1.0 + reach) * cell - 1.0 - u0[a]) / du[a])
         elif du[a] < -1.0e-12:
-            s_exit = wp.min(s_exit, (c[a] * cell - 1.0 - u0[a]) / du[a])
+            s_exit = wp.min(s_exit, ((c[a] - reach) * cell - 1.0 - u0[a]) / du[a])
     # Bound in float first: a nearly axis-parallel ray has an exit far beyond int range on that axis.
     k_next = wp.max(k + 1, int(wp.min(wp.ceil(s_exit / step - 0.5), float(k_end))))
-    ix = wp.clamp(int(cx), 0, occupancy.shape[2] - 1)
-    iy = wp.clamp(int(cy), 0, occupancy.shape[1] - 1)
-    iz = wp.clamp(int(cz), 0, occupancy.shape[0] - 1)
-    return occupancy[iz, iy, ix] != wp.uint8(0), k_next
+    return distance == 0, k_next
 
 
 @wp.func
@@ -364,7 +370,7 @@ def _make_segment_sum(sampler: str, skip: bool):
     def segment_sum(
         padded: wp.array3d(dtype=wp.float32),
         texture: wp.Texture3D,
-        occupancy: wp.array3d(dtype=wp.uint8),
+        empty_space: wp.array3d(dtype=wp.uint8),
         cell: float,
         u0: wp.vec3,
         du: wp.vec3,
@@ -375,7 +381,7 @@ def _make_segment_sum(sampler: str, skip: bool):
         total = float(0.0)
         if wp.static(skip):
             while k < k_stop:
-                occupied, k_next = cell_segment(occupancy, u0, du, k, k_stop, cell, step)
+                occupied, k_next = cell_segment(empty_space, u0, du, k, k_stop, cell, step)
                 if occupied:
                     while k < k_next:
                         total += wp.static(value_at)(padded, texture, sample_point(u0, du, k, step))
@@ -398,7 +404,7 @@ def _make_forward(sampler: str, skip: bool, **options):
     def drr_forward(
         padded: wp.array3d(dtype=wp.float32),
         texture: wp.Texture3D,
-        occupancy: wp.array3d(dtype=wp.uint8),
+        empty_space: wp.array3d(dtype=wp.uint8),
         cell: float,
         spacing: wp.vec3,
         poses: wp.array2d(dtype=wp.float32),
@@ -419,7 +425,7 @@ def _make_forward(sampler: str, skip: bool, **options):
         direction, u0, du, k, k_end = ray_samples(
             i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
         )
-        image[b, i, j] = wp.static(segment_sum)(padded, texture, occupancy, cell, u0, du, k, k_end, step) * step
+        image[b, i, j] = wp.static(segment_sum)(padded, texture, empty_space, cell, u0, du, k, k_end, step) * step
 
     return drr_forward
 
@@ -432,7 +438,7 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
     def drr_forward_segments(
         padded: wp.array3d(dtype=wp.float32),
         texture: wp.Texture3D,
-        occupancy: wp.array3d(dtype=wp.uint8),
+        empty_space: wp.array3d(dtype=wp.uint8),
         cell: float,
         spacing: wp.vec3,
         poses: wp.array2d(dtype=wp.float32),
@@ -465,7 +471,7 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
             k_stop = k_end
         total = float(0.0)
         if k_start < k_stop:
-            total = wp.static(segment_sum)(padded, texture, occupancy, cell, u0, du, k_start, k_stop, step)
+            total = wp.static(segment_sum)(padded, texture, empty_space, cell, u0, du, k_start, k_stop, step)
         if s == 0:
             image[b, i, j] = total
         else:
@@ -493,7 +499,7 @@ def _make_pose_adjoint(skip: bool, **options):
     @wp.kernel(name=name, enable_backward=False, **{**POSE_ADJOINT_OPTIONS, **options})
     def drr_pose_adjoint(
         padded: wp.array3d(dtype=wp.float32),
-        occupancy: wp.array3d(dtype=wp.uint8),
+        empty_space: wp.array3d(dtype=wp.uint8),
         cell: float,
         spacing: wp.vec3,
         poses: wp.array2d(dtype=wp.float32),
@@ -542,7 +548,7 @@ def _make_pose_adjoint(skip: bool, **options):
                 h_sum = wp.vec3()
                 if wp.static(skip):
                     while k < k_stop:
-                        occupied, k_next = cell_segment(occupancy, u0, du, k, k_stop, cell, step)
+                        occupied, k_next = cell_segment(empty_space, u0, du, k, k_stop, cell, step)
                         if occupied:
                             while k < k_next:
                                 g = trilinear_gradient(padded, sample_point(u0, du, k, step))
