@@ -200,15 +200,15 @@ class Volume:
             return cached
         occupied = self.occupancy(cell).bool()
         with torch.no_grad():
-            far = torch.tensor(255, dtype=torch.uint8, device=occupied.device)
-            distance = torch.where(occupied, torch.zeros_like(far), far)
+            distance = torch.full(occupied.shape, 255, dtype=torch.uint8, device=occupied.device)
+            distance = distance.masked_fill(occupied, 0)
             # After d dilations by a 3 x 3 x 3 max-pool, reached holds the cells within d of an
             # occupied one; those first reached at step d are at distance d. No early exit: testing
             # for one would synchronise with the host (the map is made once per cell size).
             reached = occupied.to(torch.float32)[None, None]
             for d in range(1, min(max(occupied.shape), 255)):
                 reached = torch.nn.functional.max_pool3d(reached, kernel_size=3, stride=1, padding=1)
-                distance = torch.where((reached[0, 0] > 0) & (distance == far), torch.full_like(far, d), distance)
+                distance = distance.masked_fill((reached[0, 0] > 0) & (distance == 255), d)
             distance = distance.contiguous()
         self._occupancy_cache[key] = distance
         return distance
