@@ -508,13 +508,11 @@ def test_padded_volume_follows_in_place_changes(device):
     )
 
 
-@pytest.mark.parametrize("sampler", ["exact", "texture"])
-def test_skipping_matches_dense_march_for_any_cell(device, sampler):
-    """Cell-by-cell marching evaluates exactly the dense march's non-zero samples in the same order:
-    bit-identical images and pose gradients on CPU, for cells of 1 voxel up to one larger than the volume."""
-    volume = blob_volume(device)
-    pose = random_poses(3, seed=18, dtype=torch.float32, device=device).requires_grad_(True)
-    weights = torch.randn(3, GEOMETRY.height, GEOMETRY.width, device=device)
+def assert_skipping_is_the_dense_march(volume, pose, cells, device, sampler="exact"):
+    """Images and pose gradients of sum(w * I) with skipping at each cell size equal the dense
+    march's: bit for bit on CPU, to float rounding on CUDA (another reduction order)."""
+    pose = pose.detach().requires_grad_(True)
+    weights = torch.randn(pose.shape[0], GEOMETRY.height, GEOMETRY.width, device=device)
 
     def run(**options):
         image = wd.render(volume, pose, GEOMETRY, sampler=sampler, **options)
@@ -522,7 +520,8 @@ def test_skipping_matches_dense_march_for_any_cell(device, sampler):
         return image, grad
 
     dense_image, dense_grad = run(skip_empty=False)
-    for cell in (1, 3, 8, 64):
+    assert dense_image.max() > 0.1
+    for cell in cells:
         image, grad = run(skip_empty=True, cell=cell)
         if device == "cpu":
             assert torch.equal(image, dense_image), cell
@@ -530,6 +529,14 @@ def test_skipping_matches_dense_march_for_any_cell(device, sampler):
         else:
             torch.testing.assert_close(image, dense_image, rtol=1e-6, atol=1e-6)
             torch.testing.assert_close(grad, dense_grad, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("sampler", ["exact", "texture"])
+def test_skipping_matches_dense_march_for_any_cell(device, sampler):
+    """Cell-by-cell marching evaluates exactly the dense march's non-zero samples in the same order:
+    bit-identical images and pose gradients on CPU, for cells of 1 voxel up to one larger than the volume."""
+    pose = random_poses(3, seed=18, dtype=torch.float32, device=device)
+    assert_skipping_is_the_dense_march(blob_volume(device), pose, (1, 3, 8, 64), device, sampler)
 
 
 def test_leaps_over_empty_cells_keep_the_dense_march(device):
@@ -542,24 +549,8 @@ def test_leaps_over_empty_cells_keep_the_dense_march(device):
         values[z : z + 2, y : y + 3, x : x + 2] = 0.05 + 0.1 * torch.rand((2, 3, 2), generator=g)
     volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
     assert volume.empty_space(1).max() >= 5
-    pose = random_poses(3, seed=19, dtype=torch.float32, device=device).requires_grad_(True)
-    weights = torch.randn(3, GEOMETRY.height, GEOMETRY.width, device=device)
-
-    def run(**options):
-        image = wd.render(volume, pose, GEOMETRY, **options)
-        (grad,) = torch.autograd.grad((image * weights).sum(), pose)
-        return image, grad
-
-    dense_image, dense_grad = run(skip_empty=False)
-    assert dense_image.max() > 0.1
-    for cell in (1, 2, 3):
-        image, grad = run(skip_empty=True, cell=cell)
-        if device == "cpu":
-            assert torch.equal(image, dense_image), cell
-            assert torch.equal(grad, dense_grad), cell
-        else:
-            torch.testing.assert_close(image, dense_image, rtol=1e-6, atol=1e-6)
-            torch.testing.assert_close(grad, dense_grad, rtol=1e-5, atol=1e-6)
+    pose = random_poses(3, seed=19, dtype=torch.float32, device=device)
+    assert_skipping_is_the_dense_march(volume, pose, (1, 2, 3), device)
 
 
 def rough_volume(device):
