@@ -63,9 +63,9 @@ class GraphedRenderer:
     B x H x W float buffer for the image and then the incoming gradient (a call returns a copy of the
     image); at small batches the split forward's segment sums, one float per ray and segment but the
     first (which the image buffer holds); and the pose adjoint's block sums, 12 floats per 256 rays.
-    The graphs allocate nothing themselves, so their private memory pools stay empty. Calls replay them on
-    torch's current stream: calls from other streams need the usual stream synchronisation, and
-    one renderer serves one thread at a time. On the CPU there are no graphs: the same launches run
+    The graphs allocate nothing themselves, so their private memory pools stay empty. Calls replay
+    them on torch's current stream: calls from other streams need the usual stream synchronisation,
+    and one renderer serves one thread at a time. On the CPU there are no graphs: the same launches run
     from the same buffers.
 
     A backward after a later call re-copies its own pose into the buffer first, so it never takes

@@ -31,10 +31,10 @@ Empty-space skipping (a grid of cells of C voxels, ``Volume.empty_space``) march
 cell: one probe where the ray enters a cell, then either a dense loop over the samples inside it
 with no further probes (occupied), or a leap past every empty cell the map vouches for: an empty
 cell at Chebyshev distance d from the nearest occupied one is the centre of a cube of 2d - 1 empty
-cells, and the ray jumps to that cube's exit (d = 1: the cell's own exit). It is exact for the image and the
-pose gradient, because a sample in an empty cell has all 8 trilinear neighbours zero (value and
-gradient exactly 0), and the non-zero samples are evaluated and summed in the dense march's order
-(on CPU the two give bit-identical images and pose gradients; tests/test_render.py).
+cells, and the ray jumps to that cube's exit (d = 1: the cell's own exit). It is exact for the
+image and the pose gradient, because a sample in an empty cell has all 8 trilinear neighbours zero
+(value and gradient exactly 0), and the non-zero samples are evaluated and summed in the dense
+march's order (on CPU the two give bit-identical images and pose gradients; tests/test_render.py).
 
 Segments: one thread per ray leaves most of the GPU idle when a launch has few rays (a batch-1
 render of 128 x 128 rays fills 64 blocks of 256 threads, on 132 SMs) and takes as long as its longest
@@ -43,11 +43,11 @@ a thread per (ray, segment):
 
 * the forward: a thread per segment writes its segment's sum (the first into the image, the others
   into a buffer) and ``sum_segments`` adds them in order (``drr_forward_segments``). The split costs
-  a second launch and a buffer, so only CUDA-graph
-  replays (``warpdrr.GraphedRenderer``), where those cost the host nothing, use it. Its pixels add
-  the same samples as ``drr_forward`` in another order: equal to float rounding (about 1e-7
-  relative), not bit for bit. (Summing segment by segment in ``drr_forward`` too would make them
-  bit-identical, but cost that kernel 10-13 % at batches 16 and 256: bench/results/drr_speed.md.)
+  a second launch and a buffer, so only CUDA-graph replays (``warpdrr.GraphedRenderer``), where
+  those cost the host nothing, use it. Its pixels add the same samples as ``drr_forward`` in
+  another order: equal to float rounding (about 1e-7 relative), not bit for bit. (Summing segment
+  by segment in ``drr_forward`` too would make them bit-identical, but cost that kernel 10-13 % at
+  batches 16 and 256: bench/results/drr_speed.md.)
 * the pose adjoint: a block per (pixel block, segment) adds its samples' terms to the partials the
   pose-gradient kernel sums anyway (no second launch), so every small CUDA launch uses it. The terms
   are added in another order than by one thread per ray: the pose gradient depends on the split in
