@@ -373,19 +373,18 @@ def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
     # The renderer rejects such a pose, but only after its kernels have been queued on it (the test
     # is itself a kernel): they must end (no 2**31-sample march) and leave the other poses of the
     # batch alone. The test's flag says which batches were bad.
-    from warpdrr.render import _FiniteTest, _WarpDRR
+    from warpdrr.render import _FiniteTest, _volume_buffers, _WarpDRR
 
     volume = blob_volume(device)
     poses = random_poses(3, seed=17, dtype=torch.float32, device=device)
-    padded = volume._padded_values(wd.kernels.VOLUME_PAD)
-    occupancy = volume.empty_space(8)
+    empty_space, padded = _volume_buffers(volume, 8, True)
     for column in range(6):
         broken = poses.clone()
         broken[1, column] = bad
         broken.requires_grad_(True)
         finite_test = _FiniteTest(torch.device(device))
         image = _WarpDRR.apply(
-            volume.values, padded, broken, occupancy, volume.spacing, GEOMETRY, 8, True, "exact", finite_test
+            volume.values, padded, broken, empty_space, volume.spacing, GEOMETRY, 8, True, "exact", finite_test
         )
         with pytest.raises(ValueError, match=r"rows \[1\]"):
             finite_test.raise_unless_finite(broken)
