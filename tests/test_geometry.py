@@ -137,3 +137,18 @@ def test_occupancy_marks_cells_that_touch_non_zero_voxels():
                 near = all(c * 4 < n + 2 and (c + 1) * 4 > n for c, n in ((cz, 9), (cy, 3), (cx, 15)))
                 expected[cz, cy, cx] = near
     assert torch.equal(occ, expected)
+
+
+def test_volume_carries_hu_on_its_grid_and_device():
+    Volume = wd.Volume
+    values = torch.full((4, 5, 6), 0.02)
+    hu = torch.full((4, 5, 6), 40.0)
+    volume = Volume(values, (1.0, 2.0, 3.0), hu=hu)
+    assert volume.to("cpu").hu is not None and torch.equal(volume.to("cpu").hu, hu)
+    assert Volume(values, (1.0, 1.0, 1.0)).hu is None
+    with pytest.raises(ValueError, match="hu has shape"):
+        Volume(values, (1.0, 1.0, 1.0), hu=torch.zeros(4, 5, 5))
+    with pytest.raises(TypeError, match="float32"):
+        Volume(values, (1.0, 1.0, 1.0), hu=torch.zeros(4, 5, 6, dtype=torch.float64))
+    with pytest.raises(ValueError, match="NaN"):
+        Volume(values, (1.0, 1.0, 1.0), hu=torch.full((4, 5, 6), float("nan")))

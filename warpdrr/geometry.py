@@ -113,6 +113,11 @@ class Volume:
         values: (D, H, W) float32 torch tensor or numpy array of attenuation per mm. It may require
             grad; then :func:`warpdrr.render` is differentiable with respect to it.
         spacing: voxel size in mm along axes (0, 1, 2), the same order as ``values``' shape.
+        hu: optional (D, H, W) float32 CT numbers (Hounsfield units) on the same grid, for what
+            needs the tissue rather than one attenuation value per voxel (the radiograph simulator
+            :func:`warpdrr.simulate_xray` splits it into materials). :func:`warpdrr.load_ct` and
+            :func:`warpdrr.pelvis_phantom` fill it; air is -1000 HU. It is data only: the renderer
+            reads ``values``.
 
     Storage convention (what loaders and phantoms produce): axis 0 runs anterior -> posterior (the AP
     beam), axis 1 superior -> inferior (head at row 0), axis 2 from the patient's right to the
@@ -123,7 +128,7 @@ class Volume:
     the outermost centres.
     """
 
-    def __init__(self, values, spacing) -> None:
+    def __init__(self, values, spacing, hu=None) -> None:
         if isinstance(values, np.ndarray):
             if values.dtype != np.float32:
                 raise TypeError(f"Volume values must be float32, got numpy {values.dtype}; cast explicitly")
@@ -141,8 +146,11 @@ class Volume:
         spacing = tuple(float(s) for s in spacing)
         if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
             raise ValueError(f"Volume spacing must be three positive finite mm values, got {spacing}")
+        if hu is not None:
+            hu = _check_hu(hu, values)
         self.values = values
         self.spacing = spacing
+        self.hu = hu
         self._occupancy_cache: dict = {}
         self._padded_cache: tuple | None = None
 
@@ -161,7 +169,8 @@ class Volume:
 
     def to(self, device) -> "Volume":
         """A copy on ``device`` (gradients flow through the copy as through ``Tensor.to``)."""
-        return Volume(self.values.to(device), self.spacing)
+        hu = None if self.hu is None else self.hu.to(device)
+        return Volume(self.values.to(device), self.spacing, hu=hu)
 
     def occupancy(self, cell: int) -> torch.Tensor:
         """Empty-space map for the renderer: uint8 (nz, ny, nx), 1 where a cell of ``cell`` voxels
@@ -232,7 +241,27 @@ class Volume:
         return padded
 
     def __repr__(self) -> str:
-        return f"Volume(shape={self.shape}, spacing={self.spacing} mm, device={self.device})"
+        hu = ", with HU" if self.hu is not None else ""
+        return f"Volume(shape={self.shape}, spacing={self.spacing} mm, device={self.device}{hu})"
+
+
+def _check_hu(hu, values: torch.Tensor) -> torch.Tensor:
+    """``hu`` as a float32 tensor on ``values``' device and grid, or TypeError / ValueError."""
+    if isinstance(hu, np.ndarray):
+        if hu.dtype != np.float32:
+            raise TypeError(f"Volume hu must be float32, got numpy {hu.dtype}; cast explicitly")
+        hu = torch.from_numpy(np.ascontiguousarray(hu))
+    if not isinstance(hu, torch.Tensor):
+        raise TypeError(f"Volume hu must be a torch tensor or numpy array, got {type(hu).__name__}")
+    if hu.dtype != torch.float32:
+        raise TypeError(f"Volume hu must be float32, got {hu.dtype}; cast explicitly")
+    if tuple(hu.shape) != tuple(values.shape):
+        raise ValueError(f"Volume hu has shape {tuple(hu.shape)} but values have {tuple(values.shape)}")
+    if hu.device != values.device:
+        raise ValueError(f"Volume hu is on {hu.device} but values are on {values.device}")
+    if not bool(torch.isfinite(hu).all()):
+        raise ValueError("Volume hu contains NaN or infinity")
+    return hu
 
 
 def _rotation_x(a: torch.Tensor) -> torch.Tensor:
