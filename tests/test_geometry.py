@@ -38,9 +38,53 @@ def test_geometry_rejects_bad_values(kwargs, word):
         wd.Geometry(**kwargs)
 
 
+def test_with_detector_scales_each_axis_by_its_own_ratio():
+    g = wd.Geometry(height=100, width=80, pixel_size=2.0, pixel_size_y=3.0, x0=5.0, y0=-4.0)
+    small = g.with_detector(25, 40)
+    assert (small.pixel_size, small.pixel_size_y) == (4.0, 12.0)
+    assert small.width * small.pixel_size == g.width * g.pixel_size
+    assert small.height * small.pixel_size_y == g.height * g.pixel_size_y
+    assert (small.x0, small.y0) == (5.0, -4.0)  # the detector's centre stays where it is
+    assert g.with_detector(50) == g.with_detector(50, 50)
+
+
 def test_geometry_dict_round_trip():
     g = wd.Geometry.prost_code()
     assert wd.Geometry.from_dict(g.to_dict()) == g
+    offset = wd.Geometry(pixel_size=0.5, pixel_size_y=0.6, x0=1.5, y0=-2.0)
+    assert wd.Geometry.from_dict(offset.to_dict()) == offset
+    assert offset.to_dict()["pixel_size_y"] == 0.6 and offset.to_dict()["x0"] == 1.5
+
+
+def test_geometry_dict_without_intrinsics_loads_as_square_and_centred():
+    """Checkpoints store geometry dicts written before pixel_size_y, x0 and y0 existed."""
+    old = {"sdd": 1020.0, "sid": 800.0, "height": 128, "width": 128, "pixel_size": 2.176, "step": 1.0}
+    g = wd.Geometry.from_dict(old)
+    assert g == wd.Geometry.paper()
+    assert (g.pixel_size_y, g.x0, g.y0) == (2.176, 0.0, 0.0)
+    with pytest.raises(ValueError, match="needs sid"):
+        wd.Geometry.from_dict({k: v for k, v in old.items() if k != "sid"})
+
+
+def test_square_pixels_are_stored_as_the_row_pitch():
+    g = wd.Geometry(pixel_size=1.25)
+    assert g.pixel_size_y == 1.25 and g == wd.Geometry(pixel_size=1.25, pixel_size_y=1.25)
+    with pytest.raises(TypeError):
+        wd.Geometry(1020.0, 800.0, 128, 128, 2.0, 1.0, 2.0)  # pixel_size_y, x0, y0 are keyword-only
+
+
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"pixel_size_y": 0.0}, "pixel_size_y"),
+        ({"pixel_size_y": -1.0}, "pixel_size_y"),
+        ({"x0": float("inf")}, "x0"),
+        ({"y0": float("nan")}, "y0"),
+    ],
+)
+def test_geometry_rejects_bad_intrinsics(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        wd.Geometry(**kwargs)
 
 
 def test_euler_convention_is_rx_ry_rz():

@@ -10,7 +10,7 @@ import torch
 
 import warpdrr as wd
 from bench.drr_speed import graph_pools
-from test_render import GEOMETRY, blob_volume, force_segments, random_poses, rough_volume
+from test_render import GEOMETRY, OFFSET_GEOMETRY, blob_volume, force_segments, random_poses, rough_volume
 
 
 def image_and_grad(render, pose):
@@ -72,6 +72,21 @@ def test_rays_split_into_segments_give_renders_image(device, sampler, skip, monk
     assert torch.equal(renderer(pose), split)
     force_segments(monkeypatch, 2)
     torch.testing.assert_close(wd.GraphedRenderer(volume, geometry, 3, **options)(pose), whole, rtol=1e-6, atol=1e-6)
+
+
+def test_split_forward_honours_the_detector_intrinsics(device, monkeypatch):
+    """Rectangular pixels and an offset detector through the split forward and the graphed pose
+    adjoint: render()'s image (one thread per ray) to float rounding, and its pose gradient."""
+    volume = blob_volume(device)
+    pose = random_poses(2, seed=62, dtype=torch.float32, device=device)
+    force_segments(monkeypatch, 1)
+    expected_image, expected_grad = image_and_grad(lambda p: wd.render(volume, p, OFFSET_GEOMETRY), pose)
+    force_segments(monkeypatch, 3)
+    renderer = wd.GraphedRenderer(volume, OFFSET_GEOMETRY, 2)
+    image, grad = image_and_grad(renderer, pose)
+    assert expected_image.max() > 0.1
+    torch.testing.assert_close(image, expected_image, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(grad, expected_grad, rtol=5e-5, atol=1e-5)  # the adjoint split in 3 too
 
 
 def test_renderer_keeps_one_image_of_buffer_and_the_segments_but_the_first(device, monkeypatch):

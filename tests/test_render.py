@@ -6,6 +6,7 @@ Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the G
 import gc
 import importlib
 import weakref
+from dataclasses import replace
 
 import pytest
 import torch
@@ -17,6 +18,10 @@ render_module = importlib.import_module("warpdrr.render")
 
 # A small detector and volume so that all of this runs in seconds on one CPU core.
 GEOMETRY = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5)
+# The same detector with rectangular pixels and its centre off the principal point.
+OFFSET_GEOMETRY = wd.Geometry(
+    sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5, pixel_size_y=3.1, x0=9.0, y0=-6.5
+)
 
 
 def blob_volume(device="cpu", seed=0, shape=(20, 18, 22), spacing=(2.0, 2.5, 1.8)):
@@ -74,18 +79,19 @@ def test_pose_gradient_matches_reference_autograd(device):
     torch.testing.assert_close(warp_grad, ref_grad, rtol=2e-4, atol=2e-4 * ref_grad.abs().max().item())
 
 
-@pytest.mark.parametrize("seed", [4, 5, 6])
-def test_pose_gradient_matches_central_differences(seed):
-    """float64 central differences of the (identical) reference function, per parameter."""
+@pytest.mark.parametrize("seed, geometry", [(4, GEOMETRY), (5, GEOMETRY), (6, GEOMETRY), (4, OFFSET_GEOMETRY), (7, OFFSET_GEOMETRY)])
+def test_pose_gradient_matches_central_differences(seed, geometry):
+    """float64 central differences of the (identical) reference function, per parameter, also with
+    rectangular pixels and a detector off the principal point."""
     volume = blob_volume()
     pose = random_poses(1, seed=seed)
-    weights = torch.randn(1, GEOMETRY.height, GEOMETRY.width, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+    weights = torch.randn(1, geometry.height, geometry.width, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
 
     def loss(p):
-        return (wd.render_reference(volume, p, GEOMETRY) * weights).sum()
+        return (wd.render_reference(volume, p, geometry) * weights).sum()
 
     p = pose.clone().requires_grad_(True)
-    (warp_grad,) = torch.autograd.grad((wd.render(volume, p, GEOMETRY) * weights).sum(), p)
+    (warp_grad,) = torch.autograd.grad((wd.render(volume, p, geometry) * weights).sum(), p)
     eps = 1e-4
     fd = torch.zeros(6, dtype=torch.float64)
     for k in range(6):
@@ -166,6 +172,87 @@ def test_single_voxel_projects_onto_pinhole_pixel(device):
     total = image.sum()
     assert float((image * rows).sum() / total) == pytest.approx(float(row), abs=0.05)
     assert float((image * cols).sum() / total) == pytest.approx(float(col), abs=0.05)
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_single_voxel_lands_on_the_pinhole_pixel_of_an_offset_detector(device, backend):
+    """Rectangular pixels and a detector centre at (x0, y0) from the principal point: a point at
+    camera (X, Y, Z) projects to x = X * sdd / (sid + Z), y likewise, and so onto column
+    (x - x0) / pixel_size + (W - 1) / 2 and row (y - y0) / pixel_size_y + (H - 1) / 2."""
+    values = torch.zeros(41, 41, 41)
+    values[20 + 6, 20 - 5, 20 + 8] = 1.0  # volume point (x, y, z) = (8, -5, 6) * spacing
+    spacing = 2.0
+    volume = wd.Volume(values.to(device), (spacing,) * 3)
+    g = wd.Geometry(sdd=1020.0, sid=800.0, height=41, width=71, pixel_size=1.0, step=0.25,
+                    pixel_size_y=1.7, x0=6.5, y0=-9.0)
+    pose = torch.tensor([[0.0, 0.0, 0.0, 7.0, -3.0, 20.0]], dtype=torch.float64, device=device)
+    image = wd.render(volume, pose, g, backend=backend)[0].cpu().double()
+    point = torch.tensor([8.0, -5.0, 6.0], dtype=torch.float64) * spacing + pose[0, 3:].cpu()
+    scale = g.sdd / (g.sid + point[2])
+    col = (point[0] * scale - g.x0) / g.pixel_size + (g.width - 1) / 2
+    row = (point[1] * scale - g.y0) / g.pixel_size_y + (g.height - 1) / 2
+    # Centred square pixels would put it 6.5 columns and about 9 rows away: the test tells them apart.
+    peak = int(image.argmax())
+    assert (peak // g.width, peak % g.width) == (round(float(row)), round(float(col)))
+    rows, cols = torch.meshgrid(torch.arange(g.height), torch.arange(g.width), indexing="ij")
+    total = image.sum()
+    assert float((image * rows).sum() / total) == pytest.approx(float(row), abs=0.05)
+    assert float((image * cols).sum() / total) == pytest.approx(float(col), abs=0.05)
+
+
+def test_moving_the_detector_by_one_pitch_shifts_the_image_by_one_pixel():
+    """x0 = pixel_size puts column j where column j + 1 was (and y0 = pixel_size_y row i where row
+    i + 1 was): the same rays up to the rounding of the pixel positions."""
+    volume = blob_volume()
+    pose = random_poses(2, seed=25)
+    base = wd.render(volume, pose, OFFSET_GEOMETRY)
+    g = OFFSET_GEOMETRY
+    moved = wd.render(volume, pose, replace(g, x0=g.x0 + g.pixel_size, y0=g.y0 + g.pixel_size_y))
+    assert not torch.allclose(moved, base)
+    torch.testing.assert_close(moved[:, :-1, :-1], base[:, 1:, 1:], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("sampler", ["exact", "texture"])
+@pytest.mark.parametrize("skip", [False, True])
+def test_every_kernel_honours_the_detector_intrinsics(device, sampler, skip, monkeypatch):
+    """Images (forward), pose gradients (pose adjoint, whole rays and split into segments) and volume
+    gradients (volume adjoint) with rectangular pixels and an offset detector, against the torch
+    reference and its autograd. (The smooth blob: on rough values a sample a hair from a voxel face
+    has float32 and float64 gradients from either side of it.)"""
+    volume = blob_volume(device)
+    geometry = replace(OFFSET_GEOMETRY, step=0.3)
+    pose = random_poses(3, seed=26, device=device)
+    reference_pose = pose.clone().requires_grad_(True)
+    reference = wd.render_reference(volume, reference_pose, geometry)
+    weights = torch.rand(reference.shape, generator=torch.Generator().manual_seed(26), dtype=torch.float64).to(device)
+    (reference_grad,) = torch.autograd.grad((reference * weights).sum(), reference_pose)
+    for segments in (1, 3):
+        force_segments(monkeypatch, segments)
+        leaf = pose.float().requires_grad_(True)
+        image = wd.render(volume, leaf, geometry, sampler=sampler, skip_empty=skip, cell=2)
+        (grad,) = torch.autograd.grad((image * weights.float()).sum(), leaf)
+        tolerance = 1e-4 if device == "cpu" or sampler == "exact" else 5e-3
+        reference = reference.detach()
+        torch.testing.assert_close(image.double(), reference, rtol=tolerance, atol=tolerance * float(reference.max()))
+        # float32 rays (sample positions good to ~1e-7 of the ~1 m from the source) against float64
+        # ones: the small tz components differ by a few 1e-3 of the largest component.
+        torch.testing.assert_close(grad.double(), reference_grad, rtol=1e-3, atol=5e-3 * float(reference_grad.abs().max()))
+    values = volume.values.clone().requires_grad_(True)
+    image = wd.render(wd.Volume(values, volume.spacing), pose, geometry)
+    (grad_values,) = torch.autograd.grad((image * weights.float()).sum(), values)
+    reference_values = volume.values.clone().requires_grad_(True)
+    reference = wd.render_reference(wd.Volume(reference_values, volume.spacing), pose, geometry)
+    (reference_grad_values,) = torch.autograd.grad((reference * weights).sum(), reference_values)
+    torch.testing.assert_close(grad_values.double(), reference_grad_values.double(), rtol=1e-4,
+                               atol=1e-4 * float(reference_grad_values.abs().max()))
+
+
+def test_ray_directions_follow_the_detector_intrinsics():
+    g = wd.Geometry(sdd=1000.0, sid=700.0, height=3, width=4, pixel_size=2.0, step=1.0, pixel_size_y=5.0, x0=1.0, y0=-2.0)
+    directions = wd.ray_directions(g, torch.float64)
+    # Pixel (row 0, column 3): x = 1 + (3 - 1.5) * 2 = 4, y = -2 + (0 - 1) * 5 = -7, z = sdd.
+    expected = torch.tensor([4.0, -7.0, 1000.0], dtype=torch.float64)
+    torch.testing.assert_close(directions[0, 3], expected / expected.norm())
 
 
 def centroid_spread(image):

@@ -4,7 +4,8 @@ Frames (all lengths in mm, all angles in degrees):
 
 * **Camera frame**: origin at the isocentre, +z from the X-ray source towards the detector (the beam),
   +x along increasing detector column, +y along increasing detector row. The source sits at
-  (0, 0, -sid); the detector plane is z = sdd - sid and its centre is on the z axis.
+  (0, 0, -sid); the detector plane is z = sdd - sid, and the z axis meets it at the principal point,
+  from which the detector's centre is offset by (x0, y0) (0 by default; see :class:`Geometry`).
 * **Volume frame**: origin at the centre of the volume's voxel grid. Volume axis 2 (columns) is +x,
   axis 1 (rows) is +y, axis 0 (slices) is +z, so at the identity pose axis 0 runs along the beam and
   ``values.sum(0) * spacing[0]`` is the parallel-beam version of the identity-pose image.
@@ -19,7 +20,7 @@ Frames (all lengths in mm, all angles in degrees):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import KW_ONLY, dataclass, replace
 
 import numpy as np
 import torch
@@ -40,19 +41,26 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Geometry:
-    """A pinhole C-arm: point source, flat detector centred on the beam axis.
+    """A pinhole C-arm: point source, flat detector perpendicular to the beam axis.
 
     Attributes:
         sdd: source-to-detector distance, mm.
         sid: source-to-isocentre distance, mm (the isocentre is the camera frame's origin).
         height: detector rows, pixels. Any positive size, not only multiples of 32.
         width: detector columns, pixels.
-        pixel_size: detector pixel pitch, mm (square pixels).
+        pixel_size: column pitch, mm: the distance between neighbouring columns, along camera +x.
         step: distance between ray samples, mm. Samples sit at the same distances
             ``(k + 0.5) * step`` from the source on every ray, and each contributes ``mu * step``.
+        pixel_size_y: row pitch, mm: the distance between neighbouring rows, along camera +y.
+            ``None`` (the default) means square pixels; it is stored as ``pixel_size`` then, so the
+            attribute is always a float after construction.
+        x0, y0: offset, mm, of the detector's centre from the principal point (the foot of the
+            perpendicular from the source on the detector plane, which is on the camera's z axis),
+            along camera +x and +y. 0 (the default) centres the detector on the beam axis.
 
     Pixel (row i, column j) is centred at detector point
-    ``x = (j - (width - 1) / 2) * pixel_size``, ``y = (i - (height - 1) / 2) * pixel_size``.
+    ``x = x0 + (j - (width - 1) / 2) * pixel_size``, ``y = y0 + (i - (height - 1) / 2) * pixel_size_y``,
+    ``z = sdd - sid``. ``pixel_size_y``, ``x0`` and ``y0`` are keyword-only.
     """
 
     sdd: float = 1020.0
@@ -61,12 +69,22 @@ class Geometry:
     width: int = 128
     pixel_size: float = 2.176
     step: float = 1.0
+    _: KW_ONLY
+    pixel_size_y: float | None = None
+    x0: float = 0.0
+    y0: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("sdd", "sid", "pixel_size", "step"):
+        if self.pixel_size_y is None:
+            object.__setattr__(self, "pixel_size_y", self.pixel_size)
+        for name in ("sdd", "sid", "pixel_size", "pixel_size_y", "step"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"Geometry.{name} must be a positive finite number of mm, got {value!r}")
+        for name in ("x0", "y0"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"Geometry.{name} must be a finite number of mm, got {value!r}")
         for name in ("height", "width"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
@@ -88,10 +106,14 @@ class Geometry:
         return cls(sdd=1020.0, sid=620.0, height=128, width=128, pixel_size=2.92, step=step)
 
     def with_detector(self, height: int, width: int | None = None) -> "Geometry":
-        """The same C-arm with a detector of ``height x width`` pixels covering the same field of view."""
+        """The same C-arm with a detector of ``height x width`` pixels (``width`` defaults to
+        ``height``) covering the same field of view: each axis's pitch is scaled by its own ratio
+        (``pixel_size * self.width / width`` and ``pixel_size_y * self.height / height``), and the
+        detector's centre, hence ``x0`` and ``y0``, stays where it is."""
         width = height if width is None else width
-        pixel = self.pixel_size * min(self.height / height, self.width / width)
-        return replace(self, height=height, width=width, pixel_size=pixel)
+        pixel = self.pixel_size * (self.width / width)
+        pixel_y = self.pixel_size_y * (self.height / height)
+        return replace(self, height=height, width=width, pixel_size=pixel, pixel_size_y=pixel_y)
 
     @property
     def magnification(self) -> float:
@@ -99,11 +121,21 @@ class Geometry:
         return self.sdd / self.sid
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("sdd", "sid", "height", "width", "pixel_size", "step")}
+        """The fields as a plain dict (JSON-ready), every field included."""
+        return {name: getattr(self, name) for name in _GEOMETRY_FIELDS}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Geometry":
-        return cls(**{k: d[k] for k in ("sdd", "sid", "height", "width", "pixel_size", "step")})
+        """The Geometry of a :meth:`to_dict` dict. A dict without ``pixel_size_y``, ``x0`` or ``y0``
+        (saved before they existed) gets their defaults: square pixels, a centred detector."""
+        missing = [name for name in _GEOMETRY_FIELDS[:6] if name not in d]
+        if missing:
+            raise ValueError(f"a geometry dict needs {', '.join(missing)} (got keys {sorted(d)})")
+        return cls(**{name: d[name] for name in _GEOMETRY_FIELDS if name in d})
+
+
+# Geometry's fields in order; the first six are required in a dict, the last three optional.
+_GEOMETRY_FIELDS = ("sdd", "sid", "height", "width", "pixel_size", "step", "pixel_size_y", "x0", "y0")
 
 
 class Volume:

@@ -174,20 +174,23 @@ def _texture(values: torch.Tensor | None, padded: torch.Tensor | None, wp_device
 
 
 @functools.lru_cache(maxsize=64)
-def _vector(xyz: tuple):
-    """The wp.vec3 of ``xyz``, one object per value, so a recorded launch sees it is already set."""
-    return wp.vec3(*xyz)
+def _vector(values: tuple):
+    """The wp.vec3 or wp.vec4 of ``values``, one object per value, so a recorded launch sees it is
+    already set."""
+    return wp.vec3(*values) if len(values) == 3 else wp.vec4(*values)
 
 
 def _ray_args(spacing_xyz, poses, geometry):
     """The ray and pose arguments every ray-march kernel takes, in the kernels' order (``poses`` a
-    Warp descriptor of the (B, 6) float32 poses)."""
+    Warp descriptor of the (B, 6) float32 poses): spacing, poses, sid, sdd, the detector's
+    (pixel_size, pixel_size_y, x0, y0) as one vec4, step."""
+    detector = (geometry.pixel_size, geometry.pixel_size_y, geometry.x0, geometry.y0)
     return [
         _vector(spacing_xyz),
         poses,
         float(geometry.sid),
         float(geometry.sdd),
-        float(geometry.pixel_size),
+        _vector(tuple(float(v) for v in detector)),
         float(geometry.step),
     ]
 
@@ -519,11 +522,12 @@ def render(
 
 
 def ray_directions(geometry: Geometry, dtype=torch.float32, device=None) -> torch.Tensor:
-    """(H, W, 3) unit vectors in the camera frame from the source to each pixel centre."""
+    """(H, W, 3) unit vectors in the camera frame from the source to each pixel centre (see
+    :class:`warpdrr.Geometry` for where the centres are)."""
     j = torch.arange(geometry.width, dtype=dtype, device=device)
     i = torch.arange(geometry.height, dtype=dtype, device=device)
-    x = (j - (geometry.width - 1) / 2) * geometry.pixel_size
-    y = (i - (geometry.height - 1) / 2) * geometry.pixel_size
+    x = (j - (geometry.width - 1) / 2) * geometry.pixel_size + geometry.x0
+    y = (i - (geometry.height - 1) / 2) * geometry.pixel_size_y + geometry.y0
     yy, xx = torch.meshgrid(y, x, indexing="ij")
     d = torch.stack([xx, yy, torch.full_like(xx, geometry.sdd)], -1)
     return d / d.norm(dim=-1, keepdim=True)

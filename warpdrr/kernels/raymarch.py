@@ -189,10 +189,13 @@ def scatter_trilinear(grad_values: wp.array3d(dtype=wp.float32), u: wp.vec3, wei
 
 
 @wp.func
-def ray_direction(i: int, j: int, height: int, width: int, sid: float, sdd: float, pixel_size: float):
-    """Unit direction (camera frame) from the source to the centre of pixel (row i, column j)."""
-    x = (float(j) - 0.5 * float(width - 1)) * pixel_size
-    y = (float(i) - 0.5 * float(height - 1)) * pixel_size
+def ray_direction(i: int, j: int, height: int, width: int, sdd: float, detector: wp.vec4):
+    """Unit direction (camera frame) from the source to the centre of pixel (row i, column j).
+
+    ``detector`` = (column pitch, row pitch, x0, y0) in mm (``warpdrr.Geometry``'s pixel_size,
+    pixel_size_y, x0, y0): one argument for the four, so a launch sets one parameter for them."""
+    x = (float(j) - 0.5 * float(width - 1)) * detector[0] + detector[2]
+    y = (float(i) - 0.5 * float(height - 1)) * detector[1] + detector[3]
     return wp.normalize(wp.vec3(x, y, sdd))
 
 
@@ -298,14 +301,14 @@ def ray_samples(
     spacing: wp.vec3,
     sid: float,
     sdd: float,
-    pixel_size: float,
+    detector: wp.vec4,
     step: float,
 ):
     """The ray of pixel (i, j) in voxel-index space and its samples: (direction, u0, du, k_first,
     k_end), sample k at ``sample_point(u0, du, k, step)`` for k in [k_first, k_end). The one
     definition every march uses, so that all kernels visit the same samples."""
     centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
-    direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
+    direction = ray_direction(i, j, height, width, sdd, detector)
     u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
     span = support_interval(u0, du, grid)
     # A NaN or infinite pose gives no samples. The renderer rejects such poses, but on CUDA only
@@ -410,7 +413,7 @@ def _make_forward(sampler: str, skip: bool, **options):
         poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
-        pixel_size: float,
+        detector: wp.vec4,
         step: float,
         image: wp.array3d(dtype=wp.float32),
     ):
@@ -423,7 +426,7 @@ def _make_forward(sampler: str, skip: bool, **options):
             return
         rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
         )
         image[b, i, j] = wp.static(segment_sum)(padded, texture, empty_space, cell, u0, du, k, k_end, step) * step
 
@@ -444,7 +447,7 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
         poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
-        pixel_size: float,
+        detector: wp.vec4,
         step: float,
         segment_sums: wp.array3d(dtype=wp.float32),
         image: wp.array3d(dtype=wp.float32),
@@ -460,7 +463,7 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
             return
         rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
         )
         k_start = k + s * _SEGMENT
         k_stop = wp.min(k_start + _SEGMENT, k_end)
@@ -505,7 +508,7 @@ def _make_pose_adjoint(skip: bool, **options):
         poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
-        pixel_size: float,
+        detector: wp.vec4,
         step: float,
         grad_image: wp.array3d(dtype=wp.float32),
         partials: wp.array3d(dtype=wp.float32),
@@ -537,7 +540,7 @@ def _make_pose_adjoint(skip: bool, **options):
             if weight != 0.0:
                 rot, trans = pose_rt(poses, b)
                 direction, u0, du, k_first, k_end = ray_samples(
-                    i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+                    i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
                 )
                 k_ref = (k_first + k_end) // 2  # of the whole ray, so that segments' sums add up
                 k = k_first + segment * _SEGMENT
@@ -621,7 +624,7 @@ def drr_volume_adjoint(
     poses: wp.array2d(dtype=wp.float32),
     sid: float,
     sdd: float,
-    pixel_size: float,
+    detector: wp.vec4,
     step: float,
     grad_image: wp.array3d(dtype=wp.float32),
     grad_values: wp.array3d(dtype=wp.float32),
@@ -639,7 +642,7 @@ def drr_volume_adjoint(
         grid = wp.vec3(float(values.shape[2]), float(values.shape[1]), float(values.shape[0]))
         rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rot, trans, grid, spacing, sid, sdd, pixel_size, step
+            i, j, height, width, rot, trans, grid, spacing, sid, sdd, detector, step
         )
         while k < k_end:
             scatter_trilinear(grad_values, sample_point(u0, du, k, step), weight)
