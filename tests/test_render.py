@@ -819,3 +819,58 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     loss = (r_ref.reshape(7, 9) * summed[:, :9]).sum() + (t_ref * summed[:, 9:]).sum()
     (expected,) = torch.autograd.grad(loss, pose64)
     torch.testing.assert_close(grad_pose.double(), expected, rtol=1e-5, atol=1e-6)
+
+
+# --- render_channels: several volumes on one grid, four channels per march. ---
+
+
+@pytest.mark.parametrize("count", [1, 3, 5])
+@pytest.mark.parametrize("skip", [False, True])
+def test_each_channel_is_the_render_of_its_values(device, count, skip):
+    """Channel c of render_channels is render() of a Volume of channel c's values (the same rays,
+    samples and interpolant), for one channel, a partial group of four and more than one group;
+    with rectangular pixels and an offset detector too."""
+    spacing = (2.0, 2.5, 1.8)
+    values = [blob_volume(device, seed=seed, spacing=spacing).values for seed in range(count)]
+    # Channels empty where others are not: a cell empty in one channel is not empty in the group.
+    values[0] = values[0].clone()
+    values[0][:, :, :11] = 0.0
+    channels = torch.stack(values)
+    pose = random_poses(3, seed=27, dtype=torch.float32, device=device)
+    for geometry in (GEOMETRY, OFFSET_GEOMETRY):
+        images = wd.render_channels(channels, spacing, pose, geometry, skip_empty=skip, cell=2)
+        assert images.shape == (3, count, geometry.height, geometry.width) and images.dtype == torch.float32
+        for c in range(count):
+            expected = wd.render(wd.Volume(channels[c], spacing), pose, geometry, skip_empty=skip, cell=2)
+            assert expected.max() > 0.1
+            torch.testing.assert_close(images[:, c], expected, rtol=1e-6, atol=1e-6)
+
+
+def test_render_channels_is_forward_only_and_checks_its_inputs(device):
+    spacing = (2.0, 2.5, 1.8)
+    channels = torch.stack([blob_volume(device).values] * 2)
+    pose = random_poses(2, seed=28, dtype=torch.float32, device=device).requires_grad_(True)
+    images = wd.render_channels(channels.clone().requires_grad_(True), spacing, pose, GEOMETRY)
+    assert not images.requires_grad  # not differentiable, and says so by not requiring grad
+    with pytest.raises(TypeError, match="float32"):
+        wd.render_channels(channels.double(), spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match=r"\(C, D, H, W\)"):
+        wd.render_channels(channels[0], spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match="empty"):
+        wd.render_channels(channels[:0], spacing, pose, GEOMETRY)
+    with pytest.raises(TypeError, match="torch tensor"):
+        wd.render_channels(channels.cpu().numpy(), spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match="spacing"):
+        wd.render_channels(channels, (1.0, -1.0, 1.0), pose, GEOMETRY)
+    with pytest.raises(ValueError, match="NaN or infinity"):
+        wd.render_channels(torch.full_like(channels, float("nan")), spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match="move one with"):
+        wd.render_channels(channels, spacing, pose.detach().to("meta"), GEOMETRY)
+    with pytest.raises(TypeError, match="Geometry"):
+        wd.render_channels(channels, spacing, pose, (1020.0, 800.0))
+    bad = pose.detach().clone()
+    bad[1, 3] = float("inf")
+    with pytest.raises(ValueError, match=r"rows \[1\]"):
+        wd.render_channels(channels, spacing, bad, GEOMETRY)
+    with pytest.raises(ValueError, match="cell"):
+        wd.render_channels(channels, spacing, pose, GEOMETRY, cell=0)

@@ -15,7 +15,7 @@ from .geometry import (
     pose_to_rt,
     sample_poses,
 )
-from .render import ray_directions, render, render_reference
+from .render import ray_directions, render, render_channels, render_reference
 from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
@@ -32,6 +32,7 @@ __all__ = [
     "Geometry",
     "Volume",
     "render",
+    "render_channels",
     "GraphedLoss",
     "GraphedRenderer",
     "render_reference",

@@ -175,9 +175,7 @@ class Volume:
             raise ValueError(f"Volume is empty: shape {tuple(values.shape)}")
         if not bool(torch.isfinite(values.detach()).all()):
             raise ValueError("Volume values contain NaN or infinity")
-        spacing = tuple(float(s) for s in spacing)
-        if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
-            raise ValueError(f"Volume spacing must be three positive finite mm values, got {spacing}")
+        spacing = check_spacing(spacing, "Volume spacing")
         if hu is not None:
             hu = _check_hu(hu, values)
         self.values = values
@@ -275,6 +273,18 @@ class Volume:
     def __repr__(self) -> str:
         hu = ", with HU" if self.hu is not None else ""
         return f"Volume(shape={self.shape}, spacing={self.spacing} mm, device={self.device}{hu})"
+
+
+def check_spacing(spacing, name: str = "spacing") -> tuple[float, float, float]:
+    """``spacing`` (voxel size in mm along axes 0, 1, 2) as three floats, or TypeError / ValueError
+    naming ``name`` unless it is three positive finite numbers."""
+    try:
+        values = tuple(float(s) for s in spacing)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be three positive mm values, got {spacing!r}") from None
+    if len(values) != 3 or not all(math.isfinite(s) and s > 0 for s in values):
+        raise ValueError(f"{name} must be three positive finite mm values, got {spacing!r}")
+    return values
 
 
 def _check_hu(hu, values: torch.Tensor) -> torch.Tensor:

@@ -21,9 +21,9 @@ import torch
 import warp as wp
 
 from . import kernels
-from .geometry import Geometry, Volume, check_pose, nonfinite_rows, pose_to_rt
+from .geometry import Geometry, Volume, check_pose, check_spacing, nonfinite_rows, pose_to_rt
 
-__all__ = ["render", "render_reference", "ray_directions"]
+__all__ = ["render", "render_channels", "render_reference", "ray_directions"]
 
 # Occupancy cells of this many voxels per side for empty-space skipping (measured: bench/drr_speed.py).
 DEFAULT_CELL = 8
@@ -519,6 +519,112 @@ def render(
     # kernels.raymarch.ray_samples), and the image is dropped here.
     finite_test.raise_unless_finite(pose)
     return image
+
+
+def render_channels(
+    channels: torch.Tensor,
+    spacing,
+    pose: torch.Tensor,
+    geometry: Geometry,
+    *,
+    skip_empty: bool = True,
+    cell: int = DEFAULT_CELL,
+) -> torch.Tensor:
+    """Line integrals of several volumes on one grid at once: ``(B, C, H, W)`` from ``(C, D, H, W)``.
+
+    Channel c of the result is, to float rounding, ``render(Volume(channels[c], spacing), pose,
+    geometry)``: the same rays, sample lattice and trilinear interpolant. The ray march carries four
+    channels per sample (one march per ray for each group of up to four channels), so C channels cost
+    about ceil(C / 4) renders rather than C. For material densities (a radiograph simulator) and
+    label maps (one channel per structure).
+
+    Not differentiable: forward only, the result does not require grad. Use :func:`render` per
+    channel for gradients.
+
+    Args:
+        channels: (C, D, H, W) float32 tensor on the pose's device, finite; each channel is a volume
+            in :class:`warpdrr.Volume`'s frame and storage convention (e.g. attenuation per mm).
+        spacing: voxel size in mm along axes (0, 1, 2) of each channel (three positive numbers).
+        pose: (B, 6) tensor (rx, ry, rz in degrees; tx, ty, tz in mm), as for :func:`render`.
+        geometry: the C-arm (see :class:`warpdrr.Geometry`).
+        skip_empty: skip cells where every channel of a group of four is zero (exact).
+        cell: empty-space cell size in voxels.
+
+    Returns:
+        (B, C, H, W) float32 line integrals sum(value * step), row 0 at the detector's -y edge.
+
+    Raises:
+        TypeError / ValueError naming the problem for a wrong type, shape, dtype, device or option,
+        non-finite values, or a NaN or infinite pose (as :func:`render`).
+    """
+    _check_channels(channels, pose)
+    spacing = check_spacing(spacing)
+    if not isinstance(geometry, Geometry):
+        raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
+    check_pose(pose, finite=False)  # the kernels test the values (_FiniteTest)
+    _check_march_options("exact", cell)
+    launcher = _Launcher(pose.device)
+    a = launcher.array
+    pose32 = pose.detach().to(torch.float32).contiguous()
+    poses = a(pose32)
+    finite_test = _finite_test(pose.device)
+    finite_test.queue(launcher, pose32.shape[0], poses)
+    count = channels.shape[0]
+    image = torch.empty((pose32.shape[0], count, geometry.height, geometry.width), dtype=torch.float32, device=pose.device)
+    image_d = a(image)
+    ray_args = _ray_args((spacing[2], spacing[1], spacing[0]), poses, geometry)
+    threads = kernels.pixel_threads(geometry.height, geometry.width)
+    skip = bool(skip_empty)
+    kernel = kernels.forward_channels_kernel(skip)
+    group_size = kernels.CHANNELS_PER_MARCH
+    # The buffers of every group are held until all launches are queued (CUDA runs them later).
+    held = []
+    for first in range(0, count, group_size):
+        padded, empty_space = _channel_buffers(channels[first : first + group_size], spacing, cell, skip)
+        held.append((padded, empty_space))
+        launcher.launch(
+            kernel,
+            (pose32.shape[0], threads),
+            [a(padded, wp.vec4), a(empty_space), float(cell)] + ray_args + [first, image_d],
+        )
+    finite_test.raise_unless_finite(pose)
+    return image
+
+
+def _check_channels(channels, pose) -> None:
+    if not isinstance(channels, torch.Tensor):
+        raise TypeError(f"channels must be a (C, D, H, W) float32 torch tensor, got {type(channels).__name__}")
+    if channels.ndim != 4:
+        raise ValueError(f"channels must have shape (C, D, H, W), got {tuple(channels.shape)}")
+    if channels.numel() == 0:
+        raise ValueError(f"channels is empty: shape {tuple(channels.shape)}")
+    if channels.dtype != torch.float32:
+        raise TypeError(f"channels must be float32, got {channels.dtype}; cast explicitly")
+    if isinstance(pose, torch.Tensor) and pose.device != channels.device:
+        raise ValueError(f"pose is on {pose.device} but channels are on {channels.device}: move one with .to(device)")
+    if not bool(torch.isfinite(channels).all()):
+        raise ValueError("channels contain NaN or infinity")
+
+
+def _channel_buffers(group: torch.Tensor, spacing, cell: int, skip: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the four-channel march reads of up to four channels (C, D, H, W): their values as one
+    zero-padded (D + 2 pad, H + 2 pad, W + 2 pad, 4) float32 tensor (missing channels zero), and the
+    empty-space map of their union (a one-cell placeholder, never read, when not skipping)."""
+    pad = kernels.VOLUME_PAD
+    count, depth, height, width = group.shape
+    with torch.no_grad():
+        padded = torch.zeros(
+            (depth + 2 * pad, height + 2 * pad, width + 2 * pad, kernels.CHANNELS_PER_MARCH),
+            dtype=torch.float32,
+            device=group.device,
+        )
+        padded[pad:-pad, pad:-pad, pad:-pad, :count] = group.detach().permute(1, 2, 3, 0)
+        if skip:
+            union = (group.detach() != 0).any(0).to(torch.float32)
+            empty_space = Volume(union, spacing).empty_space(cell)
+        else:
+            empty_space = torch.zeros((1, 1, 1), dtype=torch.uint8, device=group.device)
+    return padded, empty_space
 
 
 def ray_directions(geometry: Geometry, dtype=torch.float32, device=None) -> torch.Tensor:

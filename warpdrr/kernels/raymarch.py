@@ -59,6 +59,7 @@ them remains in the generated code.
 """
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -98,7 +99,7 @@ def padded_base(x0: float, padded_size: int):
 
 
 @wp.func
-def padded_corner(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
+def padded_corner(padded: wp.array3d(dtype=Any), u: wp.vec3):
     """The low corner of u's voxel cube as padded indices (ix, iy, iz), and u's fractions past it
     (fx, fy, fz): what the trilinear value and gradient both start from."""
     x0 = wp.floor(u[0])
@@ -111,8 +112,9 @@ def padded_corner(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
 
 
 @wp.func
-def trilinear(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
-    """Trilinear interpolant with zero padding at u (indices of the unpadded grid)."""
+def trilinear(padded: wp.array3d(dtype=Any), u: wp.vec3):
+    """Trilinear interpolant with zero padding at u (indices of the unpadded grid), of a float32
+    volume or of a wp.vec4 one (four channels, each interpolated exactly as a float32 volume)."""
     ix, iy, iz, fx, fy, fz = padded_corner(padded, u)
     # Same expression order as the reference lerps, so the image is reproducible across versions.
     c00 = padded[iz, iy, ix] * (1.0 - fx) + padded[iz, iy, ix + 1] * fx
@@ -321,7 +323,7 @@ def ray_samples(
 
 
 @wp.func
-def unpadded_grid(padded: wp.array3d(dtype=wp.float32)):
+def unpadded_grid(padded: wp.array3d(dtype=Any)):
     """(x, y, z) voxel counts of the volume inside the padded copy."""
     return wp.vec3(
         float(padded.shape[2] - 2 * _PAD), float(padded.shape[1] - 2 * _PAD), float(padded.shape[0] - 2 * _PAD)
@@ -496,6 +498,59 @@ def sum_segments(segment_sums: wp.array3d(dtype=wp.float32), step: float, image:
     image[b, i, j] = total * step
 
 
+def _make_forward_channels(skip: bool, **options):
+    name = "drr_forward_channels" + ("_skip" if skip else "") + options.pop("suffix", "")
+
+    @wp.kernel(name=name, enable_backward=False, **{**FORWARD_OPTIONS, **options})
+    def drr_forward_channels(
+        padded: wp.array3d(dtype=wp.vec4),
+        empty_space: wp.array3d(dtype=wp.uint8),
+        cell: float,
+        spacing: wp.vec3,
+        poses: wp.array2d(dtype=wp.float32),
+        sid: float,
+        sdd: float,
+        detector: wp.vec4,
+        step: float,
+        first_channel: int,
+        image: wp.array4d(dtype=wp.float32),
+    ):
+        """One thread per ray, four channels per sample: the line integrals of the (up to) four
+        channels of ``padded`` go to image[b, first_channel + m, i, j] for the m < 4 channels the
+        image has. ``empty_space`` is the map of the four channels' union (a cell is empty when every
+        channel is zero there). The rays, samples and per-channel arithmetic are drr_forward's, so
+        each channel is the image of a float32 volume of its values; one march serves four."""
+        height = image.shape[2]
+        width = image.shape[3]
+        b, p = wp.tid()
+        i, j = tiled_pixel(p, height, width)
+        if i >= height or j >= width:
+            return
+        rot, trans = pose_rt(poses, b)
+        direction, u0, du, k, k_end = ray_samples(
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
+        )
+        total = wp.vec4()
+        if wp.static(skip):
+            while k < k_end:
+                occupied, k_next = cell_segment(empty_space, u0, du, k, k_end, cell, step)
+                if occupied:
+                    while k < k_next:
+                        total += trilinear(padded, sample_point(u0, du, k, step))
+                        k += 1
+                k = k_next
+        else:
+            while k < k_end:
+                total += trilinear(padded, sample_point(u0, du, k, step))
+                k += 1
+        total = total * step
+        for m in range(4):
+            if first_channel + m < image.shape[1]:
+                image[b, first_channel + m, i, j] = total[m]
+
+    return drr_forward_channels
+
+
 def _make_pose_adjoint(skip: bool, **options):
     name = "drr_pose_adjoint" + ("_skip" if skip else "") + options.pop("suffix", "")
 
@@ -598,6 +653,9 @@ _FORWARD_SEGMENTS = {
     (sampler, skip): _make_forward_segments(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)
 }
 _POSE_ADJOINT = {skip: _make_pose_adjoint(skip) for skip in (False, True)}
+_FORWARD_CHANNELS = {skip: _make_forward_channels(skip) for skip in (False, True)}
+# Channels one march of ``forward_channels_kernel`` carries (its volume's wp.vec4 voxels).
+CHANNELS_PER_MARCH = 4
 # Threads per block of the pose adjoint, whose per-block sums the pose gradient kernel adds up.
 ADJOINT_BLOCK = 256
 
@@ -610,6 +668,11 @@ def forward_kernel(sampler: str, skip_empty: bool):
 def forward_segments_kernel(sampler: str, skip_empty: bool):
     """The per-(ray, segment) forward kernel for ``sampler`` and skipping; ``sum_segments`` finishes it."""
     return _FORWARD_SEGMENTS[(sampler, bool(skip_empty))]
+
+
+def forward_channels_kernel(skip_empty: bool):
+    """The four-channel forward kernel (a wp.vec4 volume), with or without empty-space skipping."""
+    return _FORWARD_CHANNELS[bool(skip_empty)]
 
 
 def pose_adjoint_kernel(skip_empty: bool):
