@@ -152,37 +152,6 @@ def test_volume_validation():
     assert v.shape == (3, 4, 5) and v.extent == (3.0, 8.0, 15.0)
 
 
-@pytest.mark.parametrize("cell", [1, 2, 4])
-def test_empty_space_is_the_chessboard_distance_to_occupied_cells(cell):
-    from scipy import ndimage
-
-    values = torch.zeros(30, 20, 26)
-    values[2, 3, 4] = 1.0
-    values[25, 15, 20] = 2.0
-    volume = wd.Volume(values, (1, 1, 1))
-    occupied = volume.occupancy(cell).numpy().astype(bool)
-    expected = ndimage.distance_transform_cdt(~occupied, metric="chessboard").clip(max=255)
-    distance = volume.empty_space(cell)
-    assert distance.dtype == torch.uint8 and distance.shape == occupied.shape
-    assert distance.max() >= 4  # far enough apart for leaps over several cells
-    assert np.array_equal(distance.numpy(), expected)
-
-
-def test_occupancy_marks_cells_that_touch_non_zero_voxels():
-    values = torch.zeros(20, 20, 20)
-    values[9, 3, 15] = 1.0
-    occ = wd.Volume(values, (1, 1, 1)).occupancy(4)
-    assert occ.shape == (6, 6, 6)
-    # Continuous index u touches voxel n when u in (n - 1, n + 1): cells holding (u + 1) / 4 in (n/4, (n+2)/4).
-    expected = torch.zeros(6, 6, 6, dtype=torch.uint8)
-    for cz in range(6):
-        for cy in range(6):
-            for cx in range(6):
-                near = all(c * 4 < n + 2 and (c + 1) * 4 > n for c, n in ((cz, 9), (cy, 3), (cx, 15)))
-                expected[cz, cy, cx] = near
-    assert torch.equal(occ, expected)
-
-
 def test_volume_carries_hu_on_its_grid_and_device():
     Volume = wd.Volume
     values = torch.full((4, 5, 6), 0.02)

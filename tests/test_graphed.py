@@ -9,8 +9,18 @@ import pytest
 import torch
 
 import warpdrr as wd
-from bench.drr_speed import graph_pools
 from test_render import GEOMETRY, OFFSET_GEOMETRY, blob_volume, force_segments, random_poses, rough_volume
+
+
+def pools_holding_memory(device):
+    """Ids of the CUDA graph memory pools that hold allocator segments on ``device`` (the default
+    pool, (0, 0), left out)."""
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    return {
+        tuple(segment["segment_pool_id"])
+        for segment in torch.cuda.memory_snapshot()
+        if segment["device"] == index and tuple(segment["segment_pool_id"]) != (0, 0)
+    }
 
 
 def image_and_grad(render, pose):
@@ -26,7 +36,7 @@ def image_and_grad(render, pose):
 def assert_same_image(image, expected, renderer):
     """Bit for bit, unless the renderer's forward graph splits rays into segments (a small CUDA
     batch), whose pixels add the same samples in another order."""
-    if renderer._march.segments == 1:
+    if renderer.segments == 1:
         assert torch.equal(image, expected)
     else:
         torch.testing.assert_close(image, expected, rtol=1e-6, atol=1e-6)
@@ -65,7 +75,7 @@ def test_rays_split_into_segments_give_renders_image(device, sampler, skip, monk
     assert whole.abs().max() > 0.1
     force_segments(monkeypatch, None)
     renderer = wd.GraphedRenderer(volume, geometry, 3, **options)
-    assert renderer._march.segments >= 3
+    assert renderer.segments >= 3
     split = renderer(pose)
     assert not torch.equal(split, whole)  # the split did run: another order of additions
     torch.testing.assert_close(split, whole, rtol=1e-6, atol=1e-6)
@@ -98,9 +108,10 @@ def test_renderer_keeps_one_image_of_buffer_and_the_segments_but_the_first(devic
     volume = blob_volume(device)
     renderer = wd.GraphedRenderer(volume, GEOMETRY, 2)
     image_floats = 2 * GEOMETRY.height * GEOMETRY.width
-    buffers = [v for v in vars(renderer).values() if isinstance(v, torch.Tensor)]
+    buffers = renderer.buffers
+    assert sorted(buffers) == ["adjoint_partials", "grad_pose", "image", "pose", "segment_sums"]
     # The adjoint's partials are 12 floats per block of rays, and on the CPU a block is one ray.
-    large = sorted(v.numel() for v in buffers if v.numel() >= image_floats and v is not renderer._adjoint_partials)
+    large = sorted(v.numel() for name, v in buffers.items() if v.numel() >= image_floats and name != "adjoint_partials")
     assert large == sorted([image_floats, 2 * 2 * wd.kernels.pixel_threads(GEOMETRY.height, GEOMETRY.width)])
     first, second = (random_poses(2, seed=seed, dtype=torch.float32, device=device) for seed in (60, 61))
     for pose in (first, second, first):
@@ -232,10 +243,10 @@ def test_cuda_renderer_graphs_allocate_nothing(split, monkeypatch):
     pose = random_poses(3, seed=42, dtype=torch.float32, device="cuda")
     image_and_grad(renderer, pose)
     step(pose)
-    assert (renderer._march.segments > 1) == split
-    pools = graph_pools(torch.device("cuda"))  # the pools that hold allocator segments
-    assert tuple(renderer._forward_graph.pool()) not in pools
-    assert tuple(step._graph.pool()) in pools  # the loss's temporaries are the loss graph's
+    assert (renderer.segments > 1) == split
+    pools = pools_holding_memory(torch.device("cuda"))
+    assert renderer.graph_pool is not None and renderer.graph_pool not in pools
+    assert step.graph_pool in pools  # the loss's temporaries are the loss graph's
 
 
 # ------------------------------------------------------------------------------------ GraphedLoss
@@ -281,7 +292,7 @@ def test_graph_loss_with_rays_split_into_segments_gives_renders_loss_and_gradien
     volume, geometry = rough_volume(device)
     force_segments(monkeypatch, None)
     renderer = wd.GraphedRenderer(volume, geometry, 2)
-    assert renderer._march.segments >= 3
+    assert renderer.segments >= 3
     target = wd.render(volume, random_poses(2, seed=56, device=device), geometry)
 
     def loss(image):
@@ -394,7 +405,7 @@ def synchronises_only_when_captured(image):
 def test_cuda_graph_loss_that_synchronises_is_refused_and_the_device_still_works(loss):
     volume = blob_volume("cuda")
     renderer = wd.GraphedRenderer(volume, GEOMETRY, 1)
-    assert renderer.graph_loss(lambda image: image.sum())._graph is not None
+    assert renderer.graph_loss(lambda image: image.sum()).graph_pool is not None
     torch.cuda.manual_seed(60)
     expected_random = torch.rand(4, device="cuda")
     torch.cuda.manual_seed(60)
@@ -405,4 +416,4 @@ def test_cuda_graph_loss_that_synchronises_is_refused_and_the_device_still_works
     torch.testing.assert_close(torch.rand(4, device="cuda"), expected_random, rtol=0, atol=0)
     pose = random_poses(1, seed=59, device="cuda")
     assert_same_image(renderer(pose), wd.render(volume, pose, GEOMETRY), renderer)
-    assert renderer.graph_loss(lambda image: image.sum())._graph is not None
+    assert renderer.graph_loss(lambda image: image.sum()).graph_pool is not None

@@ -4,7 +4,6 @@ Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the G
 """
 
 import gc
-import importlib
 import weakref
 from dataclasses import replace
 
@@ -12,9 +11,7 @@ import pytest
 import torch
 
 import warpdrr as wd
-
-# The module, which the package's `render` function shadows as an attribute.
-render_module = importlib.import_module("warpdrr.render")
+from warpdrr import bridge
 
 # A small detector and volume so that all of this runs in seconds on one CPU core.
 GEOMETRY = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5)
@@ -153,45 +150,33 @@ def test_reference_is_twice_differentiable():
     assert torch.isfinite(second).all() and second.abs().sum() > 0
 
 
-def test_single_voxel_projects_onto_pinhole_pixel(device):
-    values = torch.zeros(41, 41, 41)
-    values[20 + 6, 20 - 5, 20 + 8] = 1.0  # volume point (x, y, z) = (8, -5, 6) * spacing
-    spacing = 2.0
-    volume = wd.Volume(values.to(device), (spacing,) * 3)
-    g = wd.Geometry(sdd=1020.0, sid=800.0, height=61, width=71, pixel_size=1.0, step=0.25)
-    pose = torch.tensor([[0.0, 0.0, 0.0, 7.0, -3.0, 20.0]], device=device)
-    image = wd.render(volume, pose, g)[0].cpu()
-    point = torch.tensor([8.0, -5.0, 6.0]) * spacing + pose[0, 3:].cpu()
-    scale = g.sdd / (g.sid + point[2])
-    col = point[0] * scale / g.pixel_size + (g.width - 1) / 2
-    row = point[1] * scale / g.pixel_size + (g.height - 1) / 2
-    peak = int(image.argmax())
-    assert (peak // g.width, peak % g.width) == (round(float(row)), round(float(col)))
-    # The intensity centroid lands on the predicted sub-pixel position.
-    rows, cols = torch.meshgrid(torch.arange(g.height), torch.arange(g.width), indexing="ij")
-    total = image.sum()
-    assert float((image * rows).sum() / total) == pytest.approx(float(row), abs=0.05)
-    assert float((image * cols).sum() / total) == pytest.approx(float(col), abs=0.05)
+PINHOLE_GEOMETRIES = {
+    "centred-square": wd.Geometry(sdd=1020.0, sid=800.0, height=61, width=71, pixel_size=1.0, step=0.25),
+    # Centred square pixels would put the voxel 6.5 columns and about 9 rows away.
+    "offset-rectangular": wd.Geometry(
+        sdd=1020.0, sid=800.0, height=41, width=71, pixel_size=1.0, step=0.25, pixel_size_y=1.7, x0=6.5, y0=-9.0
+    ),
+}
 
 
 @pytest.mark.parametrize("backend", ["warp", "torch"])
-def test_single_voxel_lands_on_the_pinhole_pixel_of_an_offset_detector(device, backend):
-    """Rectangular pixels and a detector centre at (x0, y0) from the principal point: a point at
-    camera (X, Y, Z) projects to x = X * sdd / (sid + Z), y likewise, and so onto column
-    (x - x0) / pixel_size + (W - 1) / 2 and row (y - y0) / pixel_size_y + (H - 1) / 2."""
+@pytest.mark.parametrize("name", sorted(PINHOLE_GEOMETRIES))
+def test_single_voxel_projects_onto_its_pinhole_pixel(device, backend, name):
+    """A point at camera (X, Y, Z) projects to x = X * sdd / (sid + Z), y likewise, and so onto
+    column (x - x0) / pixel_size + (W - 1) / 2 and row (y - y0) / pixel_size_y + (H - 1) / 2: with
+    the detector centred on the beam and square pixels, and with rectangular pixels and the
+    detector's centre at (x0, y0) from the principal point."""
     values = torch.zeros(41, 41, 41)
     values[20 + 6, 20 - 5, 20 + 8] = 1.0  # volume point (x, y, z) = (8, -5, 6) * spacing
     spacing = 2.0
     volume = wd.Volume(values.to(device), (spacing,) * 3)
-    g = wd.Geometry(sdd=1020.0, sid=800.0, height=41, width=71, pixel_size=1.0, step=0.25,
-                    pixel_size_y=1.7, x0=6.5, y0=-9.0)
+    g = PINHOLE_GEOMETRIES[name]
     pose = torch.tensor([[0.0, 0.0, 0.0, 7.0, -3.0, 20.0]], dtype=torch.float64, device=device)
     image = wd.render(volume, pose, g, backend=backend)[0].cpu().double()
     point = torch.tensor([8.0, -5.0, 6.0], dtype=torch.float64) * spacing + pose[0, 3:].cpu()
     scale = g.sdd / (g.sid + point[2])
     col = (point[0] * scale - g.x0) / g.pixel_size + (g.width - 1) / 2
     row = (point[1] * scale - g.y0) / g.pixel_size_y + (g.height - 1) / 2
-    # Centred square pixels would put it 6.5 columns and about 9 rows away: the test tells them apart.
     peak = int(image.argmax())
     assert (peak // g.width, peak % g.width) == (round(float(row)), round(float(col)))
     rows, cols = torch.meshgrid(torch.arange(g.height), torch.arange(g.width), indexing="ij")
@@ -460,19 +445,14 @@ def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
     # The renderer rejects such a pose, but only after its kernels have been queued on it (the test
     # is itself a kernel): they must end (no 2**31-sample march) and leave the other poses of the
     # batch alone. The test's flag says which batches were bad.
-    from warpdrr.render import _FiniteTest, _volume_buffers, _WarpDRR
-
     volume = blob_volume(device)
     poses = random_poses(3, seed=17, dtype=torch.float32, device=device)
-    empty_space, padded = _volume_buffers(volume, 8, True)
     for column in range(6):
         broken = poses.clone()
         broken[1, column] = bad
         broken.requires_grad_(True)
-        finite_test = _FiniteTest(torch.device(device))
-        image = _WarpDRR.apply(
-            volume.values, padded, broken, empty_space, volume.spacing, GEOMETRY, 8, True, "exact", finite_test
-        )
+        finite_test = bridge.FiniteTest(torch.device(device))
+        image = bridge.march(volume, broken, GEOMETRY, skip_empty=True, cell=8, sampler="exact", finite_test=finite_test)
         with pytest.raises(ValueError, match=r"rows \[1\]"):
             finite_test.raise_unless_finite(broken)
         (grad,) = torch.autograd.grad(image.sum(), broken)
@@ -573,6 +553,36 @@ def test_texture_follows_the_volume_not_its_address(device):
     torch.testing.assert_close(texture, exact, rtol=tolerance, atol=tolerance * float(exact.max()))
 
 
+@pytest.mark.parametrize("cell", [1, 2, 4])
+def test_empty_space_is_the_chessboard_distance_to_occupied_cells(cell):
+    from scipy import ndimage
+
+    values = torch.zeros(30, 20, 26)
+    values[2, 3, 4] = 1.0
+    values[25, 15, 20] = 2.0
+    occupied = bridge.occupied_cells(values, cell).numpy().astype(bool)
+    expected = ndimage.distance_transform_cdt(~occupied, metric="chessboard").clip(max=255)
+    distance = bridge.empty_space(values, cell)
+    assert distance.dtype == torch.uint8 and distance.shape == occupied.shape
+    assert distance.max() >= 4  # far enough apart for leaps over several cells
+    assert (distance.numpy() == expected).all()
+
+
+def test_occupied_cells_are_those_that_touch_non_zero_voxels():
+    values = torch.zeros(20, 20, 20)
+    values[9, 3, 15] = 1.0
+    occ = bridge.occupied_cells(values, 4)
+    assert occ.shape == (6, 6, 6)
+    # Continuous index u touches voxel n when u in (n - 1, n + 1): cells holding (u + 1) / 4 in (n/4, (n+2)/4).
+    expected = torch.zeros(6, 6, 6, dtype=torch.uint8)
+    for cz in range(6):
+        for cy in range(6):
+            for cx in range(6):
+                near = all(c * 4 < n + 2 and (c + 1) * 4 > n for c, n in ((cz, 9), (cy, 3), (cx, 15)))
+                expected[cz, cy, cx] = near
+    assert torch.equal(occ, expected)
+
+
 def test_padded_volume_follows_in_place_changes(device):
     """The padded copy the samplers read is cached; in-place writes to the values must refresh it."""
     volume = blob_volume(device)
@@ -627,14 +637,14 @@ def test_skipping_matches_dense_march_for_any_cell(device, sampler):
 
 def test_leaps_over_empty_cells_keep_the_dense_march(device):
     """A probe in an empty cell far from anything occupied leaps over the cube of empty cells around
-    it (Volume.empty_space): with small bodies scattered in air, at oblique poses, the image and the
+    it (bridge.empty_space): with small bodies scattered in air, at oblique poses, the image and the
     pose gradient are still the dense march's, bit for bit on CPU."""
     values = torch.zeros(28, 24, 30)
     g = torch.Generator().manual_seed(4)
     for z, y, x in ((3, 4, 5), (20, 6, 24), (12, 18, 10), (24, 20, 4)):
         values[z : z + 2, y : y + 3, x : x + 2] = 0.05 + 0.1 * torch.rand((2, 3, 2), generator=g)
     volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
-    assert volume.empty_space(1).max() >= 5
+    assert bridge.empty_space(volume.values, 1).max() >= 5
     pose = random_poses(3, seed=19, dtype=torch.float32, device=device)
     assert_skipping_is_the_dense_march(volume, pose, (1, 2, 3), device)
 
@@ -649,7 +659,7 @@ def rough_volume(device):
     volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
     geometry = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=0.3)
     assert wd.kernels.segments_per_ray(volume.shape, volume.spacing, geometry.step) >= 3
-    assert 0.0 < volume.occupancy(2).float().mean() < 0.9
+    assert 0.0 < bridge.occupied_cells(volume.values, 2).float().mean() < 0.9
     return volume, geometry
 
 
@@ -658,7 +668,7 @@ def force_segments(monkeypatch, segments):
     def policy(device, rays, shape, spacing, step):
         return wd.kernels.segments_per_ray(tuple(shape), spacing, step) if segments is None else segments
 
-    monkeypatch.setattr(render_module, "_segments", policy)
+    monkeypatch.setattr(bridge, "segments_for_launch", policy)
 
 
 @pytest.mark.parametrize("skip", [False, True])
@@ -702,12 +712,12 @@ def test_segments_cover_the_longest_ray():
 
 def test_only_small_cuda_launches_split_their_rays():
     shape, spacing, step = (20, 18, 22), (2.0, 2.5, 1.8), 0.3
-    assert render_module._segments(torch.device("cpu"), 1, shape, spacing, step) == 1
+    assert bridge.segments_for_launch(torch.device("cpu"), 1, shape, spacing, step) == 1
     if torch.cuda.is_available():
         cuda = torch.device("cuda")
-        per_sm = render_module.SPLIT_RAYS_PER_SM * render_module._sm_count(cuda)
-        assert render_module._segments(cuda, per_sm, shape, spacing, step) == wd.kernels.segments_per_ray(shape, spacing, step)
-        assert render_module._segments(cuda, per_sm + 1, shape, spacing, step) == 1
+        per_sm = bridge.SPLIT_RAYS_PER_SM * bridge.sm_count(cuda)
+        assert bridge.segments_for_launch(cuda, per_sm, shape, spacing, step) == wd.kernels.segments_per_ray(shape, spacing, step)
+        assert bridge.segments_for_launch(cuda, per_sm + 1, shape, spacing, step) == 1
 
 
 def test_samples_at_the_support_edges(device):
@@ -750,7 +760,7 @@ def test_padded_lookup_is_zero_padding_for_any_point():
     import warp as wp
 
     from warpdrr.kernels import raymarch
-    from warpdrr.render import _trilinear_reference
+    from warpdrr.reference import trilinear_reference
 
     @wp.kernel
     def probe(padded: wp.array3d(dtype=wp.float32), points: wp.array(dtype=wp.vec3), value: wp.array(dtype=float), grad: wp.array(dtype=wp.vec3)):
@@ -770,12 +780,12 @@ def test_padded_lookup_is_zero_padding_for_any_point():
             p[:, a] = x
             points.append(p)
     points = torch.cat(points).contiguous()
-    padded = volume._padded_values(raymarch.VOLUME_PAD)
+    padded = bridge.padded_values(volume.values, raymarch.VOLUME_PAD)
     value = wp.zeros(len(points), dtype=float, device="cpu")
     grad = wp.zeros(len(points), dtype=wp.vec3, device="cpu")
     wp.launch(probe, dim=len(points), inputs=[wp.from_torch(padded), wp.from_torch(points, dtype=wp.vec3), value, grad], device="cpu")
     u = points.double().requires_grad_(True)
-    expected = _trilinear_reference(values.double(), u)
+    expected = trilinear_reference(values.double(), u)
     (expected_grad,) = torch.autograd.grad(expected.sum(), u)
     torch.testing.assert_close(wp.to_torch(value).double(), expected.detach(), rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(wp.to_torch(grad).double(), expected_grad, rtol=1e-5, atol=1e-5)
@@ -790,7 +800,6 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     import warp as wp
 
     from warpdrr import kernels
-    from warpdrr.render import _Launcher
 
     @wp.kernel
     def convert(poses: wp.array2d(dtype=wp.float32), rotations: wp.array(dtype=wp.mat33), translations: wp.array(dtype=wp.vec3)):
@@ -806,7 +815,7 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     rotations = torch.empty((7, 3, 3), device=device)
     translations = torch.empty((7, 3), device=device)
     grad_pose = torch.empty((7, 6), device=device)
-    launcher = _Launcher(pose.device)
+    launcher = bridge.Launcher(pose.device)
     a = launcher.array
     launcher.launch(convert, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
     block = kernels.ADJOINT_BLOCK if device == "cuda" else 1  # as the bridge launches it (tiled)

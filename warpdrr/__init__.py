@@ -15,7 +15,8 @@ from .geometry import (
     pose_to_rt,
     sample_poses,
 )
-from .render import ray_directions, render, render_channels, render_reference
+from .reference import ray_directions, render_reference
+from .render import render, render_channels
 from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom

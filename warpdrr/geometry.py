@@ -1,4 +1,5 @@
-"""C-arm geometry, CT volumes and pose conventions: plain documented types, no rendering.
+"""C-arm geometry, CT volumes and pose conventions: plain documented types and their checks, no
+rendering.
 
 Frames (all lengths in mm, all angles in degrees):
 
@@ -181,8 +182,6 @@ class Volume:
         self.values = values
         self.spacing = spacing
         self.hu = hu
-        self._occupancy_cache: dict = {}
-        self._padded_cache: tuple | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -201,74 +200,6 @@ class Volume:
         """A copy on ``device`` (gradients flow through the copy as through ``Tensor.to``)."""
         hu = None if self.hu is None else self.hu.to(device)
         return Volume(self.values.to(device), self.spacing, hu=hu)
-
-    def occupancy(self, cell: int) -> torch.Tensor:
-        """Empty-space map for the renderer: uint8 (nz, ny, nx), 1 where a cell of ``cell`` voxels
-        holds a sample whose 8 trilinear neighbours are not all zero.
-
-        Cell c along an axis covers continuous voxel indices [c*cell - 1, (c+1)*cell - 1); its samples
-        read voxels c*cell - 1 ... (c+1)*cell - 1, so the map is a max-pool of the non-zero mask with
-        a kernel of cell + 1 voxels and stride cell. Cached per cell size until ``values`` changes.
-        """
-        key = (cell, self.values._version, self.values.data_ptr())
-        cached = self._occupancy_cache.get(key)
-        if cached is not None:
-            return cached
-        with torch.no_grad():
-            nonzero = (self.values.detach() != 0).to(torch.float32)[None, None]
-            cells = [(n + 1 + cell - 1) // cell for n in self.shape]
-            pads = []
-            for n, c in zip(reversed(self.shape), reversed(cells)):
-                pads += [1, c * cell + 1 - (n + 1)]
-            padded = torch.nn.functional.pad(nonzero, pads)
-            occ = torch.nn.functional.max_pool3d(padded, kernel_size=cell + 1, stride=cell)[0, 0]
-            occ = occ.to(torch.uint8).contiguous()
-        self._occupancy_cache = {key: occ}  # drops the maps of older values
-        return occ
-
-    def empty_space(self, cell: int) -> torch.Tensor:
-        """What empty-space skipping reads: uint8 (nz, ny, nx) over the cells of :meth:`occupancy`,
-        0 for an occupied cell, else the Chebyshev distance in cells to the nearest occupied one
-        (255 at most). A value d > 0 says every cell within d - 1 cells of this one, on every axis, is
-        empty too, so a ray can leap to the exit of that (2d - 1)-cell cube with one probe instead of
-        probing each cell of it. Cached with the occupancy until ``values`` changes.
-        """
-        key = ("empty_space", cell, self.values._version, self.values.data_ptr())
-        cached = self._occupancy_cache.get(key)
-        if cached is not None:
-            return cached
-        occupied = self.occupancy(cell).bool()
-        with torch.no_grad():
-            distance = torch.full(occupied.shape, 255, dtype=torch.uint8, device=occupied.device)
-            distance = distance.masked_fill(occupied, 0)
-            # After d dilations by a 3 x 3 x 3 max-pool, reached holds the cells within d of an
-            # occupied one; those first reached at step d are at distance d. No early exit: testing
-            # for one would synchronise with the host (the map is made once per cell size).
-            reached = occupied.to(torch.float32)[None, None]
-            for d in range(1, min(max(occupied.shape), 255)):
-                reached = torch.nn.functional.max_pool3d(reached, kernel_size=3, stride=1, padding=1)
-                distance = distance.masked_fill((reached[0, 0] > 0) & (distance == 255), d)
-            distance = distance.contiguous()
-        self._occupancy_cache[key] = distance
-        return distance
-
-    def _padded_values(self, margin: int) -> torch.Tensor:
-        """The values with ``margin`` zero voxels on every side, float32 contiguous, detached: what
-        the renderer's samplers read, so their 8 corner loads need no bounds checks.
-
-        Cached until ``values`` change: the key holds the tensor itself (so its memory cannot be
-        reused by another tensor with the same address), its version counter (bumped by every
-        in-place write) and its data pointer (changed by ``.data`` or ``set_`` swaps).
-        """
-        values = self.values
-        key = (margin, values._version, values.data_ptr())
-        cached = self._padded_cache
-        if cached is not None and cached[0] is values and cached[1] == key:
-            return cached[2]
-        with torch.no_grad():
-            padded = torch.nn.functional.pad(values.detach(), (margin,) * 6).contiguous()
-        self._padded_cache = (values, key, padded)
-        return padded
 
     def __repr__(self) -> str:
         hu = ", with HU" if self.hu is not None else ""
@@ -413,6 +344,25 @@ def check_pose(pose: torch.Tensor, name: str = "pose", finite: bool = True) -> t
     if finite and not bool(torch.isfinite(pose.detach()).all()):
         raise ValueError(f"{name} contains NaN or infinity (batch rows {nonfinite_rows(pose)})")
     return pose
+
+
+def check_scene(volume: "Volume", geometry: Geometry) -> None:
+    """TypeError unless ``volume`` is a :class:`Volume` and ``geometry`` a :class:`Geometry`."""
+    if not isinstance(volume, Volume):
+        raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
+    if not isinstance(geometry, Geometry):
+        raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
+
+
+def check_render_inputs(volume: "Volume", pose: torch.Tensor, geometry: Geometry, finite: bool = True) -> None:
+    """What every renderer checks of its inputs: :func:`check_scene`, the pose on the volume's
+    device, and :func:`check_pose` (``finite`` as there)."""
+    check_scene(volume, geometry)
+    if isinstance(pose, torch.Tensor) and pose.device != volume.device:
+        raise ValueError(
+            f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)"
+        )
+    check_pose(pose, finite=finite)
 
 
 def pose_to_rt(pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

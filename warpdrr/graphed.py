@@ -26,17 +26,9 @@ from typing import Callable
 
 import torch
 
-from .geometry import Geometry, Volume
-from .render import (
-    DEFAULT_CELL,
-    _check_inputs,
-    _check_march_options,
-    _check_scene,
-    _finite_test,
-    _Launcher,
-    _RayMarch,
-    _volume_buffers,
-)
+from . import bridge
+from .bridge import DEFAULT_CELL
+from .geometry import Geometry, Volume, check_render_inputs, check_scene
 
 __all__ = ["GraphedRenderer", "GraphedLoss"]
 
@@ -84,34 +76,35 @@ class GraphedRenderer:
     ):
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive number of poses, got {batch_size!r}")
-        _check_scene(volume, geometry)
+        check_scene(volume, geometry)
         if volume.values.requires_grad:
             raise ValueError(
                 "GraphedRenderer differentiates with respect to the pose only, but the volume's values "
                 "require grad: use warpdrr.render for volume gradients, or a Volume of detached values"
             )
-        _check_march_options(sampler, cell)
+        bridge.check_march_options(sampler, cell)
         self.volume, self.geometry, self.batch_size = volume, geometry, batch_size
         self.device = device = volume.device
         values = volume.values.detach().contiguous()
-        # The values' tensor, version counter and address, as Volume's own caches key them.
-        self._values_state = (volume.values, volume.values._version, volume.values.data_ptr())
+        # The values' tensor and version, as the bridge's caches of what the march reads key them.
+        self._values_state = (volume.values, bridge.tensor_version(volume.values))
         skip = bool(skip_empty)
-        empty_space, padded = _volume_buffers(volume, cell, skip)
+        buffers = bridge.march_buffers(volume.values, cell, skip, sampler)
         image_shape = (batch_size, geometry.height, geometry.width)
         self._pose = torch.zeros((batch_size, 6), dtype=torch.float32, device=device)
         # The forward graph writes the image here and a call returns a copy, so the backward graph
         # reads its incoming gradient from the same buffer: one image of memory fewer.
         self._image = torch.zeros(image_shape, dtype=torch.float32, device=device)
         # The buffers the launches read, held for as long as the graphs may replay them.
-        self._held = (values, padded, empty_space)
+        self._held = (values, buffers)
         # Which call's pose the pose buffer holds (see _pose_gradient).
         self._calls = itertools.count(1)
         self._pose_of_call = 0
 
         def march_on_current_stream():
-            return _RayMarch(_Launcher(device), values, padded, empty_space, volume.spacing, self._pose, geometry,
-                             cell, skip, sampler)
+            return bridge.RayMarch(
+                bridge.Launcher(device), values, buffers, volume.spacing, self._pose, geometry, cell, skip, sampler
+            )
 
         def make_scratch(march):
             # Every buffer the launches write is the renderer's, made outside the captures, so the
@@ -156,6 +149,30 @@ class GraphedRenderer:
             return _GraphedDRR.apply(pose, self)
         return self._render(pose)
 
+    @property
+    def segments(self) -> int:
+        """How many segments the forward splits each ray into (1: a thread per ray; more only for
+        small CUDA batches, whose pixels then equal render()'s to float rounding)."""
+        return self._march.segments
+
+    @property
+    def buffers(self) -> dict[str, torch.Tensor]:
+        """The buffers the renderer's launches write, by name ("pose", "image", "segment_sums" when
+        rays split, "adjoint_partials", "grad_pose"): what it holds besides the volume's buffers."""
+        named = {
+            "pose": self._pose,
+            "image": self._image,
+            "segment_sums": self._segment_sums,
+            "adjoint_partials": self._adjoint_partials,
+            "grad_pose": self._grad_pose,
+        }
+        return {name: buffer for name, buffer in named.items() if buffer is not None}
+
+    @property
+    def graph_pool(self) -> tuple | None:
+        """The memory pool id of the renderer's CUDA graphs (None on the CPU, where there are none)."""
+        return None if self._forward_graph is None else tuple(self._forward_graph.pool())
+
     def graph_loss(self, loss: Callable[[torch.Tensor], torch.Tensor]) -> "GraphedLoss":
         """``loss(image)`` and its gradient with respect to the pose, as one CUDA graph replay per
         call: see :class:`GraphedLoss`."""
@@ -171,12 +188,12 @@ class GraphedRenderer:
         return self._march.pose_gradient(grad_image, partials=self._adjoint_partials, grad_pose=self._grad_pose)
 
     def _check(self, pose: torch.Tensor) -> None:
-        _check_inputs(self.volume, pose, self.geometry, finite=False)  # the kernels test the values
+        check_render_inputs(self.volume, pose, self.geometry, finite=False)  # the kernels test the values
         if pose.shape[0] != self.batch_size:
             raise ValueError(f"this GraphedRenderer renders batches of {self.batch_size} poses, got {pose.shape[0]}")
-        values, version, address = self._values_state
+        values, version = self._values_state
         current = self.volume.values
-        if current is not values or current._version != version or current.data_ptr() != address:
+        if current is not values or bridge.tensor_version(current) != version:
             raise ValueError(
                 "the volume's values changed since this GraphedRenderer was built (its graphs read the "
                 "old ones): build a new renderer"
@@ -187,8 +204,8 @@ class GraphedRenderer:
         answer the caller reads once its work is queued."""
         self._pose.copy_(pose.detach())
         self._pose_of_call = next(self._calls)
-        finite_test = _finite_test(self.device)
-        launcher = _Launcher(self.device) if self.device.type == "cuda" else self._march.launcher
+        finite_test = bridge.finite_test(self.device)
+        launcher = bridge.Launcher(self.device) if self.device.type == "cuda" else self._march.launcher
         finite_test.queue(launcher, self.batch_size, self._march.poses)
         return finite_test
 
@@ -324,6 +341,12 @@ class GraphedLoss:
         value, grad_pose = value.clone(), grad_pose.clone()
         finite_test.raise_unless_finite(pose)
         return value, grad_pose.to(pose.dtype)
+
+    @property
+    def graph_pool(self) -> tuple | None:
+        """The memory pool id of the step's CUDA graph, which holds the loss's temporaries (None on
+        the CPU, where the step runs eagerly)."""
+        return None if self._graph is None else tuple(self._graph.pool())
 
     def __repr__(self) -> str:
         return f"GraphedLoss({getattr(self.loss, '__name__', type(self.loss).__name__)}, {self.renderer})"

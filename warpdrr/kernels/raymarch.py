@@ -3,7 +3,7 @@
 One source for CPU and CUDA. Nothing here knows about torch. Each thread reads its pose (B, 6: rx, ry,
 rz deg, tx, ty, tz mm) and turns it into a rotation R and translation t (camera <- volume, mm) with
 ``pose.pose_rt``: a few sines and cosines per thread cost less than a separate launch per call. The
-torch bridge in ``warpdrr/render.py`` launches and chains gradients.
+torch bridge in ``warpdrr/bridge.py`` launches and chains gradients.
 
 Ray model (shared with the torch reference ``render_reference``): the ray of pixel (i, j) leaves the
 source s = (0, 0, -sid) towards the pixel centre; samples sit at distances (k + 0.5) * step from the
@@ -27,7 +27,7 @@ scatters with atomics. The forward kernel can read the volume through a wp.Textu
 bits of the interpolation weights, so images differ from the exact interpolant by ~1e-3 relative;
 on CPU Warp filters in software, exactly).
 
-Empty-space skipping (a grid of cells of C voxels, ``Volume.empty_space``) marches the ray cell by
+Empty-space skipping (a grid of cells of C voxels, ``warpdrr.bridge.empty_space``) marches the ray cell by
 cell: one probe where the ray enters a cell, then either a dense loop over the samples inside it
 with no further probes (occupied), or a leap past every empty cell the map vouches for: an empty
 cell at Chebyshev distance d from the nearest occupied one is the centre of a cube of 2d - 1 empty
@@ -133,8 +133,20 @@ def texture_trilinear(padded: wp.array3d(dtype=wp.float32), texture: wp.Texture3
 
 
 @wp.func
-def exact_trilinear(padded: wp.array3d(dtype=wp.float32), texture: wp.Texture3D, u: wp.vec3):
+def exact_trilinear(padded: wp.array3d(dtype=Any), texture: wp.Texture3D, u: wp.vec3):
     return trilinear(padded, u)
+
+
+@wp.func
+def zero_sample(padded: wp.array3d(dtype=wp.float32)):
+    """A zero of the samples' type: float for a float32 volume..."""
+    return float(0.0)
+
+
+@wp.func
+def zero_sample(padded: wp.array3d(dtype=wp.vec4)):  # noqa: F811 (a Warp overload)
+    """... and wp.vec4 for a four-channel one."""
+    return wp.vec4()
 
 
 @wp.func
@@ -368,12 +380,13 @@ POSE_ADJOINT_OPTIONS = {"cuda_max_registers": 64}
 
 def _make_segment_sum(sampler: str, skip: bool):
     """The sum of mu over samples [k, k_stop) of a ray, for ``sampler`` and skipping: the one loop
-    of every forward kernel (over a whole ray, or over one segment of it)."""
+    of every forward kernel (over a whole ray, or over one segment of it; of a float32 volume, or of
+    four channels at once for the exact sampler)."""
     value_at = texture_trilinear if sampler == "texture" else exact_trilinear
 
     @wp.func
     def segment_sum(
-        padded: wp.array3d(dtype=wp.float32),
+        padded: wp.array3d(dtype=Any),
         texture: wp.Texture3D,
         empty_space: wp.array3d(dtype=wp.uint8),
         cell: float,
@@ -383,7 +396,7 @@ def _make_segment_sum(sampler: str, skip: bool):
         k_stop: int,
         step: float,
     ):
-        total = float(0.0)
+        total = zero_sample(padded)
         if wp.static(skip):
             while k < k_stop:
                 occupied, k_next = cell_segment(empty_space, u0, du, k, k_stop, cell, step)
@@ -499,11 +512,13 @@ def sum_segments(segment_sums: wp.array3d(dtype=wp.float32), step: float, image:
 
 
 def _make_forward_channels(skip: bool, **options):
+    segment_sum = _make_segment_sum("exact", skip)
     name = "drr_forward_channels" + ("_skip" if skip else "") + options.pop("suffix", "")
 
     @wp.kernel(name=name, enable_backward=False, **{**FORWARD_OPTIONS, **options})
     def drr_forward_channels(
         padded: wp.array3d(dtype=wp.vec4),
+        texture: wp.Texture3D,
         empty_space: wp.array3d(dtype=wp.uint8),
         cell: float,
         spacing: wp.vec3,
@@ -518,8 +533,9 @@ def _make_forward_channels(skip: bool, **options):
         """One thread per ray, four channels per sample: the line integrals of the (up to) four
         channels of ``padded`` go to image[b, first_channel + m, i, j] for the m < 4 channels the
         image has. ``empty_space`` is the map of the four channels' union (a cell is empty when every
-        channel is zero there). The rays, samples and per-channel arithmetic are drr_forward's, so
-        each channel is the image of a float32 volume of its values; one march serves four."""
+        channel is zero there); ``texture`` is a placeholder the exact sampler never reads. The rays,
+        samples, loop and per-channel arithmetic are drr_forward's, so each channel is the image of a
+        float32 volume of its values; one march serves four."""
         height = image.shape[2]
         width = image.shape[3]
         b, p = wp.tid()
@@ -530,20 +546,7 @@ def _make_forward_channels(skip: bool, **options):
         direction, u0, du, k, k_end = ray_samples(
             i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
         )
-        total = wp.vec4()
-        if wp.static(skip):
-            while k < k_end:
-                occupied, k_next = cell_segment(empty_space, u0, du, k, k_end, cell, step)
-                if occupied:
-                    while k < k_next:
-                        total += trilinear(padded, sample_point(u0, du, k, step))
-                        k += 1
-                k = k_next
-        else:
-            while k < k_end:
-                total += trilinear(padded, sample_point(u0, du, k, step))
-                k += 1
-        total = total * step
+        total = wp.static(segment_sum)(padded, texture, empty_space, cell, u0, du, k, k_end, step) * step
         for m in range(4):
             if first_channel + m < image.shape[1]:
                 image[b, first_channel + m, i, j] = total[m]

@@ -57,6 +57,8 @@ def subtract(a, b):
 
 
 def occupancy(d, voxel):
-    """Fraction of a voxel of size ``voxel`` mm inside the surface (a linear ramp over one voxel):
-    partial volume, so that cortices thinner than a voxel keep their projected mass."""
+    """Occupancy: the fraction of a voxel of size ``voxel`` mm inside the surface at signed distance
+    ``d`` mm (a linear ramp over one voxel), i.e. partial volume, so that cortices thinner than a
+    voxel keep their projected mass. (The renderer's empty-space map is a different thing, its
+    "occupied cells": see warpdrr.bridge.)"""
     return (0.5 - d / voxel).clamp(0.0, 1.0)
