@@ -1,3 +1,4 @@
+import json
 import math
 
 import pytest
@@ -165,3 +166,45 @@ def test_volume_carries_hu_on_its_grid_and_device():
         Volume(values, (1.0, 1.0, 1.0), hu=torch.zeros(4, 5, 6, dtype=torch.float64))
     with pytest.raises(ValueError, match="NaN"):
         Volume(values, (1.0, 1.0, 1.0), hu=torch.full((4, 5, 6), float("nan")))
+
+
+# --- Bad geometry values (issue 26): each of these was accepted or misreported before. ---
+
+
+def test_distances_accept_numpy_and_zero_dim_tensor_numbers_stored_as_float():
+    g = wd.Geometry(
+        sdd=np.float32(1000.0), sid=torch.tensor(700.0), height=np.int32(40), width=torch.tensor(30),
+        pixel_size=np.float64(1.5), step=torch.tensor(2.0, dtype=torch.float64), x0=np.float32(1.25), y0=-2,
+    )
+    assert g == wd.Geometry(sdd=1000.0, sid=700.0, height=40, width=30, pixel_size=1.5, step=2.0, x0=1.25, y0=-2.0)
+    for name in ("sdd", "sid", "pixel_size", "pixel_size_y", "step", "x0", "y0"):
+        assert type(getattr(g, name)) is float, name
+    assert type(g.height) is int and type(g.width) is int
+    json.dumps(g.to_dict())  # plain Python numbers
+
+
+@pytest.mark.parametrize("value", [True, np.bool_(False), torch.tensor(True), torch.tensor([1.0]), "1.0", None])
+def test_distances_refuse_bools_and_non_numbers(value):
+    with pytest.raises(TypeError, match="Geometry.step must be a number"):
+        wd.Geometry(step=value)
+
+
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"sdd": 1e39, "sid": 800.0}, "sdd = 1e\\+39 mm is beyond what the float32 kernels"),
+        ({"sdd": 2e20, "sid": 800.0}, "sdd = 2e\\+20 mm"),  # finite in float32, its square is not
+        ({"step": 1e-46}, "step = 1e-46 mm rounds to zero in float32"),
+        ({"x0": -1e30}, "x0"),
+        ({"pixel_size": 1e16, "width": 1000}, "detector reaches .* along its width"),
+    ],
+)
+def test_geometry_beyond_float32_range_is_an_error(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        wd.Geometry(**kwargs)
+
+
+@pytest.mark.parametrize("args, word", [((-4,), "height"), ((0,), "height"), ((8, -1), "width"), ((8, 2.5), "width")])
+def test_with_detector_names_the_detector_size(args, word):
+    with pytest.raises(ValueError, match=f"with_detector: {word} must be a positive integer number of pixels"):
+        wd.Geometry.paper().with_detector(*args)

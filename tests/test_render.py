@@ -883,3 +883,56 @@ def test_render_channels_is_forward_only_and_checks_its_inputs(device):
         wd.render_channels(channels, spacing, bad, GEOMETRY)
     with pytest.raises(ValueError, match="cell"):
         wd.render_channels(channels, spacing, pose, GEOMETRY, cell=0)
+
+
+# --- Sizes and steps the kernels cannot serve (issue 26): refused before anything is allocated. ---
+
+
+def test_a_step_so_large_that_rays_get_no_or_one_sample_is_refused(device):
+    volume = blob_volume(device)
+    pose = random_poses(1, seed=29, device=device)
+    channels = volume.values[None]
+    for step in (1e6, 30.0):  # the blob's support is 42 x 47.5 x 41.4 mm: 30 mm would leave 1 sample
+        geometry = replace(GEOMETRY, step=step)
+        for call in (
+            lambda: wd.render(volume, pose, geometry),
+            lambda: wd.render_reference(volume, pose, geometry),
+            lambda: wd.GraphedRenderer(volume, geometry, 1),
+            lambda: wd.render_channels(channels, volume.spacing, pose, geometry),
+        ):
+            with pytest.raises(ValueError, match="step = .* mm is too large for this volume"):
+                call()
+    assert wd.render(volume, pose, replace(GEOMETRY, step=20.0)).max() > 0  # at most half the smallest side
+
+
+def test_a_step_so_small_that_rays_get_more_samples_than_the_kernels_count_is_refused():
+    volume = blob_volume()
+    with pytest.raises(ValueError, match="too small for this volume"):
+        wd.render(volume, torch.zeros(1, 6), replace(GEOMETRY, step=1e-8))
+
+
+def test_huge_detectors_and_batches_are_refused_before_allocating(monkeypatch):
+    volume = blob_volume()
+    huge = wd.Geometry(height=200_000, width=200_000, pixel_size=0.01)
+    pose = torch.zeros(1, 6)
+    many = torch.zeros(1, 6).expand(10**9, 6)  # a billion poses in 24 bytes
+    for call in (
+        lambda: wd.render(volume, pose, huge),
+        lambda: wd.render(volume, many, GEOMETRY),
+        lambda: wd.render_reference(volume, many, GEOMETRY),
+        lambda: wd.render_channels(volume.values[None].expand(4, -1, -1, -1), volume.spacing, many, GEOMETRY),
+        lambda: wd.GraphedRenderer(volume, huge, 1),
+        lambda: wd.GraphedRenderer(volume, GEOMETRY, 10**9),
+    ):
+        with pytest.raises(ValueError, match=r"would allocate .* GiB .* above warpdrr.geometry.max_render_bytes"):
+            call()
+    # The limit is the caller's to change.
+    monkeypatch.setattr(wd.geometry, "max_render_bytes", 1000)
+    with pytest.raises(ValueError, match="max_render_bytes"):
+        wd.render(volume, torch.zeros(1, 6), GEOMETRY)  # 18 x 15 float32: 1080 bytes
+    monkeypatch.setattr(wd.geometry, "max_render_bytes", 2000)
+    assert wd.render(volume, torch.zeros(1, 6), GEOMETRY).shape == (1, 18, 15)
+    # Past the memory limit, a Warp launch has at most 2**31 threads: a clear error too.
+    monkeypatch.setattr(wd.geometry, "max_render_bytes", 2**50)
+    with pytest.raises(ValueError, match="more than a Warp launch's 2\\*\\*31"):
+        wd.render(volume, pose, wd.Geometry(height=50_000, width=50_000, pixel_size=0.01))

@@ -35,7 +35,7 @@ Public interface:
   differentiable image (autograd through hand-written adjoints); ``march_channels(channels,
   spacing, pose, geometry, *, skip_empty, cell, finite_test)``: the forward-only multi-channel image.
   Both queue the pose test and leave reading its answer to the caller.
-* Checks: ``check_march_options(sampler, cell)``, ``check_channels(channels, pose)``.
+* Checks: ``check_march_options(sampler, cell, geometry)``, ``check_channels(channels, pose)``.
 * ``DEFAULT_CELL``: the empty-space cell size (voxels) the renderers use by default.
 """
 
@@ -619,12 +619,19 @@ def finite_test(device: torch.device) -> FiniteTest:
 # ------------------------------------------------------------------------------------------ checks
 
 
-def check_march_options(sampler: str, cell: int) -> None:
-    """ValueError unless ``sampler`` is "exact" or "texture" and ``cell`` a positive number of voxels."""
+def check_march_options(sampler: str, cell: int, geometry: Geometry) -> None:
+    """ValueError unless ``sampler`` is "exact" or "texture", ``cell`` a positive number of voxels,
+    and ``geometry``'s detector small enough for a launch (a thread per pixel, counted in int32)."""
     if sampler not in ("exact", "texture"):
         raise ValueError(f"unknown sampler {sampler!r}: choose 'exact' or 'texture'")
     if not isinstance(cell, int) or isinstance(cell, bool) or cell < 1:
         raise ValueError(f"cell must be a positive number of voxels, got {cell!r}")
+    threads = kernels.pixel_threads(geometry.height, geometry.width)
+    if threads >= 2**31:
+        raise ValueError(
+            f"a {geometry.height} x {geometry.width} detector needs {threads} threads per image, more than "
+            "a Warp launch's 2**31: use a smaller detector"
+        )
 
 
 def check_channels(channels, pose) -> None:

@@ -78,23 +78,27 @@ class Geometry:
     def __post_init__(self) -> None:
         if self.pixel_size_y is None:
             object.__setattr__(self, "pixel_size_y", self.pixel_size)
-        for name in ("sdd", "sid", "pixel_size", "pixel_size_y", "step"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"Geometry.{name} must be a positive finite number of mm, got {value!r}")
-        for name in ("x0", "y0"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"Geometry.{name} must be a finite number of mm, got {value!r}")
+        # Distances: Python, numpy or 0-d tensor numbers, stored as float; sizes stored as int.
+        for name in ("sdd", "sid", "pixel_size", "pixel_size_y", "step", "x0", "y0"):
+            object.__setattr__(self, name, _distance(f"Geometry.{name}", getattr(self, name), positive=name[0] not in "xy"))
         for name in ("height", "width"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"Geometry.{name} must be a positive integer number of pixels, got {value!r}")
+            object.__setattr__(self, name, _pixel_count(f"Geometry.{name}", getattr(self, name)))
         if self.sid >= self.sdd:
             raise ValueError(
                 f"Geometry.sid ({self.sid} mm) must be smaller than sdd ({self.sdd} mm): "
                 "the isocentre lies between source and detector"
             )
+        # The kernels compute in float32: the detector's extent must be within reach there too.
+        for name, size, pitch, offset in (
+            ("width", self.width, self.pixel_size, self.x0),
+            ("height", self.height, self.pixel_size_y, self.y0),
+        ):
+            extent = abs(offset) + size * pitch
+            if extent > _MAX_DISTANCE:
+                raise ValueError(
+                    f"Geometry's detector reaches {extent:.3g} mm from the principal point along its {name}, "
+                    f"beyond what the float32 kernels can compute with ({_MAX_DISTANCE:.0e} mm)"
+                )
 
     @classmethod
     def paper(cls, step: float = 1.0) -> "Geometry":
@@ -111,7 +115,8 @@ class Geometry:
         ``height``) covering the same field of view: each axis's pitch is scaled by its own ratio
         (``pixel_size * self.width / width`` and ``pixel_size_y * self.height / height``), and the
         detector's centre, hence ``x0`` and ``y0``, stays where it is."""
-        width = height if width is None else width
+        height = _pixel_count("with_detector: height", height)
+        width = height if width is None else _pixel_count("with_detector: width", width)
         pixel = self.pixel_size * (self.width / width)
         pixel_y = self.pixel_size_y * (self.height / height)
         return replace(self, height=height, width=width, pixel_size=pixel, pixel_size_y=pixel_y)
@@ -133,6 +138,50 @@ class Geometry:
         if missing:
             raise ValueError(f"a geometry dict needs {', '.join(missing)} (got keys {sorted(d)})")
         return cls(**{name: d[name] for name in _GEOMETRY_FIELDS if name in d})
+
+
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+# The largest distance, mm, the kernels can square (ray lengths) in float32 without overflow.
+_MAX_DISTANCE = 1e18
+
+
+def _number(name: str, value) -> float:
+    """``value`` as a Python float: a Python, numpy or 0-d tensor real number (not a bool)."""
+    if isinstance(value, torch.Tensor):
+        if value.ndim != 0 or value.dtype == torch.bool or value.is_complex():
+            raise TypeError(f"{name} must be a number, got a tensor of shape {tuple(value.shape)} and {value.dtype}")
+        value = value.item()
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    return float(value)
+
+
+def _distance(name: str, value, positive: bool) -> float:
+    """``value`` (mm) as a float, or TypeError / ValueError naming ``name``: finite in float32 (what
+    the kernels compute in), and positive (not rounding to zero in float32) if ``positive``."""
+    number = _number(name, value)
+    if not math.isfinite(number):
+        raise ValueError(f"{name} must be a finite number of mm, got {value!r}")
+    if positive and number <= 0:
+        raise ValueError(f"{name} must be a positive finite number of mm, got {value!r}")
+    if abs(number) > _MAX_DISTANCE:
+        raise ValueError(
+            f"{name} = {number:.3g} mm is beyond what the float32 kernels can compute with "
+            f"(|distance| <= {_MAX_DISTANCE:.0e} mm, whose square is within float32's range)"
+        )
+    if positive and number < _FLOAT32_TINY:
+        raise ValueError(f"{name} = {number:.3g} mm rounds to zero in float32, which the kernels compute in")
+    return number
+
+
+def _pixel_count(name: str, value) -> int:
+    """``value`` as a positive int (Python, numpy or 0-d integer tensor), or ValueError naming ``name``."""
+    if isinstance(value, torch.Tensor) and value.ndim == 0 and not value.is_floating_point() and value.dtype != torch.bool:
+        value = value.item()
+    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer number of pixels, got {value!r}")
+    return int(value)
 
 
 # Geometry's fields in order; the first six are required in a dict, the last three optional.
@@ -354,15 +403,60 @@ def check_scene(volume: "Volume", geometry: Geometry) -> None:
         raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
 
 
-def check_render_inputs(volume: "Volume", pose: torch.Tensor, geometry: Geometry, finite: bool = True) -> None:
+def check_render_inputs(
+    volume: "Volume", pose: torch.Tensor, geometry: Geometry, finite: bool = True, value_bytes: int = 4
+) -> None:
     """What every renderer checks of its inputs: :func:`check_scene`, the pose on the volume's
-    device, and :func:`check_pose` (``finite`` as there)."""
+    device, :func:`check_pose`, :func:`check_step` and :func:`check_render_size` (images of
+    ``value_bytes`` per pixel), and last, if ``finite``, that the pose is finite (which reads it)."""
     check_scene(volume, geometry)
     if isinstance(pose, torch.Tensor) and pose.device != volume.device:
         raise ValueError(
             f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)"
         )
-    check_pose(pose, finite=finite)
+    check_pose(pose, finite=False)
+    check_step(geometry, volume.shape, volume.spacing)
+    check_render_size(pose.shape[0], geometry, value_bytes=value_bytes)
+    if finite:
+        check_pose(pose)
+
+
+def check_step(geometry: Geometry, shape: tuple, spacing: tuple) -> None:
+    """ValueError unless ``geometry.step`` samples a volume of ``shape`` voxels and ``spacing`` mm:
+    every ray through the volume's centre gets at least two samples (it crosses the support, the
+    voxel box grown by one voxel, over at least its smallest side), and no ray more than 2**31 (the
+    kernels count samples in int32)."""
+    sides = [(n + 1) * d for n, d in zip(shape, spacing)]
+    if geometry.step > min(sides) / 2:
+        raise ValueError(
+            f"Geometry.step = {geometry.step:g} mm is too large for this volume: rays through it may get "
+            f"no or one sample (its support is {' x '.join(f'{side:g}' for side in sides)} mm); "
+            f"use a step of at most {min(sides) / 2:g} mm, e.g. the voxel size"
+        )
+    longest = math.sqrt(sum(side * side for side in sides))
+    if longest / geometry.step >= 2**31 - 2:
+        raise ValueError(
+            f"Geometry.step = {geometry.step:g} mm is too small for this volume: its longest ray would get "
+            f"{longest / geometry.step:.3g} samples, more than the kernels' 2**31"
+        )
+
+
+# The largest image, in bytes, a renderer allocates; larger requests raise ValueError before any
+# allocation. Raise it (``warpdrr.geometry.max_render_bytes = ...``) to render larger images.
+max_render_bytes = 16 * 2**30
+
+
+def check_render_size(batch: int, geometry: Geometry, channels: int = 1, value_bytes: int = 4, what: str = "render") -> None:
+    """ValueError, before anything is allocated, if ``batch`` images of ``channels`` channels on
+    ``geometry``'s detector, at ``value_bytes`` per pixel, exceed ``max_render_bytes``."""
+    size = batch * channels * geometry.height * geometry.width * value_bytes
+    if size > max_render_bytes:
+        shape = (batch, channels, geometry.height, geometry.width) if channels != 1 else (batch, geometry.height, geometry.width)
+        raise ValueError(
+            f"{what} would allocate {size / 2**30:.1f} GiB for images of shape {shape}, above "
+            f"warpdrr.geometry.max_render_bytes ({max_render_bytes / 2**30:.1f} GiB): use a smaller detector "
+            "or batch, or raise that limit"
+        )
 
 
 def pose_to_rt(pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

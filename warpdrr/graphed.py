@@ -28,7 +28,7 @@ import torch
 
 from . import bridge
 from .bridge import DEFAULT_CELL
-from .geometry import Geometry, Volume, check_render_inputs, check_scene
+from .geometry import Geometry, Volume, check_render_inputs, check_render_size, check_scene, check_step
 
 __all__ = ["GraphedRenderer", "GraphedLoss"]
 
@@ -77,12 +77,14 @@ class GraphedRenderer:
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive number of poses, got {batch_size!r}")
         check_scene(volume, geometry)
+        check_step(geometry, volume.shape, volume.spacing)
+        check_render_size(batch_size, geometry, what="GraphedRenderer")
         if volume.values.requires_grad:
             raise ValueError(
                 "GraphedRenderer differentiates with respect to the pose only, but the volume's values "
                 "require grad: use warpdrr.render for volume gradients, or a Volume of detached values"
             )
-        bridge.check_march_options(sampler, cell)
+        bridge.check_march_options(sampler, cell, geometry)
         self.volume, self.geometry, self.batch_size = volume, geometry, batch_size
         self.device = device = volume.device
         values = volume.values.detach().contiguous()

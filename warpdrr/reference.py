@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from .geometry import Geometry, Volume, check_render_inputs, pose_to_rt
+from .geometry import Geometry, Volume, check_render_inputs, check_render_size, pose_to_rt
 
 __all__ = ["ray_directions", "render_reference", "trilinear_reference"]
 
@@ -58,6 +58,7 @@ def render_reference(volume: Volume, pose: torch.Tensor, geometry: Geometry, max
     up). ``max_samples`` bounds the samples evaluated at once (memory), by splitting the batch.
     """
     check_render_inputs(volume, pose, geometry)
+    check_render_size(pose.shape[0], geometry, value_bytes=pose.element_size(), what="render_reference")
     dtype = pose.dtype
     values = volume.values.to(dtype)
     D, H, W = volume.shape

@@ -19,7 +19,7 @@ import torch
 
 from . import bridge
 from .bridge import DEFAULT_CELL
-from .geometry import Geometry, Volume, check_pose, check_render_inputs, check_spacing
+from .geometry import Geometry, Volume, check_pose, check_render_inputs, check_render_size, check_spacing, check_step
 from .reference import render_reference
 
 __all__ = ["render", "render_channels"]
@@ -69,7 +69,7 @@ def render(
     if backend != "warp":
         raise ValueError(f"unknown backend {backend!r}: choose 'warp' or 'torch'")
     check_render_inputs(volume, pose, geometry, finite=False)  # the kernels test the values
-    bridge.check_march_options(sampler, cell)
+    bridge.check_march_options(sampler, cell, geometry)
     test = bridge.finite_test(pose.device)
     image = bridge.march(volume, pose, geometry, skip_empty=skip_empty, cell=cell, sampler=sampler, finite_test=test)
     # The kernels may already have run on a bad pose: a non-finite ray has no samples, and the image
@@ -123,7 +123,9 @@ def render_channels(
     if not isinstance(geometry, Geometry):
         raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
     check_pose(pose, finite=False)  # the kernels test the values
-    bridge.check_march_options("exact", cell)
+    check_step(geometry, tuple(channels.shape[1:]), spacing)
+    check_render_size(pose.shape[0], geometry, channels=channels.shape[0], what="render_channels")
+    bridge.check_march_options("exact", cell, geometry)
     test = bridge.finite_test(pose.device)
     image = bridge.march_channels(
         channels, spacing, pose, geometry, skip_empty=bool(skip_empty), cell=cell, finite_test=test
