@@ -19,7 +19,8 @@ from .render import ray_directions, render, render_reference
 from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
-from . import metrics, similarity
+from . import metrics, similarity, simulate
+from .simulate import simulate_xray
 from .register import register
 
 __version__ = "0.1.0"
@@ -32,6 +33,8 @@ __all__ = [
     "Geometry",
     "Volume",
     "render",
+    "simulate_xray",
+    "simulate",
     "GraphedLoss",
     "GraphedRenderer",
     "render_reference",

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ..geometry import Volume
+from ..io.ct import MU_WATER
 from . import sdf
 
 __all__ = [
@@ -34,6 +35,7 @@ __all__ = [
     "TEST_SUBJECTS",
     "FIELD_MM",
     "GRID_CENTRE",
+    "hu_from_mu",
 ]
 
 TRAIN_SUBJECTS = range(0, 20)  # the paper's 20 training CTs
@@ -125,8 +127,8 @@ def pelvis_phantom(subject: int, shape: int = 128, *, soft_tissue: bool = False)
             20 + 5 CTs; any larger id is a further subject.
         shape: voxels per side; the cube is always :data:`FIELD_MM` = 256 mm wide, so the spacing is
             256 / shape mm (2 mm at 128).
-        soft_tissue: False (default) gives bone only, in air, like the paper's bone-segmented volumes
-            (CT * (seg > 0)); True wraps the bones in a soft-tissue body (muscle 0.020 /mm under a
+        soft_tissue: False (default) gives bone only, in air (-1000 HU), like the paper's
+            bone-segmented volumes (CT * (seg > 0)); True wraps the bones in a soft-tissue body (muscle 0.020 /mm under a
             15 mm fat layer 0.0175 /mm, an elliptic cylinder 244 x 184 mm, cut by the grid at top and
             bottom as a cropped CT would be).
 
@@ -145,6 +147,9 @@ def pelvis_phantom(subject: int, shape: int = 128, *, soft_tissue: bool = False)
     half-width, 3 % in flare, 2 mm in hip height and 2.5 deg in femoral abduction, plus an independent
     trabecular texture: realistic, yet no subject is mirror-symmetric.
 
+    ``Volume.hu`` holds the CT numbers of the same attenuation (:func:`hu_from_mu`), so the
+    radiograph simulator (:func:`warpdrr.simulate_xray`) can split the phantom into materials.
+
     Generation takes about a second at 128^3 on one CPU core; the last 32 volumes are cached in
     memory (each call returns a fresh copy, so editing a volume never changes the cache).
     """
@@ -161,7 +166,14 @@ def pelvis_phantom(subject: int, shape: int = 128, *, soft_tissue: bool = False)
         if len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
     spacing = FIELD_MM / shape
-    return Volume(torch.from_numpy(values.copy()), (spacing, spacing, spacing))
+    return Volume(torch.from_numpy(values.copy()), (spacing, spacing, spacing), hu=torch.from_numpy(hu_from_mu(values)))
+
+
+def hu_from_mu(values: np.ndarray) -> np.ndarray:
+    """CT numbers (float32 HU) of the phantom's attenuation (1/mm): the inverse of
+    :func:`warpdrr.io.hu_to_mu`, ``HU = 1000 (mu / MU_WATER - 1)``, so air (0 /mm) is -1000 HU, muscle
+    0.020 /mm about 40 HU and cortical bone 0.050 /mm about 1600 HU."""
+    return ((values / np.float32(MU_WATER) - np.float32(1.0)) * np.float32(1000.0)).astype(np.float32)
 
 
 def _interp(x: torch.Tensor, xp, fp) -> torch.Tensor:
