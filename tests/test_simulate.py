@@ -178,9 +178,15 @@ def test_noise_variance_scales_as_one_over_photons():
     for photons in (1e3, 1e4):
         image = expose(thickness, FLAT, energy_kev=60.5, photons=photons, seed=0)
         variances[photons] = float(image.var())
-        # Poisson: var(-log(n / N)) ~ 1 / (N T).
-        assert variances[photons] * photons * transmission == pytest.approx(1.0, rel=0.1)
+        # ``photons`` quanta at the median pixel; Poisson: var(-log(n / N)) ~ 1 / photons.
+        assert variances[photons] * photons == pytest.approx(1.0, rel=0.1)
+        assert float(image.mean()) == pytest.approx(-np.log(transmission), abs=2e-3)
     assert variances[1e3] / variances[1e4] == pytest.approx(10.0, rel=0.15)
+    # Automatic exposure: the open beam's count is what reaches the median pixel over its transmission.
+    thickness[:, :, :, :40] = 0.0  # most of the image open beam: its own count is `photons`
+    image = expose(thickness, FLAT, energy_kev=60.5, photons=1e3, seed=0)
+    behind = image[..., 40:]
+    assert float(behind.var()) * 1e3 * transmission == pytest.approx(1.0, rel=0.15)
 
 
 def test_blur_correlates_noise_and_keeps_the_mean():
@@ -288,6 +294,13 @@ def test_extension_shows_anatomy_beyond_the_cut_faces():
     channels, shift = extend_channels(material_channels(volume.hu), volume.spacing, (8.0, -4.0))
     assert channels.shape == (4, 20, 26, 22) and shift == -4.0
     torch.testing.assert_close(channels[:, :, 0], channels[:, :, 2])
+    # A CT resampled into a cube has empty rows beyond its scan: the face is the last scanned row.
+    short = volume.hu.clone()
+    short[:, :5] = -1000.0
+    channels, shift = extend_channels(material_channels(short), volume.spacing, (12.0, 0.0))
+    assert channels.shape == (4, 20, 24, 22) and shift == 0.0
+    torch.testing.assert_close(channels[:, :, 2:5], channels[:, :, 5:6].expand(-1, -1, 3, -1))
+    assert float(channels[:, :, :2].abs().max()) == 0
     with pytest.raises(ValueError, match="nothing would be left"):
         project_materials(volume, pose, GEOMETRY, extend_mm=-50.0)
     with pytest.raises(ValueError, match="extend_mm must be"):

@@ -43,6 +43,7 @@ __all__ = [
     "density_from_hu",
     "material_channels",
     "extend_channels",
+    "cut_faces",
     "cached_channels",
     "shift_pose",
 ]
@@ -165,40 +166,58 @@ def cached_channels(hu: torch.Tensor, spacing: tuple, extend_mm: tuple[float, fl
     return channels, shift
 
 
+def cut_faces(channels: torch.Tensor) -> tuple[int, int]:
+    """Rows (volume axis 1) of the CT's superior and inferior cut faces in (C, D, H, W) ``channels``:
+    the outermost rows holding at least half the median mass of the rows that hold any. A CT resampled
+    into a cube (:func:`warpdrr.load_ct`) has empty rows beyond its scanned range, and its last
+    scanned row may be partly air from the resampling; a phantom's body fills every row."""
+    mass = channels.sum((0, 1, 3))
+    filled = mass > 0
+    if not bool(filled.any()):
+        raise ValueError("the volume holds no material (all air): nothing to extend")
+    solid = (mass >= 0.5 * mass[filled].median()).nonzero().flatten()
+    return int(solid[0]), int(solid[-1])
+
+
 def extend_channels(channels: torch.Tensor, spacing: tuple, extend_mm) -> tuple[torch.Tensor, float]:
     """Let the X-ray see past the CT's superior and inferior cut faces, or less of the CT.
 
     ``extend_mm`` is one number for both faces or a pair (superior, inferior), mm, along volume axis 1
-    (row 0 is the superior face, see :class:`warpdrr.Volume`). A positive value replicates the face's
-    edge slice over that many mm beyond it (a real radiograph shows the patient beyond the scanned
-    range, so a target is not cut off where the CT, and a DRR of it, ends); a negative value crops:
-    the slices within that many mm of the face become empty. Rounded to whole voxels.
+    (row 0 is superior, see :class:`warpdrr.Volume`); rounded to whole voxels. A positive value
+    replicates the face's slice (:func:`cut_faces`) over that many mm beyond it, into the grid's empty
+    rows and, where they do not reach, into rows added to the grid: a real radiograph shows the
+    patient beyond the scanned range, so a target is not cut off where the CT, and a DRR of it, ends.
+    A negative value crops: the rows within that many mm inside the face, and all beyond it, become
+    empty.
 
     Returns the (C, D, H', W) channels and the shift, mm along volume +y, of the new grid's centre from
-    the old one's (non-zero when the two faces are extended by different amounts); a pose of the old
-    volume becomes one of the new grid by :func:`shift_pose`.
+    the old one's (non-zero when rows were added unevenly); a pose of the old volume becomes one of
+    the new grid by :func:`shift_pose`.
     """
     superior, inferior = _pair(extend_mm)
     s1 = float(spacing[1])
-    rows = channels.shape[2]
     n_sup, n_inf = int(round(superior / s1)), int(round(inferior / s1))
-    crop = max(-n_sup, 0) + max(-n_inf, 0)
-    if crop >= rows:
+    if n_sup == 0 and n_inf == 0:
+        return channels, 0.0
+    rows = channels.shape[2]
+    first, last = cut_faces(channels)
+    if (first - min(n_sup, 0)) > (last + min(n_inf, 0)):
         raise ValueError(
-            f"extend_mm={extend_mm!r} crops {crop} of the volume's {rows} rows ({rows * s1:.1f} mm): nothing would be left"
+            f"extend_mm={extend_mm!r} crops the {(last - first + 1) * s1:.1f} mm between the CT's cut faces: "
+            "nothing would be left"
         )
-    if n_sup < 0 or n_inf < 0:
-        channels = channels.clone()
-        if n_sup < 0:
-            channels[:, :, :-n_sup] = 0.0
-        if n_inf < 0:
-            channels[:, :, rows + n_inf:] = 0.0
-    pad_sup, pad_inf = max(n_sup, 0), max(n_inf, 0)
-    if pad_sup or pad_inf:
-        top = channels[:, :, :1].expand(-1, -1, pad_sup, -1)
-        bottom = channels[:, :, -1:].expand(-1, -1, pad_inf, -1)
-        channels = torch.cat([top, channels, bottom], dim=2).contiguous()
-    return channels, (pad_inf - pad_sup) / 2 * s1
+    pad_sup, pad_inf = max(n_sup - first, 0), max(n_inf - (rows - 1 - last), 0)
+    out = torch.nn.functional.pad(channels, (0, 0, pad_sup, pad_inf))
+    first, last = first + pad_sup, last + pad_sup
+    if n_sup > 0:
+        out[:, :, first - n_sup:first] = out[:, :, first:first + 1]
+    elif n_sup < 0:
+        out[:, :, :first - n_sup] = 0.0
+    if n_inf > 0:
+        out[:, :, last + 1:last + 1 + n_inf] = out[:, :, last:last + 1]
+    elif n_inf < 0:
+        out[:, :, last + 1 + n_inf:] = 0.0
+    return out.contiguous(), (pad_inf - pad_sup) / 2 * s1
 
 
 def _pair(extend_mm) -> tuple[float, float]:

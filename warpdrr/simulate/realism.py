@@ -19,19 +19,20 @@ __all__ = ["REALISM_LEVELS", "REALISM_RANGES", "sample_realism"]
 #   CT), a monoenergetic 70 keV beam (where water's attenuation is the 0.0192 /mm that
 #   warpdrr.load_ct assumes), no noise, blur, scatter or tone curve: the line integral of mu(70 keV).
 # * "noisy": the whole CT (soft tissue, table, the scan's cut-off field of view), Poisson noise of
-#   10^4 quanta per open-beam pixel, and a 2 mm (about one paper pixel) Gaussian detector blur.
+#   2000 quanta at the median pixel (fluoroscopy-like; see simulate_xray's photons), and a 2 mm
+#   (about one paper pixel) Gaussian detector blur.
 # * "full": a polychromatic 80 kV beam through 2.5 mm Al (beam hardening), scatter at a
 #   scatter-to-primary ratio of 0.5 with a 50 mm wide low-pass, 50 mm of anatomy beyond the CT's
 #   superior and inferior faces, and a logistic tone curve: display values in (0, 1), not line
 #   integrals.
 REALISM_LEVELS = {
     "clean": {"energy_kev": 70.0, "soft_tissue": False},
-    "noisy": {"energy_kev": 70.0, "soft_tissue": True, "photons": 1e4, "blur_mm": 2.0},
+    "noisy": {"energy_kev": 70.0, "soft_tissue": True, "photons": 2e3, "blur_mm": 2.0},
     "full": {
         "kvp": 80.0,
         "al_mm": 2.5,
         "soft_tissue": True,
-        "photons": 1e4,
+        "photons": 2e3,
         "blur_mm": 2.0,
         "spr": 0.5,
         "scatter_mm": 50.0,
@@ -47,7 +48,7 @@ REALISM_RANGES = {
     "cu_mm": (0.1, 0.3),  # mm copper, in a fraction "cu_probability" of cases (else none)
     "cu_probability": 0.5,
     "soft_tissue_probability": 0.8,  # whole CT; else bone and metal only
-    "photons": (1e3, 1e5),  # quanta per open-beam pixel, log-uniform
+    "photons": (3e2, 1e5),  # quanta at the median pixel, log-uniform
     "blur_mm": (0.0, 3.0),  # detector PSF sigma, mm
     "spr": (0.0, 1.5),  # scatter-to-primary ratio
     "scatter_mm": (30.0, 80.0),  # scatter low-pass sigma, mm

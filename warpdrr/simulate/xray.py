@@ -139,9 +139,12 @@ def simulate_xray(
             then ``kvp``, ``al_mm``, ``cu_mm`` and ``heel`` must not be given.
         soft_tissue: False keeps bone-class voxels (marrow included) and metal only, as a
             bone-segmented CT; bool or (B,) bool tensor.
-        photons: mean detected X-ray quanta per pixel of the unattenuated beam on the central axis
-            (Poisson noise of that count; the energy-integrating detector's extra variance is left
-            out); None: no noise. Number > 0 or (B,).
+        photons: detected X-ray quanta at the image's median pixel: the tube output is set per image
+            so that the median open-field pixel (scatter included) detects this many on average, as
+            automatic exposure control sets the dose behind the patient (about 10^3 per 2 mm pixel in
+            fluoroscopy, 10^5 in radiography). Where most of the image is open beam (air) that is the
+            open beam's count. Each pixel's count is Poisson; the energy-integrating detector's extra
+            (Swank) variance is left out. None: no noise. Number > 0 or (B,).
         blur_mm: detector blur, the standard deviation of a Gaussian PSF on the detector, mm (0: none;
             applied after the quantum noise, as light spreads in a scintillator); number or (B,).
         spr: scatter-to-primary ratio: scatter adds ``spr`` times a Gaussian low-pass (standard
@@ -259,7 +262,8 @@ def expose(
         reference = 1.0 + ratio  # the open beam's signal, scatter included
         floor = math.exp(-LOG_FLOOR)
         if quanta is not None:
-            n = quanta.to(torch.float32)[:, None, None]
+            median = torch.nanmedian(signal.masked_fill(~open_field, float("nan")).flatten(1), dim=1).values
+            n = (quanta.to(torch.float32) / median)[:, None, None]  # quanta per unit signal
             signal = torch.poisson(signal * n, generator=rng)  # detected quanta
             reference = reference * n
             floor = QUANTUM_FLOOR
