@@ -1,9 +1,9 @@
 """The radiograph simulator: ``simulate_xray = expose(project_materials(...))``.
 
-1. :func:`project_materials` (the Warp ray march): each voxel's HU becomes four partial densities
-   (:mod:`warpdrr.simulate.materials`) and one march per ray integrates each along the ray, giving
-   mass thicknesses (g/cm^2) per material on the detector. This is the only part that depends on the
-   pose and the CT; it is forward only (no gradients).
+1. :func:`project_materials` (the Warp ray march, :func:`warpdrr.render_channels`): each voxel's HU
+   becomes four partial densities (:mod:`warpdrr.simulate.materials`) and one march per ray
+   integrates all four, giving mass thicknesses (g/cm^2) per material on the detector. This is the
+   only part that depends on the pose and the CT; it is forward only (no gradients).
 2. :func:`expose` (torch, batched): the polychromatic beam through those thicknesses and the detector.
    Per pixel and energy bin E, ``A(E) = sum_m (mu/rho)_m(E) * L_m``; the primary signal
    ``P = sum_E w(E) exp(-A(E))`` with ``w`` the spectrum weights (fluence * filter transmission * E,
@@ -24,7 +24,8 @@ import math
 import torch
 
 from ..geometry import Geometry, Volume, check_pose
-from ..render import ray_directions, render
+from ..reference import ray_directions
+from ..render import render_channels
 from . import tables
 from .materials import CHANNELS, cached_channels, shift_pose
 
@@ -83,19 +84,13 @@ def project_materials(volume: Volume, pose: torch.Tensor, geometry: Geometry, *,
         raise ValueError(f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)")
     channels, shift = cached_channels(volume.hu, volume.spacing, _extension(extend_mm))
     with torch.no_grad():
-        lengths = _render_channels(channels, volume.spacing, shift_pose(pose.detach(), shift), geometry)
+        lengths = render_channels(channels, volume.spacing, shift_pose(pose.detach(), shift), geometry)
     return lengths / 10.0  # g/cm^3 * mm -> g/cm^2
 
 
 def _extension(extend_mm):
     """``extend_mm`` as a hashable value (the channel cache's key); extend_channels checks it."""
     return tuple(extend_mm) if isinstance(extend_mm, (list, tuple)) else extend_mm
-
-
-def _render_channels(channels: torch.Tensor, spacing, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
-    """(B, C, H, W) line integrals of each channel: a render per channel, until core's
-    ``warpdrr.render_channels`` (this signature, one march for up to 4 channels) replaces it."""
-    return torch.stack([render(Volume(channels[c], spacing), pose, geometry) for c in range(channels.shape[0])], 1)
 
 
 def simulate_xray(
@@ -254,7 +249,7 @@ def expose(
         primary = torch.exp(_log_transmission(paths, mu.to(torch.float32), weights).clamp_min(-LOG_FLOOR))
         if heel is not None:
             primary = primary * _heel(heel, heel_kvp, geometry, device)
-        rows_mm, cols_mm = _pitches(geometry)
+        rows_mm, cols_mm = geometry.pixel_size_y, geometry.pixel_size
         ratio = spr_t.to(torch.float32)[:, None, None]
         signal = primary
         if bool((spr_t > 0).any()):
@@ -346,12 +341,6 @@ def _heel(side: str, kvp: torch.Tensor, geometry: Geometry, device) -> torch.Ten
         angles = -angles
     factor = tables.heel_factor(kvp, angles.reshape(-1))
     return factor.reshape(-1, geometry.height, geometry.width).to(torch.float32)
-
-
-def _pitches(geometry: Geometry) -> tuple[float, float]:
-    """(row pitch, column pitch) of the detector, mm."""
-    row = getattr(geometry, "pixel_size_y", None)  # core's Geometry adds rectangular pixels
-    return float(geometry.pixel_size if row is None else row), float(geometry.pixel_size)
 
 
 def _gaussian_matrix(n: int, sigma_px: torch.Tensor) -> torch.Tensor:
