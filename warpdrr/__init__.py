@@ -20,7 +20,8 @@ from .render import render, render_channels
 from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
-from . import metrics, similarity
+from . import metrics, similarity, simulate
+from .simulate import simulate_xray
 from .register import register
 
 __version__ = "0.1.0"
@@ -34,6 +35,8 @@ __all__ = [
     "Volume",
     "render",
     "render_channels",
+    "simulate_xray",
+    "simulate",
     "GraphedLoss",
     "GraphedRenderer",
     "render_reference",
