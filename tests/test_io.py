@@ -15,6 +15,8 @@ import torch
 import warpdrr
 from warpdrr.io import MU_WATER, TOTALSEGMENTATOR_PELVIS, hu_to_mu, load_ct, read_image
 
+from dicom_files import write_ct_series
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "pelvis-ct"
 CT = DATA / "example_ct.nii.gz"
@@ -148,39 +150,8 @@ def test_oblique_affine_is_resampled_not_snapped(tmp_path):
 # ---------------------------------------------------------------- DICOM
 
 
-def _write_series(folder: Path, hu: np.ndarray, spacing=(0.8, 0.7), thickness=2.5, uid="1.2.3.4", slope=2.0,
-                  intercept=-1024.0, description="synthetic", shuffle=True):
-    """One axial LPS DICOM CT slice per file, stored values (hu - intercept) / slope."""
-    from pydicom.dataset import FileDataset, FileMetaDataset
-    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
-
-    folder.mkdir(parents=True, exist_ok=True)
-    rows, cols, n = hu.shape
-    order = np.random.default_rng(0).permutation(n) if shuffle else np.arange(n)
-    for file_index, k in enumerate(order):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = CTImageStorage
-        meta.MediaStorageSOPInstanceUID = generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = FileDataset(str(folder / f"im{file_index:03d}.dcm"), {}, file_meta=meta, preamble=b"\0" * 128)
-        ds.SOPClassUID = CTImageStorage
-        ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-        ds.Modality = "CT"
-        ds.SeriesInstanceUID = uid
-        ds.SeriesDescription = description
-        ds.InstanceNumber = int(file_index + 1)  # deliberately not the spatial order
-        ds.Rows, ds.Columns = rows, cols
-        ds.PixelSpacing = [spacing[0], spacing[1]]
-        ds.SliceThickness = thickness
-        ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]
-        ds.ImagePositionPatient = [-50.0, -40.0, 30.0 + k * thickness]
-        ds.RescaleSlope, ds.RescaleIntercept = slope, intercept
-        ds.SamplesPerPixel = 1
-        ds.PhotometricInterpretation = "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
-        stored = np.round((hu[:, :, k] - intercept) / slope).astype(np.int16)
-        ds.PixelData = stored.tobytes()
-        ds.save_as(str(folder / f"im{file_index:03d}.dcm"), enforce_file_format=True)
+def _write_series(folder: Path, hu: np.ndarray, **kwargs):
+    return write_ct_series(folder, hu, **kwargs)
 
 
 def _dicom_hu():
@@ -256,13 +227,13 @@ def test_missing_corrupt_and_not_3d_files(tmp_path):
         load_ct(tmp_path / "nope.nii.gz")
     bad = tmp_path / "bad.nii.gz"
     bad.write_bytes(b"\x1f\x8b\x08garbage" * 10)
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="truncated|corrupt"):
         load_ct(bad)
     truncated = tmp_path / "truncated.nii.gz"
     hu, affine = _marker_ct()
     nib.save(nib.Nifti1Image(hu, affine), truncated)
     truncated.write_bytes(truncated.read_bytes()[:400])
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="truncated"):
         load_ct(truncated)
     flat = tmp_path / "flat.nii.gz"
     nib.save(nib.Nifti1Image(np.zeros((5, 6), np.float32), np.eye(4)), flat)

@@ -2,45 +2,75 @@
 
 Pipeline, each step a small function below:
 
-1. read the file(s) -> HU array and RAS affine (:mod:`warpdrr.io.readers`; slope / intercept applied);
-2. reorder and flip the array axes to the storage convention of :class:`warpdrr.Volume` (axis 0
+1. estimate the memory the call needs and refuse it above ``max_bytes`` before allocating anything
+   (the output from ``shape``; the input from the file's header);
+2. read the file(s) -> HU array and RAS affine (:mod:`warpdrr.io.readers`: compressed data verified
+   in full, slope / intercept applied, DICOM series checked for geometry and for one acquisition);
+3. reorder and flip the array axes to the storage convention of :class:`warpdrr.Volume` (axis 0
    anterior -> posterior, axis 1 superior -> inferior, axis 2 patient's right -> left), whatever the
    file's orientation (RAS, LPS, LAS, sagittal or coronal acquisitions ...);
-3. HU -> linear attenuation per mm (:func:`hu_to_mu`, documented there);
-4. optional mask: label ids of a label map on the same grid (``labels`` + ``keep``) or an HU threshold;
-   masked-out voxels become air (mu = 0), as the authors' ``CT * (seg > 0)``;
+4. optional mask: label ids or TotalSegmentator names of a label map on the same grid (``labels`` +
+   ``keep``) or an HU threshold; masked-out voxels become air (-1000 HU, mu = 0), as the authors'
+   ``CT * (seg > 0)``;
 5. crop to the mask's bounding box plus ``margin`` mm, and resample (trilinear, anti-aliased) onto an
-   isotropic cube of ``shape``^3 voxels centred on that box.
+   isotropic cube of ``shape``^3 voxels centred on that box: the HU (``Volume.hu``), and from them
+   the attenuation (``Volume.values``, :func:`hu_to_mu`); optionally each kept structure's
+   occupancy (a :class:`warpdrr.LabelMap`).
 
 Oblique scans (direction cosines not along the patient axes) are resampled exactly through the affine
-in step 5, so step 2 only snaps to the nearest axes and step 5 removes the residual rotation.
+in step 5, so step 3 only snaps to the nearest axes and step 5 removes the residual rotation.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 import torch
 from scipy import ndimage
 
 from ..geometry import Volume
+from ..labels import LabelMap
 from .readers import read_image
+from .totalsegmentator import TOTALSEGMENTATOR_IDS, TOTALSEGMENTATOR_PELVIS
 
-__all__ = ["load_ct", "hu_to_mu", "MU_WATER", "STORAGE_FROM_RAS", "TOTALSEGMENTATOR_PELVIS"]
+__all__ = [
+    "load_ct",
+    "hu_to_mu",
+    "label_ids",
+    "estimate_load_bytes",
+    "MU_WATER",
+    "STORAGE_FROM_RAS",
+    "TOTALSEGMENTATOR_PELVIS",
+    "DEFAULT_MAX_BYTES",
+]
 
 # Linear attenuation of water at ~70 keV effective energy, 1/mm (NIST XCOM: 0.193 cm^2/g * 1 g/cm^3;
 # nanodrr and DiffDRR use the same order of magnitude).
 MU_WATER = 0.0192
 
-# TotalSegmentator "total" task ids of the pelvis as the paper renders it: sacrum, S1, L5,
-# femur_left, femur_right, hip_left, hip_right.
-TOTALSEGMENTATOR_PELVIS = (25, 26, 27, 75, 76, 77, 78)
-
 # Storage coordinates q = (q0, q1, q2) mm along (posterior, inferior, patient's left) from RAS (x, y, z):
 # q0 = -y, q1 = -z, q2 = -x.
 STORAGE_FROM_RAS = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
+
+# load_ct refuses a call that would need more memory than this (bytes), unless max_bytes is raised.
+DEFAULT_MAX_BYTES = 4 * 2**30
+
+# Bytes per voxel of the file held at once while loading: the float32 HU, the file's own dtype while
+# nibabel converts it, the air mask, the cropped and filtered copies and (with labels) the label
+# array and its masks. Bounds measured with tracemalloc on the real CT
+# (tests/test_bad_input_io.py::test_memory_estimate_bounds_the_peak_on_the_real_ct).
+_SOURCE_BYTES = 36
+_SOURCE_BYTES_LABELS = 60
+# Output bytes per voxel: float32 attenuation + float32 HU + a float32 or bool temporary
+# (+ float32 per label channel).
+_OUTPUT_BYTES = 12
+# The resampler works in slabs of at most this many output voxels: float64 sample positions and
+# source coordinates (48 B) and the float32 samples.
+_SLAB_VOXELS = 1 << 20
+_SLAB_BYTES = 56
 
 
 def hu_to_mu(hu, mu_water: float = MU_WATER, hu_floor: float | None = None) -> np.ndarray:
@@ -55,15 +85,74 @@ def hu_to_mu(hu, mu_water: float = MU_WATER, hu_floor: float | None = None) -> n
     air and leaves soft tissue and bone), every voxel below ``hu_floor`` HU also maps to 0.
     """
     hu = np.asarray(hu, dtype=np.float32)
-    if not (isinstance(mu_water, (int, float)) and math.isfinite(mu_water) and mu_water > 0):
-        raise ValueError(f"mu_water must be a positive attenuation in 1/mm, got {mu_water!r}")
+    _check_mu_water(mu_water)
     mu = np.float32(mu_water) * (1.0 + hu / np.float32(1000.0))
     mu = np.maximum(mu, np.float32(0.0))
     if hu_floor is not None:
-        if not (isinstance(hu_floor, (int, float)) and math.isfinite(hu_floor)):
-            raise ValueError(f"hu_floor must be a finite HU value or None, got {hu_floor!r}")
+        _check_hu_floor(hu_floor)
         mu = np.where(hu < hu_floor, np.float32(0.0), mu)
     return mu.astype(np.float32, copy=False)
+
+
+def _check_mu_water(mu_water) -> None:
+    if not (isinstance(mu_water, (int, float)) and not isinstance(mu_water, bool) and math.isfinite(mu_water)
+            and mu_water > 0):
+        raise ValueError(f"mu_water must be a positive attenuation in 1/mm, got {mu_water!r}")
+
+
+def _check_hu_floor(hu_floor) -> None:
+    if not (isinstance(hu_floor, (int, float)) and not isinstance(hu_floor, bool) and math.isfinite(hu_floor)):
+        raise ValueError(f"hu_floor must be a finite HU value or None, got {hu_floor!r}")
+
+
+def label_ids(keep) -> tuple[tuple[int, ...], tuple[str | None, ...]]:
+    """``keep`` -> (label ids, the name each was given by or None), or TypeError / ValueError.
+
+    ``keep`` is a label id (a Python or numpy integer >= 1), a TotalSegmentator "total" name (e.g.
+    ``"sacrum"``, see :mod:`warpdrr.io.totalsegmentator`), or a sequence of those. Nothing else is
+    guessed at: a string of digits (``"25"`` is not label 25, nor labels 2 and 5), a bool, a float
+    or an unknown name is an error.
+    """
+    if isinstance(keep, torch.Tensor):
+        if keep.is_floating_point() or keep.dtype == torch.bool:
+            raise TypeError(f"keep must hold integer label ids, got a {keep.dtype} tensor")
+        keep = keep.reshape(-1).tolist()
+    elif isinstance(keep, np.ndarray):
+        if not np.issubdtype(keep.dtype, np.integer):
+            raise TypeError(f"keep must hold integer label ids, got a {keep.dtype} array")
+        keep = keep.reshape(-1).tolist()
+    items = [keep] if isinstance(keep, (str, int, np.integer, bool, np.bool_, float)) else keep
+    if not isinstance(items, Iterable):
+        raise TypeError(f"keep must be a label id, a label name or a sequence of them, got {type(keep).__name__}")
+    ids, names = [], []
+    for item in items:
+        if isinstance(item, (bool, np.bool_)):
+            raise TypeError(f"keep={item!r}: a label id must be an integer, not a bool")
+        if isinstance(item, (int, np.integer)):
+            if item < 1:
+                raise ValueError(f"keep={int(item)}: label ids start at 1 (0 is the background)")
+            ids.append(int(item))
+            names.append(None)
+        elif isinstance(item, str):
+            if item.strip().lstrip("+-").isdigit():
+                raise ValueError(
+                    f"keep={item!r} is a string: give label ids as integers (keep={int(item)}) or structures by "
+                    "TotalSegmentator name (e.g. 'sacrum')"
+                )
+            if item not in TOTALSEGMENTATOR_IDS:
+                close = [n for n in TOTALSEGMENTATOR_IDS if item.lower().replace(" ", "_") in n.lower()][:5]
+                more = f"; did you mean {close}?" if close else " (see warpdrr.io.totalsegmentator.TOTALSEGMENTATOR_NAMES)"
+                raise ValueError(f"keep={item!r} is not a TotalSegmentator label name{more}")
+            ids.append(TOTALSEGMENTATOR_IDS[item])
+            names.append(item)
+        else:
+            raise TypeError(f"keep must hold label ids (integers) or label names (strings), got {item!r}")
+    if not ids:
+        raise ValueError("keep is empty: the mask would keep nothing")
+    seen: dict[int, str | None] = {}
+    for i, n in zip(ids, names):
+        seen.setdefault(i, n)
+    return tuple(seen), tuple(seen.values())
 
 
 def _to_storage_axes(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +171,11 @@ def _to_storage_axes(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, 
     return out, new_affine
 
 
-def _read_labels(labels, shape: tuple, affine: np.ndarray) -> np.ndarray:
+# A label map has a few labels (TotalSegmentator: 117); an image stored as integers has thousands of values.
+_MAX_DISTINCT_LABELS = 1000
+
+
+def _read_labels(labels, shape: tuple, affine: np.ndarray, ct_path=None, **read_options) -> np.ndarray:
     """Label map (path or array) -> integer array on the storage-ordered CT grid, or ValueError."""
     if isinstance(labels, (np.ndarray, torch.Tensor)):
         arr = labels.detach().cpu().numpy() if isinstance(labels, torch.Tensor) else labels
@@ -92,52 +185,65 @@ def _read_labels(labels, shape: tuple, affine: np.ndarray) -> np.ndarray:
                 f"has {shape}; pass a label map file to have its affine checked and reoriented"
             )
         lab, lab_affine = arr, affine
+        where = "the label array"
     else:
-        raw, raw_affine = read_image(labels)
+        if ct_path is not None and Path(labels).exists() and Path(ct_path).exists():
+            if Path(labels).resolve() == Path(ct_path).resolve():
+                raise ValueError(f"labels={str(labels)!r} is the CT file itself, not a label map")
+        raw, raw_affine = read_image(labels, **read_options)
         lab, lab_affine = _to_storage_axes(raw, raw_affine)
         if lab.shape != shape or not np.allclose(lab_affine, affine, atol=1e-3, rtol=1e-5):
             raise ValueError(
                 f"label map {str(labels)!r} is on another grid than the CT: shape {lab.shape} vs {shape}, "
                 f"affine\n{np.round(lab_affine, 4)}\nvs\n{np.round(affine, 4)}\n(resample it onto the CT grid first)"
             )
+        where = f"label map {str(labels)!r}"
     if not np.isfinite(lab).all():
-        raise ValueError("label map contains NaN or infinite values")
+        raise ValueError(f"{where} contains NaN or infinite values")
     rounded = np.rint(lab)
     if not np.allclose(lab, rounded, atol=1e-3):
-        raise ValueError("label map holds non-integer values: is it a label map (not a CT or a probability map)?")
-    return rounded.astype(np.int64)
+        raise ValueError(f"{where} holds non-integer values: is it a label map (not a CT or a probability map)?")
+    low = float(rounded.min())
+    if low < 0:
+        raise ValueError(f"{where} holds negative values (down to {low:g}): is it a CT (HU) rather than a label map?")
+    values = np.unique(rounded)
+    if values.size > _MAX_DISTINCT_LABELS:
+        raise ValueError(
+            f"{where} holds {values.size:,} distinct values, more than any label map "
+            f"(TotalSegmentator writes at most 118): is it an image rather than a label map?"
+        )
+    return rounded.astype(np.int32)
 
 
-def _bone_mask(hu, labels, keep, threshold_hu, affine) -> np.ndarray | None:
+def _bone_mask(hu, labels, keep, threshold_hu, affine, ct_path=None, **read_options):
+    """(mask or None, label array or None, kept ids, their names)."""
     if labels is None:
         if keep is not None:
             raise ValueError("keep=... selects label ids, so it needs labels=<label map>")
         if threshold_hu is None:
-            return None
+            return None, None, (), ()
+        if not (isinstance(threshold_hu, (int, float)) and not isinstance(threshold_hu, bool)
+                and math.isfinite(threshold_hu)):
+            raise ValueError(f"threshold_hu must be a finite HU value or None, got {threshold_hu!r}")
         mask = hu >= threshold_hu
         if not mask.any():
             raise ValueError(f"threshold_hu={threshold_hu} keeps nothing: the CT's maximum is {hu.max():.0f} HU")
-        return mask
+        return mask, None, (), ()
     if threshold_hu is not None:
         raise ValueError("give either labels (with keep) or threshold_hu, not both")
-    lab = _read_labels(labels, hu.shape, affine)
+    ids, names = (None, None) if keep is None else label_ids(keep)  # before reading: bad keep costs nothing
+    lab = _read_labels(labels, hu.shape, affine, ct_path=ct_path, **read_options)
     present = np.unique(lab)
     if keep is None:
         mask = lab > 0  # the authors' CT * (seg > 0)
         if not mask.any():
             raise ValueError("the label map has no positive label: the mask keeps nothing")
-        return mask
-    if isinstance(keep, (int, np.integer)):
-        keep = (int(keep),)
-    if not isinstance(keep, Iterable):
-        raise TypeError(f"keep must be a label id or a sequence of label ids, got {type(keep).__name__}")
-    keep = tuple(int(k) for k in keep)
-    if len(keep) == 0:
-        raise ValueError("keep is empty: the mask would keep nothing")
-    mask = np.isin(lab, keep)
+        ids = tuple(int(i) for i in present if i > 0)
+        return mask, lab, ids, (None,) * len(ids)
+    mask = np.isin(lab, ids)
     if not mask.any():
-        raise ValueError(f"none of the labels {list(keep)} occurs in the label map (present: {present.tolist()})")
-    return mask
+        raise ValueError(f"none of the labels {list(ids)} occurs in the label map (present: {present.tolist()})")
+    return mask, lab, ids, names
 
 
 def _crop_box(mask: np.ndarray | None, shape, affine) -> tuple[np.ndarray, np.ndarray]:
@@ -157,6 +263,67 @@ def _crop_box(mask: np.ndarray | None, shape, affine) -> tuple[np.ndarray, np.nd
     return q.min(0), q.max(0)
 
 
+def estimate_load_bytes(shape: int, source_voxels: int = 0, label_channels: int = 0, labels: bool = False) -> int:
+    """Bytes :func:`load_ct` holds at its peak for an output cube of ``shape``^3 voxels from a file of
+    ``source_voxels`` voxels, with ``label_channels`` structures resampled (``return_labels``) and
+    ``labels`` telling whether a label map is read. An estimate for refusing huge calls early."""
+    out = shape**3 * (_OUTPUT_BYTES + 4 * label_channels)
+    src = source_voxels * (_SOURCE_BYTES_LABELS if labels else _SOURCE_BYTES)
+    return int(out + src + min(shape**3, _SLAB_VOXELS) * _SLAB_BYTES)
+
+
+class _Resampler:
+    """Trilinear (anti-aliased) resampling of arrays on the storage grid onto the output cube."""
+
+    def __init__(self, affine, grid_shape, centre, spacing, shape, antialias):
+        ticks = (np.arange(shape) - (shape - 1) / 2) * spacing
+        # source index = lin @ q + off, with q = centre + (ticks_k, ticks_i, ticks_j) in storage mm.
+        inv_affine = np.linalg.inv(affine)
+        self.lin = inv_affine[:3, :3] @ np.linalg.inv(STORAGE_FROM_RAS)
+        off = inv_affine[:3, 3]
+        self.ticks, self.centre, self.shape = ticks, centre, shape
+        # Only the part of the source the cube reaches is filtered and sampled (real CTs are large).
+        cube = np.array([[ticks[0] if b == 0 else ticks[-1] for b in bits] for bits in np.ndindex(2, 2, 2)]) + centre
+        src = (self.lin @ cube.T).T + off
+        zoom = spacing / np.sqrt((affine[:3, :3] ** 2).sum(0))  # output voxel / source voxel, per source axis
+        self.sigma = np.where(zoom > 1, (zoom - 1) / 2, 0.0) if antialias else np.zeros(3)
+        pad = np.ceil(3 * self.sigma + 2).astype(int)
+        limit = np.array(grid_shape)
+        self.start = np.clip(np.floor(src.min(0)).astype(int) - pad, 0, limit - 1)
+        self.stop = np.clip(np.ceil(src.max(0)).astype(int) + pad + 1, 1, limit)
+        if (self.stop <= self.start).any():
+            raise ValueError("the crop box lies outside the CT grid")  # cannot happen for a box from the grid
+        self.off = off - self.start
+
+    def crop(self, array: np.ndarray) -> np.ndarray:
+        a, b = self.start, self.stop
+        return array[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+
+    def __call__(self, sub: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Resample ``sub`` (a :meth:`crop`, zero outside) into ``out`` (shape^3 float32), slab by slab."""
+        sub = np.ascontiguousarray(sub, dtype=np.float32)
+        if self.sigma.any():
+            sub = ndimage.gaussian_filter(sub, sigma=self.sigma, mode="constant", cval=0.0)
+        n = self.shape
+        rows = max(1, _SLAB_VOXELS // (n * n))
+        qi, qj = np.meshgrid(self.ticks + self.centre[1], self.ticks + self.centre[2], indexing="ij")
+        q = np.empty((3, rows * n * n))
+        for k0 in range(0, n, rows):
+            k1 = min(n, k0 + rows)
+            m = (k1 - k0) * n * n
+            q[0, :m] = np.repeat(self.ticks[k0:k1] + self.centre[0], n * n)
+            q[1, :m] = np.tile(qi.ravel(), k1 - k0)
+            q[2, :m] = np.tile(qj.ravel(), k1 - k0)
+            coords = self.lin @ q[:, :m]
+            coords += self.off[:, None]
+            # "grid-constant": trilinear towards zero beyond the outermost voxel centres, as Volume interpolates.
+            out[k0:k1] = ndimage.map_coordinates(
+                sub, coords, order=1, mode="grid-constant", cval=0.0, prefilter=False
+            ).reshape(k1 - k0, n, n)
+            del coords
+        return out
+
+
 def load_ct(
     path,
     labels=None,
@@ -171,22 +338,29 @@ def load_ct(
     antialias: bool = True,
     series_uid: str | None = None,
     return_affine: bool = False,
+    return_labels: bool = False,
+    max_bytes: float = DEFAULT_MAX_BYTES,
 ):
-    """Load a CT into a :class:`warpdrr.Volume` of linear attenuation (1/mm) in warpdrr's frame.
+    """Load a CT into a :class:`warpdrr.Volume` of linear attenuation (1/mm) and HU in warpdrr's frame.
 
     The result is stored as :class:`warpdrr.Volume` documents (axis 0 anterior -> posterior, axis 1
     superior -> inferior, axis 2 patient's right -> left), so the identity pose renders an AP view with
     the head towards image row 0 and the patient's right on the image's left, whatever the file's
-    orientation. It is an isotropic cube of ``shape``^3 voxels centred on the crop box.
+    orientation. It is an isotropic cube of ``shape``^3 voxels centred on the crop box. ``Volume.hu``
+    holds the resampled CT numbers (HU); ``Volume.values`` is :func:`hu_to_mu` of them. Voxels the
+    mask or ``hu_floor`` removes are air in both (-1000 HU, 0 /mm).
 
     Args:
         path: a NIfTI file (``.nii``, ``.nii.gz``, anything nibabel reads) or a folder holding one DICOM
             series (one slice per file; the slope / intercept of each slice is applied).
         labels: optional label map on the CT's voxel grid: a file (its affine must match the CT's, up
             to axis order) or an integer array already in storage order with the returned shape
-            conventions (posterior, inferior, left) of the CT grid.
-        keep: label ids to keep (e.g. :data:`TOTALSEGMENTATOR_PELVIS`); default with ``labels``: every
-            positive label (the authors' ``CT * (seg > 0)``). Voxels outside the mask become air (0).
+            conventions (posterior, inferior, left) of the CT grid. It must look like a label map:
+            integer values >= 0 and at most 1000 distinct ones (a CT given here is refused).
+        keep: which labels to keep: label ids (integers >= 1), TotalSegmentator "total" names (e.g.
+            ``"sacrum"``), or a sequence of either (e.g. :data:`TOTALSEGMENTATOR_PELVIS`); default with
+            ``labels``: every positive label (the authors' ``CT * (seg > 0)``). Voxels outside the
+            mask become air. Strings of digits and bools are refused (see :func:`label_ids`).
         shape: voxels per side of the output cube.
         threshold_hu: instead of ``labels``, keep voxels at or above this HU (e.g. 200 for bone).
         margin: mm added on every side of the mask's bounding box before cropping (default 10 mm).
@@ -201,15 +375,25 @@ def load_ct(
         series_uid: pick one series from a DICOM folder that holds several.
         return_affine: also return the 4x4 matrix mapping the Volume frame (x, y, z) mm, origin at the
             grid centre (see :class:`warpdrr.Volume`), to the file's RAS world mm, to place landmarks.
+        return_labels: also return a :class:`warpdrr.LabelMap` on the output grid: one channel per
+            kept label (``keep``'s order, or every positive label present), the fraction of each
+            output voxel inside that structure (resampled like the HU). Needs ``labels``.
+        max_bytes: refuse (ValueError, before allocating) a call whose estimated peak memory
+            (:func:`estimate_load_bytes`) is above this many bytes; default 4 GiB.
 
     Returns:
-        :class:`warpdrr.Volume` (CPU, float32), or ``(volume, world_from_volume)`` with ``return_affine``.
+        :class:`warpdrr.Volume` (CPU, float32, with ``hu``); with ``return_affine`` and / or
+        ``return_labels`` a tuple ``(volume, world_from_volume, label_map)`` of the asked-for items
+        in that order.
 
     Raises:
         FileNotFoundError: ``path`` or ``labels`` does not exist.
-        ValueError: an unreadable or corrupt file, an image that is not 3-D, a label map on another grid,
-            a mask that keeps nothing, a DICOM folder with mixed series, a crop that does not fit
-            ``spacing``, bad option values.
+        ValueError: an unreadable, corrupt (gzip CRC) or truncated file, a FIFO or device, an image
+            that is not 3-D or has a single slice, implausible voxel sizes, a label map on another grid
+            or that is not a label map, a mask that keeps nothing, a DICOM folder with mixed series or
+            acquisitions or broken geometry, a crop that does not fit ``spacing``, a call above
+            ``max_bytes``, bad option values.
+        TypeError: ``keep`` of the wrong kind (bool, float, ...).
     """
     if not isinstance(shape, (int, np.integer)) or isinstance(shape, bool) or shape < 2:
         raise ValueError(f"shape must be an integer number of voxels per side >= 2, got {shape!r}")
@@ -217,15 +401,45 @@ def load_ct(
         raise ValueError(f"margin must be a non-negative number of mm, got {margin!r}")
     if spacing is not None and not (isinstance(spacing, (int, float)) and math.isfinite(spacing) and spacing > 0):
         raise ValueError(f"spacing must be a positive number of mm or None, got {spacing!r}")
+    if not (isinstance(max_bytes, (int, float)) and not isinstance(max_bytes, bool) and max_bytes > 0):
+        raise ValueError(f"max_bytes must be a positive number of bytes, got {max_bytes!r}")
+    _check_mu_water(mu_water)
+    if hu_floor is not None:
+        _check_hu_floor(hu_floor)
+    if return_labels and labels is None:
+        raise ValueError("return_labels=True needs labels=<label map>")
+    if keep is not None:
+        label_ids(keep)  # a bad keep is an error before any file is read
+    shape = int(shape)
+    channels = len(label_ids(keep)[0]) if (return_labels and keep is not None) else 0
+    need = estimate_load_bytes(shape, 0, channels)
+    if need > max_bytes:
+        raise ValueError(
+            f"load_ct(shape={shape}) would need about {need / 2**30:.3g} GiB for its {shape}^3 output "
+            f"(attenuation and HU), above the limit of max_bytes={max_bytes / 2**30:.3g} GiB: lower shape "
+            "or raise max_bytes"
+        )
+    per_voxel = (_SOURCE_BYTES_LABELS if labels is not None else _SOURCE_BYTES)
+    read_options = dict(max_bytes=max_bytes - need, bytes_per_voxel=per_voxel)
 
-    raw, raw_affine = read_image(path, series_uid=series_uid)
+    raw, raw_affine = read_image(path, series_uid=series_uid, **read_options)
+    if min(raw.shape) < 2:
+        raise ValueError(
+            f"{str(path)!r} holds {raw.shape[int(np.argmin(raw.shape))]} slice along an axis (shape {raw.shape}): "
+            "a CT volume needs at least 2 voxels along every axis"
+        )
     hu, affine = _to_storage_axes(raw, raw_affine)
-    mask = _bone_mask(hu, labels, keep, threshold_hu, affine)
-    mu = hu_to_mu(hu, mu_water=mu_water, hu_floor=hu_floor)
+    mask, lab, ids, names = _bone_mask(hu, labels, keep, threshold_hu, affine,
+                                       ct_path=None if isinstance(labels, (np.ndarray, torch.Tensor)) else path,
+                                       **read_options)
+    # Air is -1000 HU: below it (noise, scanner padding), outside the mask and below hu_floor alike.
+    air = hu < -1000.0
+    if hu_floor is not None:
+        air |= hu < hu_floor
     if mask is not None:
-        mu = np.where(mask, mu, np.float32(0.0))
-        if not (mu > 0).any():
-            raise ValueError("the mask keeps only voxels of zero attenuation (all below hu_floor or -1000 HU)")
+        air |= ~mask
+    if air.all():
+        raise ValueError("the mask keeps only voxels of zero attenuation (all below hu_floor or -1000 HU)")
 
     lo, hi = _crop_box(mask, hu.shape, affine)
     lo, hi = lo - margin, hi + margin
@@ -239,42 +453,40 @@ def load_ct(
             f"{shape} voxels of {spacing} mm is only {shape * spacing:.1f} mm: raise spacing or shape, or lower margin"
         )
 
-    # Output voxel (k, i, j) centre in storage coordinates, then in source voxel indices.
-    ticks = (np.arange(shape) - (shape - 1) / 2) * spacing
-    # Affine part: source index = A_lin @ q + a_off, with q = centre + (ticks_k, ticks_i, ticks_j).
-    ras_from_storage = np.linalg.inv(STORAGE_FROM_RAS)
-    inv_affine = np.linalg.inv(affine)
-    lin = inv_affine[:3, :3] @ ras_from_storage
-    off = inv_affine[:3, 3]
-
-    # Only the part of the source the cube reaches is filtered and sampled (real CTs are large).
-    cube = np.array([[ticks[0] if b == 0 else ticks[-1] for b in bits] for bits in np.ndindex(2, 2, 2)]) + centre
-    src = (lin @ cube.T).T + off
-    zoom = spacing / np.sqrt((affine[:3, :3] ** 2).sum(0))  # output voxel / source voxel, per source axis
-    sigma = np.where(zoom > 1, (zoom - 1) / 2, 0.0) if antialias else np.zeros(3)
-    pad = np.ceil(3 * sigma + 2).astype(int)
-    start = np.clip(np.floor(src.min(0)).astype(int) - pad, 0, np.array(hu.shape) - 1)
-    stop = np.clip(np.ceil(src.max(0)).astype(int) + pad + 1, 1, np.array(hu.shape))
-    if (stop <= start).any():
-        raise ValueError("the crop box lies outside the CT grid")  # cannot happen for a box from the grid
-    sub = np.ascontiguousarray(mu[start[0]:stop[0], start[1]:stop[1], start[2]:stop[2]])
-    if sigma.any():
-        sub = ndimage.gaussian_filter(sub, sigma=sigma, mode="constant", cval=0.0)
-
-    qk, qi, qj = np.meshgrid(ticks + centre[0], ticks + centre[1], ticks + centre[2], indexing="ij")
-    q = np.stack([qk.ravel(), qi.ravel(), qj.ravel()])
-    coords = lin @ q + (off - start)[:, None]
-    # "grid-constant": trilinear towards air beyond the outermost voxel centres, as Volume interpolates.
-    values = ndimage.map_coordinates(sub, coords, order=1, mode="grid-constant", cval=0.0, prefilter=False)
-    values = values.reshape(shape, shape, shape).astype(np.float32)
-    if not (values > 0).any():
+    resample = _Resampler(affine, hu.shape, centre, spacing, shape, antialias)
+    # HU + 1000 is >= 0 and zero for air, so resampling it with zero outside the grid is resampling
+    # HU with air outside; the attenuation is linear in it (hu_to_mu), so it is resampled with it.
+    shifted = np.where(resample.crop(air), np.float32(0.0), resample.crop(hu).astype(np.float32) + np.float32(1000.0))
+    above_air = resample(shifted, np.empty((shape,) * 3, np.float32))
+    del shifted
+    if not (above_air > 0).any():
         raise ValueError("the resampled volume is empty (all air)")
-    volume = Volume(values, (spacing, spacing, spacing))
-    if not return_affine:
-        return volume
-    # Volume frame (x, y, z) = (q2, q1, q0) - centre; RAS = ras_from_storage @ q.
-    storage_from_volume = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
-    world = np.eye(4)
-    world[:3, :3] = ras_from_storage @ storage_from_volume
-    world[:3, 3] = ras_from_storage @ centre
-    return volume, world
+    values = above_air * np.float32(mu_water / 1000.0)
+    hu_out = above_air
+    hu_out -= np.float32(1000.0)
+    volume = Volume(values, (spacing, spacing, spacing), hu=hu_out)
+    result = [volume]
+    if return_affine:
+        # Volume frame (x, y, z) = (q2, q1, q0) - centre; RAS = ras_from_storage @ q.
+        ras_from_storage = np.linalg.inv(STORAGE_FROM_RAS)
+        storage_from_volume = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+        world = np.eye(4)
+        world[:3, :3] = ras_from_storage @ storage_from_volume
+        world[:3, 3] = ras_from_storage @ centre
+        result.append(world)
+    if return_labels:
+        label_need = estimate_load_bytes(shape, 0, len(ids))
+        if label_need > max_bytes:
+            raise ValueError(
+                f"return_labels with {len(ids)} structures at shape={shape} would need about "
+                f"{label_need / 2**30:.3g} GiB, above max_bytes={max_bytes / 2**30:.3g} GiB: pass keep=... to "
+                "choose fewer structures, lower shape or raise max_bytes"
+            )
+        occupancy = np.empty((len(ids), shape, shape, shape), np.float32)
+        sub_labels = resample.crop(lab)
+        for c, label in enumerate(ids):
+            resample((sub_labels == label).astype(np.float32), occupancy[c])
+        np.clip(occupancy, 0.0, 1.0, out=occupancy)  # trilinear weights of 0/1 data stay in [0, 1] up to rounding
+        result.append(LabelMap(occupancy, volume.spacing, ids,
+                               [n if n is not None else f"label {i}" for i, n in zip(ids, names)]))
+    return result[0] if len(result) == 1 else tuple(result)
