@@ -18,6 +18,8 @@ from .geometry import (
 from .render import ray_directions, render, render_reference
 from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
+from .io.xray import read_xray
+from .labels import LabelMap, label_mask, project_labels
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
 from . import metrics, similarity
 from .register import register
@@ -26,6 +28,10 @@ __version__ = "0.1.0"
 
 __all__ = [
     "load_ct",
+    "read_xray",
+    "LabelMap",
+    "project_labels",
+    "label_mask",
     "pelvis_phantom",
     "TRAIN_SUBJECTS",
     "TEST_SUBJECTS",

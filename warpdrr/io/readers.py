@@ -38,7 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_image", "read_nifti", "read_dicom_series", "verify_compressed", "LPS_TO_RAS"]
+__all__ = [
+    "read_image", "read_nifti", "read_dicom_series", "read_dicom_file", "verify_compressed", "check_regular_file",
+    "check_affine", "LPS_TO_RAS",
+]
 
 # DICOM patient coordinates are LPS (+x left, +y posterior, +z superior); NIfTI's are RAS.
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -211,7 +214,7 @@ def _is_image_sop_class(uid) -> bool:
     return name == str(uid) or "Image" in name  # an unregistered UID: assume an image
 
 
-def _read_dicom_file(file: Path):
+def read_dicom_file(file: Path):
     """The dataset of a DICOM file, None for a file that is not DICOM at all.
 
     A file that carries the DICOM signature ("DICM" after the 128-byte preamble), or a DICOM name
@@ -364,7 +367,7 @@ def read_dicom_series(folder, series_uid: str | None = None, *, max_bytes: float
             if not stat.S_ISDIR(mode):
                 raise ValueError(f"{str(file)!r} in the DICOM folder is not a regular file (a FIFO or device?)")
             continue
-        ds = _read_dicom_file(file)
+        ds = read_dicom_file(file)
         if ds is None:
             continue  # not a DICOM file (README, thumbnails ...)
         if "PixelData" not in ds:
