@@ -21,7 +21,7 @@ from .io import load_ct
 from .io.xray import read_xray
 from .labels import LabelMap, label_mask, project_labels
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
-from . import metrics, similarity
+from . import interchange, metrics, similarity
 from .register import register
 
 __version__ = "0.1.0"
@@ -53,4 +53,5 @@ __all__ = [
     "register",
     "similarity",
     "metrics",
+    "interchange",
 ]
