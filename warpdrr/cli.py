@@ -1,194 +1,358 @@
 """The ``warpdrr`` command: ``render``, ``register`` and ``demo``.
 
     warpdrr render --phantom 20 --pose 10 0 -5 0 0 20 --out drr.png
-    warpdrr register --phantom 20 --target drr.png --init 0 0 0 0 0 0 --trace run.rrd
+    warpdrr register --ct ct.nii.gz --labels seg.nii.gz --keep sacrum hip_left hip_right \\
+        --xray image.dcm --initializer cohort --detector 128 --json result.json
+    warpdrr register --phantom 20 --xray drr.png --init 0 0 0 0 0 0 --trace run.rrd
     warpdrr demo                      # register a random Gao-range target from the zero start
 
-Poses are six numbers: rx ry rz in degrees, tx ty tz in mm (see README, "Conventions"). Bad
-arguments print one line naming the problem and exit with status 2; failures while running (a
-missing file, a wrong image size) exit with status 1.
+Poses are six numbers: rx ry rz in degrees, tx ty tz in mm (see :mod:`warpdrr.geometry`); the JSON
+that ``register --json`` writes also holds the 4x4 matrices of the result in the CT file's world
+frame (:mod:`warpdrr.interchange`).
+
+Exit status: 0 done; 1 a failure while working (tracebacks only with ``--debug``); 2 a bad
+argument, printed as one line naming the option and its value, before any work starts (files are
+read and outputs checked first); 3 ``register`` finished but no case is credible (the check of
+the result that is not the stopping rule: see ``register --help``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
 
-__all__ = ["main", "register_starts", "format_table"]
+__all__ = ["main", "build_parser", "register_starts", "format_table", "EXIT_BAD_ARGUMENT", "EXIT_NOT_CREDIBLE"]
 
 POSE_HELP = "six numbers: rx ry rz (deg) tx ty tz (mm)"
+EXIT_FAILED, EXIT_BAD_ARGUMENT, EXIT_NOT_CREDIBLE = 1, 2, 3
+
+# Limits of option values: beyond them a value is a mistake (or would not fit in memory).
+SHAPE_RANGE = (8, 1024)
+DETECTOR_RANGE = (3, 4096)
+MAX_ITERS_RANGE = (1, 100_000)
+# A pose outside these is no C-arm view: angles beyond a full turn, in-plane shifts beyond any
+# detector, depth behind the source or beyond the detector (checked against the geometry).
+MAX_ANGLE_DEG = 180.0
+MAX_SHIFT_MM = 1000.0
+
+
+class UsageError(Exception):
+    """A bad argument value: printed as one line naming the option, exit status 2."""
 
 
 class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 1."""
+    """A failure while working: printed as one line, exit status 1."""
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line instead of usage + message
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_BAD_ARGUMENT, f"{self.prog}: error: {message}\n")
 
 
-def _geometry(args, height: int | None = None, width: int | None = None):
-    from .geometry import Geometry
-
-    base = Geometry.paper(step=args.step) if args.geometry == "paper" else Geometry.prost_code(step=args.step)
-    if height is not None:
-        return base.with_detector(height, width)
-    if args.detector is not None:
-        return base.with_detector(args.detector)
-    return base
-
-
-def _volume(args):
-    if args.ct is not None:
-        from .io import load_ct
-
-        path = Path(args.ct)
-        if not path.exists():
-            raise CLIError(f"CT not found: {path}")
-        volume = load_ct(path, shape=args.shape)
-    else:
-        from .phantom import pelvis_phantom
-
-        volume = pelvis_phantom(args.phantom, shape=args.shape)
-    return volume.to(args.device)
+@contextmanager
+def _option(name: str, value=None):
+    """Turn a library error while reading an option's input into a UsageError naming the option."""
+    try:
+        yield
+    except UsageError:
+        raise
+    except (ValueError, TypeError, FileNotFoundError, OSError) as exc:
+        shown = f" {value}" if value is not None else ""
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise UsageError(f"{name}{shown}: {text}") from exc
 
 
-def _pose(values, name: str) -> torch.Tensor:
-    pose = torch.tensor([values], dtype=torch.float32)
-    if not bool(torch.isfinite(pose).all()):
-        raise CLIError(f"{name} must be finite numbers, got {values}")
-    return pose
+# ------------------------------------------------------------------ argument types (one line each)
 
 
-def _save_image(image: np.ndarray, path: Path) -> None:
-    if path.suffix == ".npy":
-        np.save(path, image.astype(np.float32))
-    elif path.suffix == ".png":
-        from PIL import Image
-
-        lo, hi = float(image.min()), float(image.max())
-        scaled = (image - lo) / (hi - lo) if hi > lo else np.zeros_like(image)
-        Image.fromarray(np.rint(scaled * 255).astype(np.uint8), mode="L").save(path)
-    else:
-        raise CLIError(f"--out must end in .png or .npy, got {path.name!r}")
-
-
-def _load_image(path: Path) -> np.ndarray:
-    if not path.exists():
-        raise CLIError(f"target image not found: {path}")
-    if path.suffix == ".npy":
+def _int_in(lo: int, hi: int):
+    def parse(text: str) -> int:
         try:
-            image = np.load(path)
-        except Exception as exc:  # noqa: BLE001 - numpy raises several types for corrupt files
-            raise CLIError(f"cannot read {path}: {exc}") from exc
-    elif path.suffix in (".png", ".jpg", ".jpeg", ".tif", ".tiff"):
-        from PIL import Image
-
-        try:
-            with Image.open(path) as im:
-                image = np.asarray(im.convert("F"), dtype=np.float32)
-        except Exception as exc:  # noqa: BLE001
-            raise CLIError(f"cannot read {path}: {exc}") from exc
-    else:
-        raise CLIError(f"target must be a .npy or image file (.png, .tif, .jpg), got {path.name!r}")
-    if image.ndim != 2:
-        raise CLIError(f"target image must be 2-D (H, W), {path} has shape {image.shape}")
-    if not np.isfinite(image).all():
-        raise CLIError(f"target image {path} contains NaN or infinity")
-    return image.astype(np.float32)
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{value} is outside {lo}..{hi}")
+        return value
+    return parse
 
 
-def _add_common(p: argparse.ArgumentParser, detector_default=None) -> None:
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _finite(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number")
+    return value
+
+
+def _device(text: str) -> str:
+    name = text.strip().lower()
+    if name == "cpu" or name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit()):
+        return name
+    raise argparse.ArgumentTypeError(f"{text!r} is not a device warpdrr runs on (cpu, cuda or cuda:N)")
+
+
+def _default_device() -> str:
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _default_method() -> str:
+    from . import register as reg
+
+    return getattr(reg, "DEFAULT_METHOD", "intensity")
+
+
+# ------------------------------------------------------------------ parser
+
+
+def _add_common(p: argparse.ArgumentParser, detector_help: str) -> None:
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--ct", help="CT file (NIfTI) or DICOM folder")
-    src.add_argument("--phantom", type=int, help="built-in pelvis phantom subject (0-19 train, 20-24 test)")
-    p.add_argument("--shape", type=int, default=128, help="volume voxels per side (default 128)")
-    p.add_argument("--geometry", choices=("paper", "prost"), default="paper", help="C-arm preset (default paper)")
-    p.add_argument("--detector", type=int, default=detector_default, help="detector pixels per side, same field of view")
-    p.add_argument("--step", type=float, default=1.0, help="ray sampling step in mm (default 1)")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    src.add_argument("--ct", metavar="CT", help="CT: a NIfTI file (.nii, .nii.gz) or a folder holding one DICOM series")
+    src.add_argument("--phantom", type=_int_in(0, 24), metavar="N",
+                     help="built-in pelvis phantom subject instead of a CT (0-19 train, 20-24 test)")
+    p.add_argument("--labels", metavar="L", help="label map of the CT (same grid, e.g. TotalSegmentator's): mask the CT to it")
+    p.add_argument("--keep", nargs="+", metavar="ID",
+                   help="labels of --labels to keep: integer ids or TotalSegmentator names (e.g. 25 26 27 or "
+                        "sacrum hip_left hip_right; commas also separate); default every positive label")
+    p.add_argument("--shape", type=_int_in(*SHAPE_RANGE), default=128, metavar="N",
+                   help=f"volume voxels per side, {SHAPE_RANGE[0]}-{SHAPE_RANGE[1]} (default 128)")
+    p.add_argument("--max-memory", type=_positive, default=4.0, metavar="GB",
+                   help="refuse to load a CT needing more than this many GiB (default 4)")
+    p.add_argument("--geometry", choices=("paper", "prost"), default=None,
+                   help="C-arm preset: paper (sdd 1020, sid 800, 2.176 mm pixels at 128) or prost (the "
+                        "authors' code: sid 620, 2.92 mm); default paper; a DICOM X-ray's header takes precedence")
+    p.add_argument("--detector", type=_int_in(*DETECTOR_RANGE), default=None, metavar="N", help=detector_help)
+    p.add_argument("--step", type=_positive, default=1.0, metavar="MM", help="ray sampling step in mm (default 1)")
+    p.add_argument("--device", type=_device, default=_default_device(),
+                   help=f"cpu, cuda or cuda:N (default {_default_device()})")
+    p.add_argument("--overwrite", action="store_true", help="allow replacing existing output files")
+    p.add_argument("--debug", action="store_true", help="print full tracebacks of failures")
 
 
 def _add_registration(p: argparse.ArgumentParser) -> None:
+    from .register import METHODS
     from .similarity import SIMILARITIES
 
-    p.add_argument("--similarity", choices=sorted(SIMILARITIES), default="grad_ncc")
-    p.add_argument("--optimizer", choices=("sgd", "adam"), default="sgd")
-    p.add_argument("--lr-rot", type=float, default=None, help="rotation learning rate (rad); default measured")
-    p.add_argument("--lr-trans", type=float, default=None, help="translation learning rate (mm); default measured")
-    p.add_argument("--max-iters", type=int, default=300)
-    p.add_argument("--tol", type=float, default=1e-4)
-
-
-def _registration_kwargs(args) -> dict:
-    return dict(
-        similarity=args.similarity, optimizer=args.optimizer, lr_rot=args.lr_rot, lr_trans=args.lr_trans,
-        max_iters=args.max_iters, tol=args.tol,
-    )
+    p.add_argument("--method", choices=sorted(METHODS), default=_default_method(),
+                   help=f"registration method (default {_default_method()})")
+    p.add_argument("--similarity", choices=sorted(SIMILARITIES), default=None,
+                   help="similarity of the intensity stage (default: the method's own, grad_ncc for intensity)")
+    p.add_argument("--optimizer", choices=("sgd", "adam"), default="sgd", help="optimiser (default sgd, the authors')")
+    p.add_argument("--lr-rot", type=_positive, default=None, metavar="RAD",
+                   help="rotation learning rate (radians); default the measured one")
+    p.add_argument("--lr-trans", type=_positive, default=None, metavar="MM",
+                   help="translation learning rate (mm); default the measured one")
+    p.add_argument("--max-iters", type=_int_in(*MAX_ITERS_RANGE), default=300, metavar="N",
+                   help="iteration cap per stage (default 300)")
+    p.add_argument("--tol", type=_positive, default=1e-4,
+                   help="stop when the std of the last 10 losses is below this (default 1e-4)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="warpdrr", description="Differentiable DRRs and 2D/3D pelvis registration.")
+    from . import __version__
+
+    parser = _Parser(prog="warpdrr", description="Differentiable DRRs and 2D/3D pelvis registration.",
+                     epilog="Exit status: 0 done, 1 failed while working, 2 bad argument, 3 no credible registration.")
+    parser.add_argument("--version", action="version", version=f"warpdrr {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("render", help="render a DRR of a CT or phantom at a pose")
-    _add_common(p)
-    p.add_argument("--pose", type=float, nargs=6, required=True, metavar="X", help=POSE_HELP)
-    p.add_argument("--out", required=True, help="output image: .png (8-bit, min-max scaled) or .npy (line integrals)")
+    p = sub.add_parser("render", help="render a DRR of a CT or phantom at a pose",
+                       description="Render a DRR (line integrals, bone bright) of a CT or phantom at a pose.")
+    _add_common(p, "detector pixels per side, same field of view as --geometry's 128")
+    p.add_argument("--pose", type=_finite, nargs=6, required=True, metavar="X", help=POSE_HELP)
+    p.add_argument("--out", required=True, metavar="FILE",
+                   help="output image: .png (8-bit, min-max scaled) or .npy (float32 line integrals)")
 
-    p = sub.add_parser("register", help="find the pose of a CT or phantom in a target image")
-    _add_common(p)
-    p.add_argument("--target", required=True, help="target image (.npy or .png); its size sets the detector")
-    p.add_argument("--init", type=float, nargs=6, default=[0.0] * 6, metavar="X", help="start pose, " + POSE_HELP)
-    p.add_argument("--truth", type=float, nargs=6, default=None, metavar="X", help="optional true pose to report errors")
-    p.add_argument("--trace", default=None, help="write a rerun recording (.rrd)")
+    p = sub.add_parser(
+        "register", help="find the pose of a CT or phantom in an X-ray",
+        description="Register a CT (or phantom) to an X-ray: prints the pose and writes it, with the 4x4 "
+                    "camera-from-CT-world matrix, to --json. The result is checked by more than the stopping "
+                    "rule: it is credible when it stayed finite, the CT still projects onto the detector at a "
+                    "depth between source and detector, and the similarity is better than at the start. Exit "
+                    "status 3 when no case is credible.")
+    _add_common(p, "resample the X-ray to N x N pixels over the same field of view (default: its own size)")
+    xray = p.add_argument_group("X-ray (geometry from a DICOM header, else from --geometry and these)")
+    xray.add_argument("--xray", "--target", dest="xray", required=True, metavar="FILE",
+                      help="the X-ray: DICOM DX/CR/XA/RF (.dcm), .png/.tif/.jpg or .npy (line integrals); "
+                           "--target is the same option")
+    xray.add_argument("--sdd", type=_positive, metavar="MM", help="source-detector distance, mm (replaces the header's)")
+    xray.add_argument("--sid", type=_positive, metavar="MM", help="source-isocentre distance, mm (replaces the header's)")
+    xray.add_argument("--pixel-size", type=_positive, metavar="MM",
+                      help="detector column pitch of the file's pixels, mm (replaces the header's)")
+    xray.add_argument("--pixel-size-y", type=_positive, metavar="MM", help="row pitch, mm (default: --pixel-size)")
+    xray.add_argument("--x0", type=_finite, metavar="MM", help="detector centre's offset from the principal point along x, mm")
+    xray.add_argument("--y0", type=_finite, metavar="MM", help="detector centre's offset from the principal point along y, mm")
+    xray.add_argument("--frame", type=_int_in(0, 10**6), metavar="N", help="frame of a multi-frame X-ray")
+    xray.add_argument("--intensity", choices=("auto", "log", "linear", "line_integral"), default="auto",
+                      help="what the pixels are: auto (from the header / file type), log (display values), linear "
+                           "(transmitted intensity: -log(I/I0) is taken), line_integral (as warpdrr render --out .npy)")
+    xray.add_argument("--i0", type=_positive, metavar="I", help="unattenuated intensity of a linear X-ray (default: estimated)")
+    xray.add_argument("--invert", action="store_true", help="flip the polarity of a display image (if bone is dark)")
+    xray.add_argument("--crop", default="header", metavar="HOW",
+                      help="collimator border to cut: header (DICOM shutter/collimator tags; default), auto (header, "
+                           "else flat edges), none, or T,B,L,R pixels")
+    start = p.add_mutually_exclusive_group()
+    start.add_argument("--init", type=_finite, nargs=6, default=None, metavar="X",
+                       help="start pose, " + POSE_HELP + " (default 0 0 0 0 0 0)")
+    start.add_argument("--initializer", metavar="cohort|CKPT",
+                       help="start from a learned initializer: 'cohort' (the shipped one, trained on the phantom "
+                            "cohort) or a checkpoint file (init_net.Initializer.load)")
+    p.add_argument("--truth", type=_finite, nargs=6, default=None, metavar="X", help="true pose, to report errors")
+    p.add_argument("--json", default=None, metavar="OUT", help="write the result as JSON (.json)")
+    p.add_argument("--trace", default=None, metavar="RRD", help="write a rerun recording (.rrd)")
     _add_registration(p)
 
     p = sub.add_parser("demo", help="register a random Gao-range DRR of a test phantom from the zero start and the learned start")
-    p.add_argument("--subject", type=int, default=20, help="test phantom subject (default 20)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the random target pose (default: random)")
-    p.add_argument("--shape", type=int, default=128)
-    p.add_argument("--detector", type=int, default=128)
-    p.add_argument("--step", type=float, default=1.0)
-    p.add_argument("--geometry", choices=("paper", "prost"), default="paper")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--trace", default="demo.rrd", help="rerun recording to write (default demo.rrd); 'none' to skip")
+    p.add_argument("--subject", type=_int_in(20, 24), default=20, metavar="N", help="test phantom subject, 20-24 (default 20)")
+    p.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=None, help="seed of the random target pose (default: random)")
+    p.add_argument("--shape", type=_int_in(*SHAPE_RANGE), default=128, metavar="N", help="phantom voxels per side (default 128)")
+    p.add_argument("--detector", type=_int_in(*DETECTOR_RANGE), default=128, metavar="N", help="detector pixels per side (default 128)")
+    p.add_argument("--step", type=_positive, default=1.0, metavar="MM", help="ray sampling step in mm (default 1)")
+    p.add_argument("--geometry", choices=("paper", "prost"), default="paper", help="C-arm preset (default paper)")
+    p.add_argument("--device", type=_device, default=_default_device(), help=f"cpu, cuda or cuda:N (default {_default_device()})")
+    p.add_argument("--trace", default="demo.rrd", metavar="RRD", help="rerun recording to write (default demo.rrd); 'none' to skip")
+    p.add_argument("--overwrite", action="store_true", help="allow replacing an existing trace")
+    p.add_argument("--debug", action="store_true", help="print full tracebacks of failures")
     _add_registration(p)
     return parser
 
 
-def _check_common(args) -> None:
-    if args.shape < 8:
-        raise CLIError(f"--shape must be at least 8 voxels, got {args.shape}")
-    if getattr(args, "detector", None) is not None and args.detector < 3:
-        raise CLIError(f"--detector must be at least 3 pixels, got {args.detector}")
-    if not args.step > 0:
-        raise CLIError(f"--step must be a positive number of mm, got {args.step}")
-    if getattr(args, "max_iters", 1) < 1:
-        raise CLIError(f"--max-iters must be at least 1, got {args.max_iters}")
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise CLIError(f"--device {args.device}: no CUDA GPU is available; use --device cpu")
+# ------------------------------------------------------------------ checks and inputs
 
 
-def cmd_render(args) -> None:
+def _check_device(args) -> None:
+    if args.device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {args.device}: no CUDA GPU is available here; use --device cpu")
+        index = int(args.device[5:]) if ":" in args.device else 0
+        if index >= torch.cuda.device_count():
+            raise UsageError(f"--device {args.device}: there are only {torch.cuda.device_count()} CUDA device(s)")
+
+
+def _check_pose_range(values, name: str, geometry) -> torch.Tensor:
+    pose = torch.tensor([values], dtype=torch.float32)
+    angles, shifts = pose[0, :3], pose[0, 3:]
+    if bool((angles.abs() > MAX_ANGLE_DEG).any()):
+        raise UsageError(f"{name} {' '.join(f'{v:g}' for v in values)}: angles must lie in "
+                         f"[-{MAX_ANGLE_DEG:g}, {MAX_ANGLE_DEG:g}] degrees")
+    if bool((shifts[:2].abs() > MAX_SHIFT_MM).any()):
+        raise UsageError(f"{name} {' '.join(f'{v:g}' for v in values)}: tx, ty must lie within "
+                         f"+-{MAX_SHIFT_MM:g} mm")
+    if not -geometry.sid < float(shifts[2]) < geometry.sdd - geometry.sid:
+        raise UsageError(
+            f"{name} {' '.join(f'{v:g}' for v in values)}: tz must lie between the source ({-geometry.sid:g} mm) "
+            f"and the detector ({geometry.sdd - geometry.sid:g} mm)"
+        )
+    return pose
+
+
+def _preset(args, step: float):
+    from .geometry import Geometry
+
+    return Geometry.prost_code(step=step) if args.geometry == "prost" else Geometry.paper(step=step)
+
+
+def _keep(tokens):
+    if tokens is None:
+        return None
+    items = [t for token in tokens for t in token.split(",") if t.strip()]
+    return [int(t) if t.strip().lstrip("+").isdigit() else t.strip() for t in items]
+
+
+def _check_output(path, suffixes, option, overwrite):
+    from .outputs import check_output
+
+    try:
+        return check_output(path, suffixes=suffixes, overwrite=overwrite, what=option)
+    except ValueError as exc:  # its message names the option (what=option) and the path
+        raise UsageError(str(exc)) from exc
+
+
+def _check_sources(args) -> None:
+    """--ct / --phantom / --labels / --keep make sense together (before any file is read)."""
+    from .io import label_ids
+
+    if args.ct is None and (args.labels is not None or args.keep is not None):
+        raise UsageError("--labels / --keep mask a CT: they need --ct, not --phantom")
+    if args.keep is not None:
+        if args.labels is None:
+            raise UsageError("--keep selects labels of --labels: give --labels too")
+        with _option("--keep", " ".join(args.keep)):
+            label_ids(_keep(args.keep))
+
+
+def _load_volume(args, return_affine: bool = False):
+    """The CT (or phantom) on args.device, and its world_from_volume (identity for a phantom)."""
+    if args.ct is None:
+        from .phantom import pelvis_phantom
+
+        volume, world = pelvis_phantom(args.phantom, shape=args.shape), np.eye(4)
+    else:
+        from .io import load_ct
+
+        keep = _keep(args.keep)
+        with _option("--ct", args.ct):
+            volume, world = load_ct(args.ct, labels=args.labels, keep=keep, shape=args.shape, return_affine=True,
+                                    max_bytes=args.max_memory * 2**30)
+    volume = volume.to(args.device)
+    return (volume, world) if return_affine else volume
+
+
+def _save_image(image: np.ndarray, path: Path, overwrite: bool) -> None:
+    from .outputs import atomic_write
+
+    if path.suffix == ".npy":
+        def write(tmp):
+            with open(tmp, "wb") as fh:
+                np.save(fh, image.astype(np.float32))
+    else:
+        from PIL import Image
+
+        lo, hi = float(image.min()), float(image.max())
+        scaled = (image - lo) / (hi - lo) if hi > lo else np.zeros_like(image)
+
+        def write(tmp):
+            Image.fromarray(np.rint(scaled * 255).astype(np.uint8), mode="L").save(tmp, format="PNG")
+    atomic_write(path, write, overwrite=overwrite)
+
+
+# ------------------------------------------------------------------ render
+
+
+def cmd_render(args) -> int:
     from .render import render
 
-    out = Path(args.out)
-    if out.suffix not in (".png", ".npy"):
-        raise CLIError(f"--out must end in .png or .npy, got {out.name!r}")
-    if not out.parent.exists():
-        raise CLIError(f"output folder does not exist: {out.parent}")
-    volume = _volume(args)
-    geometry = _geometry(args)
+    out = _check_output(args.out, (".png", ".npy"), "--out", args.overwrite)
+    geometry = _preset(args, args.step)
+    if args.detector is not None:
+        geometry = geometry.with_detector(args.detector)
+    pose = _check_pose_range(args.pose, "--pose", geometry)
+    _check_sources(args)
+    volume = _load_volume(args)
     with torch.no_grad():
-        image = render(volume, _pose(args.pose, "--pose").to(args.device), geometry)[0].cpu().numpy()
-    _save_image(image, out)
+        image = render(volume, pose.to(args.device), geometry)[0].cpu().numpy()
+    _save_image(image, out, args.overwrite)
     print(f"wrote {out} ({geometry.height} x {geometry.width}, pose {args.pose})")
+    return 0
+
+
+# ------------------------------------------------------------------ register
 
 
 def format_table(rows: list[tuple[str, dict]]) -> str:
@@ -207,6 +371,22 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def _credibility(result) -> tuple[list[bool], list[float]]:
+    """Per case: credible, and the loss at the start pose. ``warpdrr.register`` says so itself
+    (``RegistrationResult.credible``, ``initial_loss``) where it does; else: finite and a final
+    similarity better than at the start (the first loss of its history)."""
+    initial = getattr(result, "initial_loss", None)
+    if initial is None:
+        initial = torch.tensor([float(h[0]) if len(h) else float("nan") for h in result.losses])
+    credible = getattr(result, "credible", None)
+    if credible is None:
+        credible = torch.tensor([
+            s != "non_finite" and bool(torch.isfinite(f)) and float(f) < float(i)
+            for s, f, i in zip(result.status, result.final_loss.cpu(), initial.cpu())
+        ])
+    return [bool(c) for c in credible], [float(i) for i in initial]
+
+
 def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tensor]], truth=None, trace=None,
                     progress=True, **kwargs):
     """Register one target from several named starts in one batched call (case i = start i).
@@ -214,7 +394,7 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
     Args:
         target: (H, W) or (1, H, W) image; starts: [(name, (6,) or (1, 6) pose)]; truth: optional (6,)
             or (1, 6). Returns (result, rows) where rows = [(name, dict of per-start numbers)] for
-            :func:`format_table`. More starts (a learned initialiser's, say) are just more entries.
+            :func:`format_table`, each with "credible" and "initial_loss" (see :func:`_credibility`).
     """
     from .register import register
 
@@ -226,6 +406,7 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
     target = target.reshape(1, *target.shape[-2:]).to(device).expand(n, -1, -1)
     truth_b = None if truth is None else truth.reshape(1, 6).float().to(device).expand(n, -1)
     result = register(volume, target, geometry, init, truth=truth_b, trace=trace, progress=progress, **kwargs)
+    credible, initial = _credibility(result)
     start_errors = None
     if truth_b is not None:
         from .metrics import bone_points, pose_errors
@@ -236,6 +417,9 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
         r = {
             "iterations": int(result.iterations[i]),
             "converged": bool(result.converged[i]),
+            "status": result.status[i],
+            "credible": credible[i],
+            "initial_loss": initial[i],
             "final_loss": float(result.final_loss[i]),
             "pose": result.pose[i].tolist(),
         }
@@ -251,31 +435,171 @@ def _fmt_pose(pose) -> str:
     return " ".join(f"{v:+.2f}" for v in pose)
 
 
-def cmd_register(args) -> None:
-    image = _load_image(Path(args.target))
-    geometry = _geometry(args, *image.shape) if args.detector is None else _geometry(args)
-    if image.shape != (geometry.height, geometry.width):
-        raise CLIError(
-            f"target is {image.shape[0]} x {image.shape[1]} pixels but --detector {args.detector} asks for "
-            f"{geometry.height} x {geometry.width}; drop --detector to use the target's size"
+def _registration_kwargs(args) -> dict:
+    kwargs = dict(method=args.method, optimizer=args.optimizer, lr_rot=args.lr_rot, lr_trans=args.lr_trans,
+                  max_iters=args.max_iters, tol=args.tol)
+    if args.similarity is not None:
+        kwargs["similarity"] = args.similarity
+    return kwargs
+
+
+def _read_target(args):
+    """(image, geometry) of --xray, with the preset / options filling what the file does not give."""
+    from .geometry import Geometry
+    from .io.xray import is_dicom_file, read_xray, xray_shape
+
+    path = Path(args.xray)
+    crop = args.crop
+    if crop.lower() == "none":
+        crop = None
+    elif crop not in ("header", "auto"):
+        try:
+            crop = tuple(int(v) for v in crop.split(","))
+        except ValueError:
+            crop = ()
+        if len(crop) != 4 or min(crop) < 0:
+            raise UsageError(f"--crop {args.crop}: give header, auto, none or T,B,L,R (four pixel counts >= 0)")
+    options = dict(sdd=args.sdd, sid=args.sid, pixel_size=args.pixel_size, pixel_size_y=args.pixel_size_y,
+                   x0=args.x0, y0=args.y0)
+    common = dict(frame=args.frame, intensity=args.intensity, i0=args.i0, invert=True if args.invert else None,
+                  crop=crop, detector=args.detector, step=args.step)
+    with _option("--xray", args.xray):
+        if is_dicom_file(path):
+            if args.geometry is not None:
+                raise UsageError(f"--geometry {args.geometry}: a DICOM X-ray's geometry comes from its header; "
+                                 "use --sdd / --sid / --pixel-size to replace header values")
+            return read_xray(path, **options, **common)
+        preset = _preset(args, args.step)
+        if args.pixel_size is not None:
+            options["sdd"] = args.sdd or preset.sdd
+            options["sid"] = args.sid or preset.sid
+            return read_xray(path, **options, **common)
+        # No pixel size: the preset's C-arm with a detector of the file's size over the preset's field.
+        h, w = xray_shape(path)
+        g = preset.with_detector(h, w)
+        g = Geometry(sdd=args.sdd or g.sdd, sid=args.sid or g.sid, height=h, width=w, pixel_size=g.pixel_size,
+                     step=args.step, pixel_size_y=g.pixel_size_y, x0=args.x0 or 0.0, y0=args.y0 or 0.0)
+        return read_xray(path, geometry=g, **common)
+
+
+def _load_initializer(args, geometry):
+    """The initializer of --initializer, checked against the X-ray's C-arm (before any work)."""
+    try:
+        import init_net
+    except ImportError as exc:
+        raise UsageError(f"--initializer {args.initializer}: the init_net package is not installed") from exc
+    with _option("--initializer", args.initializer):
+        if args.initializer == "cohort":
+            net = init_net.pretrained("1", "gao", device=args.device)
+        else:
+            net = init_net.Initializer.load(args.initializer, device=args.device)
+    g = net.geometry
+    # The network knows one C-arm: the X-ray must be that C-arm, whatever its pixel count.
+    field = (geometry.width * geometry.pixel_size, geometry.height * geometry.pixel_size_y)
+    trained = (g.width * g.pixel_size, g.height * g.pixel_size_y)
+    same = (math.isclose(geometry.sdd, g.sdd, rel_tol=0.02) and math.isclose(geometry.sid, g.sid, rel_tol=0.02)
+            and all(math.isclose(a, b, rel_tol=0.02) for a, b in zip(field, trained))
+            and abs(geometry.x0 - g.x0) < 0.02 * trained[0] and abs(geometry.y0 - g.y0) < 0.02 * trained[1])
+    if not same:
+        raise UsageError(
+            f"--initializer {args.initializer}: it was trained for sdd {g.sdd:g}, sid {g.sid:g} mm and a "
+            f"{trained[0]:.0f} x {trained[1]:.0f} mm field; the X-ray has sdd {geometry.sdd:g}, sid {geometry.sid:g} mm "
+            f"and a {field[0]:.0f} x {field[1]:.0f} mm field: start from --init instead"
         )
-    if args.trace is not None and not args.trace.endswith(".rrd"):
-        raise CLIError(f"--trace must end in .rrd, got {args.trace!r}")
-    volume = _volume(args)
-    target = torch.from_numpy(image)
-    truth = None if args.truth is None else _pose(args.truth, "--truth")
-    result, rows = register_starts(
-        volume, target, geometry, [("init", _pose(args.init, "--init"))], truth=truth, trace=args.trace,
-        **_registration_kwargs(args),
-    )
+    return net
+
+
+def _initializer_start(net, image, geometry, volume, device):
+    """("initializer", (1, 6) pose): the network's prediction from the X-ray resampled to its detector."""
+    from .io.xray import resample_xray
+
+    small, _ = resample_xray(image, geometry, (net.geometry.height, net.geometry.width))
+    return "initializer", net.predict(small[None].to(device), volume=volume).cpu()
+
+
+def _json_result(args, geometry, world_from_volume, result, row, start_name) -> dict:
+    from . import __version__
+    from .interchange import camera_from_world, intrinsic_matrix, pose_to_matrix, source_from_camera
+
+    pose = torch.tensor([row["pose"]], dtype=torch.float64)
+    cfw = camera_from_world(pose, world_from_volume)[0]
+    world = "the CT file's world (RAS mm)" if args.ct is not None else "the phantom's volume frame (mm)"
+    out = {
+        "warpdrr_version": __version__,
+        "ct": args.ct, "phantom": args.phantom, "labels": args.labels, "keep": args.keep, "xray": args.xray,
+        "method": result.method,
+        "pose": row["pose"],
+        "pose_units": "rx ry rz (degrees), tx ty tz (mm): p_camera = Rx(rx) Ry(ry) Rz(rz) p_volume + t",
+        "start": start_name,
+        "init_pose": result.init_pose[0].tolist(),
+        "camera_from_world": cfw.tolist(),
+        "world_from_volume": np.asarray(world_from_volume, dtype=float).tolist(),
+        "camera_from_volume": pose_to_matrix(pose)[0].tolist(),
+        "source_from_world": (source_from_camera(geometry) @ cfw).tolist(),
+        "intrinsics": intrinsic_matrix(geometry).tolist(),
+        "frames": {
+            "world": world,
+            "camera": "origin at the isocentre, +z along the beam from the source at (0, 0, -sid), +x along the "
+                      "detector's columns, +y along its rows (mm)",
+            "source": "the camera frame moved to the source (pinhole convention); intrinsics map it to pixels "
+                      "(column, row), pixel centres at integers",
+        },
+        "geometry": geometry.to_dict(),
+        "iterations": row["iterations"],
+        "status": row["status"],
+        "converged": row["converged"],
+        "initial_similarity": row["initial_loss"],
+        "final_similarity": row["final_loss"],
+        "similarity_note": "a loss: lower is better",
+        "credible": row["credible"],
+        "check": "credible: finite, the similarity better than at the start"
+                 + (", the CT projecting onto the detector at a sane depth" if hasattr(result, "credible") else ""),
+        "wall_time_s": result.wall_time,
+    }
+    if "mtre" in row:
+        out["errors"] = {k: row[k] for k in ("rot_rmse", "trans_rmse", "geodesic_deg", "mtre", "start_mtre")}
+    return out
+
+
+def cmd_register(args) -> int:
+    from .outputs import atomic_write_text
+
+    json_path = None if args.json is None else _check_output(args.json, (".json",), "--json", args.overwrite)
+    trace = None if args.trace is None else _check_output(args.trace, (".rrd",), "--trace", args.overwrite)
+    _check_sources(args)
+    image, geometry = _read_target(args)
+    init = None if args.init is None else _check_pose_range(args.init, "--init", geometry)
+    truth = None if args.truth is None else _check_pose_range(args.truth, "--truth", geometry)
+    net = None if args.initializer is None else _load_initializer(args, geometry)
+    volume, world_from_volume = _load_volume(args, return_affine=True)
+    if net is not None:
+        start = _initializer_start(net, image, geometry, volume, args.device)
+    else:
+        start = ("init", init if init is not None else torch.zeros(1, 6))
+
+    result, rows = register_starts(volume, image, geometry, [start], truth=truth,
+                                   trace=None if trace is None else str(trace), **_registration_kwargs(args))
     r = rows[0][1]
+    print(f"start ({start[0]}): {_fmt_pose(result.init_pose[0].tolist())}")
     print(f"final pose (rx ry rz deg, tx ty tz mm): {_fmt_pose(r['pose'])}")
-    print(f"iterations: {r['iterations']} ({result.status[0]}), final loss: {r['final_loss']:.6f}, "
+    print(f"iterations: {r['iterations']} ({r['status']}), similarity {r['initial_loss']:.6f} -> {r['final_loss']:.6f}, "
           f"time: {result.wall_time:.1f} s")
+    print(f"check: {'credible' if r['credible'] else 'NOT credible'}")
     if truth is not None:
         print(format_table(rows))
     if result.trace_path:
         print(f"trace: {result.trace_path} (open with: rerun {result.trace_path})")
+    if json_path is not None:
+        text = json.dumps(_json_result(args, geometry, world_from_volume, result, r, start[0]), indent=2)
+        atomic_write_text(json_path, text + "\n", overwrite=args.overwrite)
+        print(f"wrote {json_path}")
+    if not any(row["credible"] for _, row in rows):
+        print("warpdrr register: no credible registration (see 'check' above)", file=sys.stderr)
+        return EXIT_NOT_CREDIBLE
+    return 0
+
+
+# ------------------------------------------------------------------ demo
 
 
 def demo_starts(volume, target: torch.Tensor, geometry) -> tuple[list[tuple[str, torch.Tensor]], list[str]]:
@@ -304,20 +628,16 @@ def demo_starts(volume, target: torch.Tensor, geometry) -> tuple[list[tuple[str,
     return starts, notes
 
 
-def cmd_demo(args) -> None:
+def cmd_demo(args) -> int:
     from .geometry import sample_poses
-    from .phantom import TEST_SUBJECTS, pelvis_phantom
+    from .phantom import pelvis_phantom
     from .render import render
 
-    if args.subject not in TEST_SUBJECTS:
-        raise CLIError(f"--subject must be a test phantom ({TEST_SUBJECTS.start}-{TEST_SUBJECTS.stop - 1}), got {args.subject}")
-    trace = None if args.trace.lower() == "none" else args.trace
-    if trace is not None and not trace.endswith(".rrd"):
-        raise CLIError(f"--trace must end in .rrd, got {trace!r}")
+    trace = None if args.trace.lower() == "none" else str(_check_output(args.trace, (".rrd",), "--trace", args.overwrite))
     seed = args.seed if args.seed is not None else int(torch.randint(0, 2**31 - 1, (1,)).item())
     truth = sample_poses(1, "gao", generator=torch.Generator().manual_seed(seed))
     volume = pelvis_phantom(args.subject, shape=args.shape).to(args.device)
-    geometry = _geometry(args)
+    geometry = _preset(args, args.step).with_detector(args.detector)
     with torch.no_grad():
         target = render(volume, truth.to(args.device), geometry)
     print(f"phantom {args.subject} ({args.shape}^3), detector {geometry.height}x{geometry.width}, seed {seed}")
@@ -327,27 +647,38 @@ def cmd_demo(args) -> None:
         print(note)
     result, rows = register_starts(volume, target, geometry, starts, truth=truth, trace=trace, **_registration_kwargs(args))
     for name, r in rows:
-        print(f"{name} start -> pose {_fmt_pose(r['pose'])}")
+        print(f"{name} start -> pose {_fmt_pose(r['pose'])} ({'credible' if r['credible'] else 'NOT credible'})")
     print(format_table(rows))
     print(f"registration time: {result.wall_time:.1f} s on {args.device}")
     if result.trace_path:
         print(f"wrote {result.trace_path}; open it with: rerun {result.trace_path}")
+    return 0
+
+
+# ------------------------------------------------------------------ main
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    command = {"render": cmd_render, "register": cmd_register, "demo": cmd_demo}[args.command]
     try:
-        _check_common(args)
-        {"render": cmd_render, "register": cmd_register, "demo": cmd_demo}[args.command](args)
-    except CLIError as exc:
+        _check_device(args)
+        return command(args)
+    except UsageError as exc:
+        if args.debug:
+            raise
         print(f"warpdrr {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    except (ValueError, TypeError, FileNotFoundError, OSError) as exc:
-        # Library errors already name the problem; keep them to one line.
-        print(f"warpdrr {args.command}: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_BAD_ARGUMENT
+    except KeyboardInterrupt:
+        print(f"warpdrr {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - one line per failure; --debug shows the traceback
+        if args.debug:
+            raise
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"warpdrr {args.command}: error: {text}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

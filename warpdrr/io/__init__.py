@@ -19,11 +19,12 @@ from .ct import (
 )
 from .readers import read_dicom_series, read_image, read_nifti, verify_compressed
 from .totalsegmentator import TOTALSEGMENTATOR_IDS, TOTALSEGMENTATOR_NAMES
-from .xray import read_xray
+from .xray import read_xray, resample_xray
 
 __all__ = [
     "load_ct",
     "read_xray",
+    "resample_xray",
     "hu_to_mu",
     "label_ids",
     "estimate_load_bytes",

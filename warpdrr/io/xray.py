@@ -57,7 +57,9 @@ import torch
 from ..geometry import Geometry
 from .readers import check_regular_file, read_dicom_file
 
-__all__ = ["read_xray", "RADIOGRAPH_MODALITIES", "IMAGE_SUFFIXES", "INTENSITIES"]
+__all__ = [
+    "read_xray", "resample_xray", "is_dicom_file", "xray_shape", "RADIOGRAPH_MODALITIES", "IMAGE_SUFFIXES", "INTENSITIES",
+]
 
 RADIOGRAPH_MODALITIES = ("DX", "CR", "XA", "RF")
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -262,12 +264,45 @@ def _flat_border(image: np.ndarray) -> tuple[int, int, int, int]:
     return top, bottom, left, right
 
 
-def _is_dicom(path: Path) -> bool:
+def is_dicom_file(path) -> bool:
+    """Whether :func:`read_xray` reads ``path`` as DICOM: a .dcm / .dicom name or the DICOM signature
+    ("DICM" after the 128-byte preamble). ValueError / FileNotFoundError for what is not a file."""
+    path = check_regular_file(path, "radiograph file")
     if path.suffix.lower() in (".dcm", ".dicom"):
         return True
     with open(path, "rb") as fh:
         head = fh.read(132)
     return len(head) == 132 and head[128:] == b"DICM"
+
+
+def xray_shape(path) -> tuple[int, int]:
+    """(rows, columns) of a radiograph file without decoding its pixels (DICOM Rows / Columns, the
+    .npy header, the image header)."""
+    path = check_regular_file(path, "radiograph file")
+    where = repr(str(path))
+    try:
+        if is_dicom_file(path):
+            import pydicom
+
+            ds = pydicom.dcmread(str(path), stop_before_pixels=True)
+            return int(ds.Rows), int(ds.Columns)
+        if path.suffix.lower() == ".npy":
+            try:
+                shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
+            except Exception as exc:
+                raise ValueError(f"cannot read {where} as a .npy array: {exc}") from exc
+            shape = shape[1:] if len(shape) == 3 and shape[0] == 1 else shape
+            if len(shape) != 2:
+                raise ValueError(f"{where} holds an array of shape {shape}; a radiograph is 2-D (H, W)")
+            return int(shape[0]), int(shape[1])
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return im.size[1], im.size[0]
+    except ValueError:
+        raise
+    except Exception as exc:
+        raise ValueError(f"cannot read the size of {where}: {exc}") from exc
 
 
 def _read_dicom(path: Path, frame, voi_lut: bool, where: str):
@@ -401,6 +436,27 @@ def _line_integrals_from_linear(values: np.ndarray, i0, where: str) -> np.ndarra
     return lines
 
 
+def resample_xray(image: torch.Tensor, geometry: Geometry, detector) -> tuple[torch.Tensor, Geometry]:
+    """An (H, W) image and its geometry on a detector of ``detector`` pixels (an int N for N x N, or
+    (height, width)) over the same field of view (:meth:`warpdrr.Geometry.with_detector`): area
+    averages where the detector shrinks (each new pixel the mean of the old pixels it covers),
+    bilinear where it grows; the principal point stays where it is."""
+    size = (detector, detector) if isinstance(detector, (int, np.integer)) else tuple(detector)
+    if len(size) != 2 or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s > 0 for s in size):
+        raise ValueError(f"detector must be a positive pixel count or (height, width), got {detector!r}")
+    if tuple(image.shape) != (geometry.height, geometry.width):
+        raise ValueError(f"the image is {tuple(image.shape)} pixels but the geometry's detector is "
+                         f"({geometry.height}, {geometry.width})")
+    h, w = int(size[0]), int(size[1])
+    x = image[None, None]
+    shrink = (min(h, x.shape[-2]), min(w, x.shape[-1]))
+    if shrink != tuple(x.shape[-2:]):
+        x = torch.nn.functional.interpolate(x, size=shrink, mode="area")
+    if shrink != (h, w):
+        x = torch.nn.functional.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
+    return x[0, 0].contiguous(), geometry.with_detector(h, w)
+
+
 def read_xray(
     path,
     *,
@@ -447,8 +503,7 @@ def read_xray(
             header's, else flat edge rows and columns), None (no crop), or ``(top, bottom, left,
             right)`` pixels.
         detector: None (keep the file's pixels), an int N (N x N) or (height, width): resample
-            to that detector over the same field of view (area averages where it shrinks, bilinear
-            where it grows).
+            to that detector over the same field of view (:func:`resample_xray`).
         step: ray sampling step of the returned geometry, mm.
 
     Raises:
@@ -474,7 +529,7 @@ def read_xray(
         raise ValueError("pixel_size_y needs pixel_size (the column pitch) as well")
 
     polarity_inverted = False
-    if _is_dicom(path):
+    if is_dicom_file(path):
         values, ds, _ = _read_dicom(path, frame, voi_lut, where)
         relationship = str(ds.get("PixelIntensityRelationship", "")).upper()
         kind = intensity if intensity != "auto" else ("linear" if relationship == "LIN" else "log")
@@ -575,18 +630,5 @@ def read_xray(
         raise ValueError(f"{where}: its geometry is invalid: {exc}") from exc
     tensor = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))
     if detector is not None:
-        size = (detector, detector) if isinstance(detector, (int, np.integer)) else tuple(detector)
-        if len(size) != 2 or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s > 0 for s in size):
-            raise ValueError(f"detector must be a positive pixel count or (height, width), got {detector!r}")
-        h, w = int(size[0]), int(size[1])
-        out = out.with_detector(h, w)
-        # Area averaging where the detector shrinks (each new pixel is the mean of the old pixels it
-        # covers), bilinear where it grows; pixel centres keep the same field of view either way.
-        x = tensor[None, None]
-        shrink = (min(h, x.shape[-2]), min(w, x.shape[-1]))
-        if shrink != tuple(x.shape[-2:]):
-            x = torch.nn.functional.interpolate(x, size=shrink, mode="area")
-        if shrink != (h, w):
-            x = torch.nn.functional.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
-        tensor = x[0, 0]
+        tensor, out = resample_xray(tensor, out, detector)
     return tensor.contiguous(), out
