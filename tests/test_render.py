@@ -4,19 +4,21 @@ Every test with a `device` argument also runs on CUDA (`pytest -m cuda` on the G
 """
 
 import gc
-import importlib
 import weakref
+from dataclasses import replace
 
 import pytest
 import torch
 
 import warpdrr as wd
-
-# The module, which the package's `render` function shadows as an attribute.
-render_module = importlib.import_module("warpdrr.render")
+from warpdrr import bridge
 
 # A small detector and volume so that all of this runs in seconds on one CPU core.
 GEOMETRY = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5)
+# The same detector with rectangular pixels and its centre off the principal point.
+OFFSET_GEOMETRY = wd.Geometry(
+    sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=1.5, pixel_size_y=3.1, x0=9.0, y0=-6.5
+)
 
 
 def blob_volume(device="cpu", seed=0, shape=(20, 18, 22), spacing=(2.0, 2.5, 1.8)):
@@ -74,18 +76,19 @@ def test_pose_gradient_matches_reference_autograd(device):
     torch.testing.assert_close(warp_grad, ref_grad, rtol=2e-4, atol=2e-4 * ref_grad.abs().max().item())
 
 
-@pytest.mark.parametrize("seed", [4, 5, 6])
-def test_pose_gradient_matches_central_differences(seed):
-    """float64 central differences of the (identical) reference function, per parameter."""
+@pytest.mark.parametrize("seed, geometry", [(4, GEOMETRY), (5, GEOMETRY), (6, GEOMETRY), (4, OFFSET_GEOMETRY), (7, OFFSET_GEOMETRY)])
+def test_pose_gradient_matches_central_differences(seed, geometry):
+    """float64 central differences of the (identical) reference function, per parameter, also with
+    rectangular pixels and a detector off the principal point."""
     volume = blob_volume()
     pose = random_poses(1, seed=seed)
-    weights = torch.randn(1, GEOMETRY.height, GEOMETRY.width, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+    weights = torch.randn(1, geometry.height, geometry.width, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
 
     def loss(p):
-        return (wd.render_reference(volume, p, GEOMETRY) * weights).sum()
+        return (wd.render_reference(volume, p, geometry) * weights).sum()
 
     p = pose.clone().requires_grad_(True)
-    (warp_grad,) = torch.autograd.grad((wd.render(volume, p, GEOMETRY) * weights).sum(), p)
+    (warp_grad,) = torch.autograd.grad((wd.render(volume, p, geometry) * weights).sum(), p)
     eps = 1e-4
     fd = torch.zeros(6, dtype=torch.float64)
     for k in range(6):
@@ -147,25 +150,94 @@ def test_reference_is_twice_differentiable():
     assert torch.isfinite(second).all() and second.abs().sum() > 0
 
 
-def test_single_voxel_projects_onto_pinhole_pixel(device):
+PINHOLE_GEOMETRIES = {
+    "centred-square": wd.Geometry(sdd=1020.0, sid=800.0, height=61, width=71, pixel_size=1.0, step=0.25),
+    # Centred square pixels would put the voxel 6.5 columns and about 9 rows away.
+    "offset-rectangular": wd.Geometry(
+        sdd=1020.0, sid=800.0, height=41, width=71, pixel_size=1.0, step=0.25, pixel_size_y=1.7, x0=6.5, y0=-9.0
+    ),
+}
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+@pytest.mark.parametrize("name", sorted(PINHOLE_GEOMETRIES))
+def test_single_voxel_projects_onto_its_pinhole_pixel(device, backend, name):
+    """A point at camera (X, Y, Z) projects to x = X * sdd / (sid + Z), y likewise, and so onto
+    column (x - x0) / pixel_size + (W - 1) / 2 and row (y - y0) / pixel_size_y + (H - 1) / 2: with
+    the detector centred on the beam and square pixels, and with rectangular pixels and the
+    detector's centre at (x0, y0) from the principal point."""
     values = torch.zeros(41, 41, 41)
     values[20 + 6, 20 - 5, 20 + 8] = 1.0  # volume point (x, y, z) = (8, -5, 6) * spacing
     spacing = 2.0
     volume = wd.Volume(values.to(device), (spacing,) * 3)
-    g = wd.Geometry(sdd=1020.0, sid=800.0, height=61, width=71, pixel_size=1.0, step=0.25)
-    pose = torch.tensor([[0.0, 0.0, 0.0, 7.0, -3.0, 20.0]], device=device)
-    image = wd.render(volume, pose, g)[0].cpu()
-    point = torch.tensor([8.0, -5.0, 6.0]) * spacing + pose[0, 3:].cpu()
+    g = PINHOLE_GEOMETRIES[name]
+    pose = torch.tensor([[0.0, 0.0, 0.0, 7.0, -3.0, 20.0]], dtype=torch.float64, device=device)
+    image = wd.render(volume, pose, g, backend=backend)[0].cpu().double()
+    point = torch.tensor([8.0, -5.0, 6.0], dtype=torch.float64) * spacing + pose[0, 3:].cpu()
     scale = g.sdd / (g.sid + point[2])
-    col = point[0] * scale / g.pixel_size + (g.width - 1) / 2
-    row = point[1] * scale / g.pixel_size + (g.height - 1) / 2
+    col = (point[0] * scale - g.x0) / g.pixel_size + (g.width - 1) / 2
+    row = (point[1] * scale - g.y0) / g.pixel_size_y + (g.height - 1) / 2
     peak = int(image.argmax())
     assert (peak // g.width, peak % g.width) == (round(float(row)), round(float(col)))
-    # The intensity centroid lands on the predicted sub-pixel position.
     rows, cols = torch.meshgrid(torch.arange(g.height), torch.arange(g.width), indexing="ij")
     total = image.sum()
     assert float((image * rows).sum() / total) == pytest.approx(float(row), abs=0.05)
     assert float((image * cols).sum() / total) == pytest.approx(float(col), abs=0.05)
+
+
+def test_moving_the_detector_by_one_pitch_shifts_the_image_by_one_pixel():
+    """x0 = pixel_size puts column j where column j + 1 was (and y0 = pixel_size_y row i where row
+    i + 1 was): the same rays up to the rounding of the pixel positions."""
+    volume = blob_volume()
+    pose = random_poses(2, seed=25)
+    base = wd.render(volume, pose, OFFSET_GEOMETRY)
+    g = OFFSET_GEOMETRY
+    moved = wd.render(volume, pose, replace(g, x0=g.x0 + g.pixel_size, y0=g.y0 + g.pixel_size_y))
+    assert not torch.allclose(moved, base)
+    torch.testing.assert_close(moved[:, :-1, :-1], base[:, 1:, 1:], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("sampler", ["exact", "texture"])
+@pytest.mark.parametrize("skip", [False, True])
+def test_every_kernel_honours_the_detector_intrinsics(device, sampler, skip, monkeypatch):
+    """Images (forward), pose gradients (pose adjoint, whole rays and split into segments) and volume
+    gradients (volume adjoint) with rectangular pixels and an offset detector, against the torch
+    reference and its autograd. (The smooth blob: on rough values a sample a hair from a voxel face
+    has float32 and float64 gradients from either side of it.)"""
+    volume = blob_volume(device)
+    geometry = replace(OFFSET_GEOMETRY, step=0.3)
+    pose = random_poses(3, seed=26, device=device)
+    reference_pose = pose.clone().requires_grad_(True)
+    reference = wd.render_reference(volume, reference_pose, geometry)
+    weights = torch.rand(reference.shape, generator=torch.Generator().manual_seed(26), dtype=torch.float64).to(device)
+    (reference_grad,) = torch.autograd.grad((reference * weights).sum(), reference_pose)
+    for segments in (1, 3):
+        force_segments(monkeypatch, segments)
+        leaf = pose.float().requires_grad_(True)
+        image = wd.render(volume, leaf, geometry, sampler=sampler, skip_empty=skip, cell=2)
+        (grad,) = torch.autograd.grad((image * weights.float()).sum(), leaf)
+        tolerance = 1e-4 if device == "cpu" or sampler == "exact" else 5e-3
+        reference = reference.detach()
+        torch.testing.assert_close(image.double(), reference, rtol=tolerance, atol=tolerance * float(reference.max()))
+        # float32 rays (sample positions good to ~1e-7 of the ~1 m from the source) against float64
+        # ones: the small tz components differ by a few 1e-3 of the largest component.
+        torch.testing.assert_close(grad.double(), reference_grad, rtol=1e-3, atol=5e-3 * float(reference_grad.abs().max()))
+    values = volume.values.clone().requires_grad_(True)
+    image = wd.render(wd.Volume(values, volume.spacing), pose, geometry)
+    (grad_values,) = torch.autograd.grad((image * weights.float()).sum(), values)
+    reference_values = volume.values.clone().requires_grad_(True)
+    reference = wd.render_reference(wd.Volume(reference_values, volume.spacing), pose, geometry)
+    (reference_grad_values,) = torch.autograd.grad((reference * weights).sum(), reference_values)
+    torch.testing.assert_close(grad_values.double(), reference_grad_values.double(), rtol=1e-4,
+                               atol=1e-4 * float(reference_grad_values.abs().max()))
+
+
+def test_ray_directions_follow_the_detector_intrinsics():
+    g = wd.Geometry(sdd=1000.0, sid=700.0, height=3, width=4, pixel_size=2.0, step=1.0, pixel_size_y=5.0, x0=1.0, y0=-2.0)
+    directions = wd.ray_directions(g, torch.float64)
+    # Pixel (row 0, column 3): x = 1 + (3 - 1.5) * 2 = 4, y = -2 + (0 - 1) * 5 = -7, z = sdd.
+    expected = torch.tensor([4.0, -7.0, 1000.0], dtype=torch.float64)
+    torch.testing.assert_close(directions[0, 3], expected / expected.norm())
 
 
 def centroid_spread(image):
@@ -373,19 +445,14 @@ def test_kernels_march_no_samples_on_a_non_finite_pose(bad, device):
     # The renderer rejects such a pose, but only after its kernels have been queued on it (the test
     # is itself a kernel): they must end (no 2**31-sample march) and leave the other poses of the
     # batch alone. The test's flag says which batches were bad.
-    from warpdrr.render import _FiniteTest, _volume_buffers, _WarpDRR
-
     volume = blob_volume(device)
     poses = random_poses(3, seed=17, dtype=torch.float32, device=device)
-    empty_space, padded = _volume_buffers(volume, 8, True)
     for column in range(6):
         broken = poses.clone()
         broken[1, column] = bad
         broken.requires_grad_(True)
-        finite_test = _FiniteTest(torch.device(device))
-        image = _WarpDRR.apply(
-            volume.values, padded, broken, empty_space, volume.spacing, GEOMETRY, 8, True, "exact", finite_test
-        )
+        finite_test = bridge.FiniteTest(torch.device(device))
+        image = bridge.march(volume, broken, GEOMETRY, skip_empty=True, cell=8, sampler="exact", finite_test=finite_test)
         with pytest.raises(ValueError, match=r"rows \[1\]"):
             finite_test.raise_unless_finite(broken)
         (grad,) = torch.autograd.grad(image.sum(), broken)
@@ -486,6 +553,36 @@ def test_texture_follows_the_volume_not_its_address(device):
     torch.testing.assert_close(texture, exact, rtol=tolerance, atol=tolerance * float(exact.max()))
 
 
+@pytest.mark.parametrize("cell", [1, 2, 4])
+def test_empty_space_is_the_chessboard_distance_to_occupied_cells(cell):
+    from scipy import ndimage
+
+    values = torch.zeros(30, 20, 26)
+    values[2, 3, 4] = 1.0
+    values[25, 15, 20] = 2.0
+    occupied = bridge.occupied_cells(values, cell).numpy().astype(bool)
+    expected = ndimage.distance_transform_cdt(~occupied, metric="chessboard").clip(max=255)
+    distance = bridge.empty_space(values, cell)
+    assert distance.dtype == torch.uint8 and distance.shape == occupied.shape
+    assert distance.max() >= 4  # far enough apart for leaps over several cells
+    assert (distance.numpy() == expected).all()
+
+
+def test_occupied_cells_are_those_that_touch_non_zero_voxels():
+    values = torch.zeros(20, 20, 20)
+    values[9, 3, 15] = 1.0
+    occ = bridge.occupied_cells(values, 4)
+    assert occ.shape == (6, 6, 6)
+    # Continuous index u touches voxel n when u in (n - 1, n + 1): cells holding (u + 1) / 4 in (n/4, (n+2)/4).
+    expected = torch.zeros(6, 6, 6, dtype=torch.uint8)
+    for cz in range(6):
+        for cy in range(6):
+            for cx in range(6):
+                near = all(c * 4 < n + 2 and (c + 1) * 4 > n for c, n in ((cz, 9), (cy, 3), (cx, 15)))
+                expected[cz, cy, cx] = near
+    assert torch.equal(occ, expected)
+
+
 def test_padded_volume_follows_in_place_changes(device):
     """The padded copy the samplers read is cached; in-place writes to the values must refresh it."""
     volume = blob_volume(device)
@@ -540,14 +637,14 @@ def test_skipping_matches_dense_march_for_any_cell(device, sampler):
 
 def test_leaps_over_empty_cells_keep_the_dense_march(device):
     """A probe in an empty cell far from anything occupied leaps over the cube of empty cells around
-    it (Volume.empty_space): with small bodies scattered in air, at oblique poses, the image and the
+    it (bridge.empty_space): with small bodies scattered in air, at oblique poses, the image and the
     pose gradient are still the dense march's, bit for bit on CPU."""
     values = torch.zeros(28, 24, 30)
     g = torch.Generator().manual_seed(4)
     for z, y, x in ((3, 4, 5), (20, 6, 24), (12, 18, 10), (24, 20, 4)):
         values[z : z + 2, y : y + 3, x : x + 2] = 0.05 + 0.1 * torch.rand((2, 3, 2), generator=g)
     volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
-    assert volume.empty_space(1).max() >= 5
+    assert bridge.empty_space(volume.values, 1).max() >= 5
     pose = random_poses(3, seed=19, dtype=torch.float32, device=device)
     assert_skipping_is_the_dense_march(volume, pose, (1, 2, 3), device)
 
@@ -562,7 +659,7 @@ def rough_volume(device):
     volume = wd.Volume(values.to(device), (2.0, 2.5, 1.8))
     geometry = wd.Geometry(sdd=1020.0, sid=800.0, height=18, width=15, pixel_size=4.0, step=0.3)
     assert wd.kernels.segments_per_ray(volume.shape, volume.spacing, geometry.step) >= 3
-    assert 0.0 < volume.occupancy(2).float().mean() < 0.9
+    assert 0.0 < bridge.occupied_cells(volume.values, 2).float().mean() < 0.9
     return volume, geometry
 
 
@@ -571,7 +668,7 @@ def force_segments(monkeypatch, segments):
     def policy(device, rays, shape, spacing, step):
         return wd.kernels.segments_per_ray(tuple(shape), spacing, step) if segments is None else segments
 
-    monkeypatch.setattr(render_module, "_segments", policy)
+    monkeypatch.setattr(bridge, "segments_for_launch", policy)
 
 
 @pytest.mark.parametrize("skip", [False, True])
@@ -615,12 +712,12 @@ def test_segments_cover_the_longest_ray():
 
 def test_only_small_cuda_launches_split_their_rays():
     shape, spacing, step = (20, 18, 22), (2.0, 2.5, 1.8), 0.3
-    assert render_module._segments(torch.device("cpu"), 1, shape, spacing, step) == 1
+    assert bridge.segments_for_launch(torch.device("cpu"), 1, shape, spacing, step) == 1
     if torch.cuda.is_available():
         cuda = torch.device("cuda")
-        per_sm = render_module.SPLIT_RAYS_PER_SM * render_module._sm_count(cuda)
-        assert render_module._segments(cuda, per_sm, shape, spacing, step) == wd.kernels.segments_per_ray(shape, spacing, step)
-        assert render_module._segments(cuda, per_sm + 1, shape, spacing, step) == 1
+        per_sm = bridge.SPLIT_RAYS_PER_SM * bridge.sm_count(cuda)
+        assert bridge.segments_for_launch(cuda, per_sm, shape, spacing, step) == wd.kernels.segments_per_ray(shape, spacing, step)
+        assert bridge.segments_for_launch(cuda, per_sm + 1, shape, spacing, step) == 1
 
 
 def test_samples_at_the_support_edges(device):
@@ -663,7 +760,7 @@ def test_padded_lookup_is_zero_padding_for_any_point():
     import warp as wp
 
     from warpdrr.kernels import raymarch
-    from warpdrr.render import _trilinear_reference
+    from warpdrr.reference import trilinear_reference
 
     @wp.kernel
     def probe(padded: wp.array3d(dtype=wp.float32), points: wp.array(dtype=wp.vec3), value: wp.array(dtype=float), grad: wp.array(dtype=wp.vec3)):
@@ -683,12 +780,12 @@ def test_padded_lookup_is_zero_padding_for_any_point():
             p[:, a] = x
             points.append(p)
     points = torch.cat(points).contiguous()
-    padded = volume._padded_values(raymarch.VOLUME_PAD)
+    padded = bridge.padded_values(volume.values, raymarch.VOLUME_PAD)
     value = wp.zeros(len(points), dtype=float, device="cpu")
     grad = wp.zeros(len(points), dtype=wp.vec3, device="cpu")
     wp.launch(probe, dim=len(points), inputs=[wp.from_torch(padded), wp.from_torch(points, dtype=wp.vec3), value, grad], device="cpu")
     u = points.double().requires_grad_(True)
-    expected = _trilinear_reference(values.double(), u)
+    expected = trilinear_reference(values.double(), u)
     (expected_grad,) = torch.autograd.grad(expected.sum(), u)
     torch.testing.assert_close(wp.to_torch(value).double(), expected.detach(), rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(wp.to_torch(grad).double(), expected_grad, rtol=1e-5, atol=1e-5)
@@ -703,7 +800,6 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     import warp as wp
 
     from warpdrr import kernels
-    from warpdrr.render import _Launcher
 
     @wp.kernel
     def convert(poses: wp.array2d(dtype=wp.float32), rotations: wp.array(dtype=wp.mat33), translations: wp.array(dtype=wp.vec3)):
@@ -719,7 +815,7 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     rotations = torch.empty((7, 3, 3), device=device)
     translations = torch.empty((7, 3), device=device)
     grad_pose = torch.empty((7, 6), device=device)
-    launcher = _Launcher(pose.device)
+    launcher = bridge.Launcher(pose.device)
     a = launcher.array
     launcher.launch(convert, 7, [a(pose), a(rotations, wp.mat33), a(translations, wp.vec3)])
     block = kernels.ADJOINT_BLOCK if device == "cuda" else 1  # as the bridge launches it (tiled)
@@ -732,3 +828,58 @@ def test_pose_kernels_match_torch_pose_conversion_and_its_autograd(device):
     loss = (r_ref.reshape(7, 9) * summed[:, :9]).sum() + (t_ref * summed[:, 9:]).sum()
     (expected,) = torch.autograd.grad(loss, pose64)
     torch.testing.assert_close(grad_pose.double(), expected, rtol=1e-5, atol=1e-6)
+
+
+# --- render_channels: several volumes on one grid, four channels per march. ---
+
+
+@pytest.mark.parametrize("count", [1, 3, 5])
+@pytest.mark.parametrize("skip", [False, True])
+def test_each_channel_is_the_render_of_its_values(device, count, skip):
+    """Channel c of render_channels is render() of a Volume of channel c's values (the same rays,
+    samples and interpolant), for one channel, a partial group of four and more than one group;
+    with rectangular pixels and an offset detector too."""
+    spacing = (2.0, 2.5, 1.8)
+    values = [blob_volume(device, seed=seed, spacing=spacing).values for seed in range(count)]
+    # Channels empty where others are not: a cell empty in one channel is not empty in the group.
+    values[0] = values[0].clone()
+    values[0][:, :, :11] = 0.0
+    channels = torch.stack(values)
+    pose = random_poses(3, seed=27, dtype=torch.float32, device=device)
+    for geometry in (GEOMETRY, OFFSET_GEOMETRY):
+        images = wd.render_channels(channels, spacing, pose, geometry, skip_empty=skip, cell=2)
+        assert images.shape == (3, count, geometry.height, geometry.width) and images.dtype == torch.float32
+        for c in range(count):
+            expected = wd.render(wd.Volume(channels[c], spacing), pose, geometry, skip_empty=skip, cell=2)
+            assert expected.max() > 0.1
+            torch.testing.assert_close(images[:, c], expected, rtol=1e-6, atol=1e-6)
+
+
+def test_render_channels_is_forward_only_and_checks_its_inputs(device):
+    spacing = (2.0, 2.5, 1.8)
+    channels = torch.stack([blob_volume(device).values] * 2)
+    pose = random_poses(2, seed=28, dtype=torch.float32, device=device).requires_grad_(True)
+    images = wd.render_channels(channels.clone().requires_grad_(True), spacing, pose, GEOMETRY)
+    assert not images.requires_grad  # not differentiable, and says so by not requiring grad
+    with pytest.raises(TypeError, match="float32"):
+        wd.render_channels(channels.double(), spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match=r"\(C, D, H, W\)"):
+        wd.render_channels(channels[0], spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match="empty"):
+        wd.render_channels(channels[:0], spacing, pose, GEOMETRY)
+    with pytest.raises(TypeError, match="torch tensor"):
+        wd.render_channels(channels.cpu().numpy(), spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match="spacing"):
+        wd.render_channels(channels, (1.0, -1.0, 1.0), pose, GEOMETRY)
+    with pytest.raises(ValueError, match="NaN or infinity"):
+        wd.render_channels(torch.full_like(channels, float("nan")), spacing, pose, GEOMETRY)
+    with pytest.raises(ValueError, match="move one with"):
+        wd.render_channels(channels, spacing, pose.detach().to("meta"), GEOMETRY)
+    with pytest.raises(TypeError, match="Geometry"):
+        wd.render_channels(channels, spacing, pose, (1020.0, 800.0))
+    bad = pose.detach().clone()
+    bad[1, 3] = float("inf")
+    with pytest.raises(ValueError, match=r"rows \[1\]"):
+        wd.render_channels(channels, spacing, bad, GEOMETRY)
+    with pytest.raises(ValueError, match="cell"):
+        wd.render_channels(channels, spacing, pose, GEOMETRY, cell=0)

@@ -15,7 +15,8 @@ from .geometry import (
     pose_to_rt,
     sample_poses,
 )
-from .render import ray_directions, render, render_reference
+from .reference import ray_directions, render_reference
+from .render import render, render_channels
 from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
 from .io.xray import read_xray
@@ -38,6 +39,7 @@ __all__ = [
     "Geometry",
     "Volume",
     "render",
+    "render_channels",
     "GraphedLoss",
     "GraphedRenderer",
     "render_reference",

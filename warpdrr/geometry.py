@@ -1,10 +1,12 @@
-"""C-arm geometry, CT volumes and pose conventions: plain documented types, no rendering.
+"""C-arm geometry, CT volumes and pose conventions: plain documented types and their checks, no
+rendering.
 
 Frames (all lengths in mm, all angles in degrees):
 
 * **Camera frame**: origin at the isocentre, +z from the X-ray source towards the detector (the beam),
   +x along increasing detector column, +y along increasing detector row. The source sits at
-  (0, 0, -sid); the detector plane is z = sdd - sid and its centre is on the z axis.
+  (0, 0, -sid); the detector plane is z = sdd - sid, and the z axis meets it at the principal point,
+  from which the detector's centre is offset by (x0, y0) (0 by default; see :class:`Geometry`).
 * **Volume frame**: origin at the centre of the volume's voxel grid. Volume axis 2 (columns) is +x,
   axis 1 (rows) is +y, axis 0 (slices) is +z, so at the identity pose axis 0 runs along the beam and
   ``values.sum(0) * spacing[0]`` is the parallel-beam version of the identity-pose image.
@@ -19,7 +21,7 @@ Frames (all lengths in mm, all angles in degrees):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import KW_ONLY, dataclass, replace
 
 import numpy as np
 import torch
@@ -40,19 +42,26 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Geometry:
-    """A pinhole C-arm: point source, flat detector centred on the beam axis.
+    """A pinhole C-arm: point source, flat detector perpendicular to the beam axis.
 
     Attributes:
         sdd: source-to-detector distance, mm.
         sid: source-to-isocentre distance, mm (the isocentre is the camera frame's origin).
         height: detector rows, pixels. Any positive size, not only multiples of 32.
         width: detector columns, pixels.
-        pixel_size: detector pixel pitch, mm (square pixels).
+        pixel_size: column pitch, mm: the distance between neighbouring columns, along camera +x.
         step: distance between ray samples, mm. Samples sit at the same distances
             ``(k + 0.5) * step`` from the source on every ray, and each contributes ``mu * step``.
+        pixel_size_y: row pitch, mm: the distance between neighbouring rows, along camera +y.
+            ``None`` (the default) means square pixels; it is stored as ``pixel_size`` then, so the
+            attribute is always a float after construction.
+        x0, y0: offset, mm, of the detector's centre from the principal point (the foot of the
+            perpendicular from the source on the detector plane, which is on the camera's z axis),
+            along camera +x and +y. 0 (the default) centres the detector on the beam axis.
 
     Pixel (row i, column j) is centred at detector point
-    ``x = (j - (width - 1) / 2) * pixel_size``, ``y = (i - (height - 1) / 2) * pixel_size``.
+    ``x = x0 + (j - (width - 1) / 2) * pixel_size``, ``y = y0 + (i - (height - 1) / 2) * pixel_size_y``,
+    ``z = sdd - sid``. ``pixel_size_y``, ``x0`` and ``y0`` are keyword-only.
     """
 
     sdd: float = 1020.0
@@ -61,12 +70,22 @@ class Geometry:
     width: int = 128
     pixel_size: float = 2.176
     step: float = 1.0
+    _: KW_ONLY
+    pixel_size_y: float | None = None
+    x0: float = 0.0
+    y0: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("sdd", "sid", "pixel_size", "step"):
+        if self.pixel_size_y is None:
+            object.__setattr__(self, "pixel_size_y", self.pixel_size)
+        for name in ("sdd", "sid", "pixel_size", "pixel_size_y", "step"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"Geometry.{name} must be a positive finite number of mm, got {value!r}")
+        for name in ("x0", "y0"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"Geometry.{name} must be a finite number of mm, got {value!r}")
         for name in ("height", "width"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
@@ -88,10 +107,14 @@ class Geometry:
         return cls(sdd=1020.0, sid=620.0, height=128, width=128, pixel_size=2.92, step=step)
 
     def with_detector(self, height: int, width: int | None = None) -> "Geometry":
-        """The same C-arm with a detector of ``height x width`` pixels covering the same field of view."""
+        """The same C-arm with a detector of ``height x width`` pixels (``width`` defaults to
+        ``height``) covering the same field of view: each axis's pitch is scaled by its own ratio
+        (``pixel_size * self.width / width`` and ``pixel_size_y * self.height / height``), and the
+        detector's centre, hence ``x0`` and ``y0``, stays where it is."""
         width = height if width is None else width
-        pixel = self.pixel_size * min(self.height / height, self.width / width)
-        return replace(self, height=height, width=width, pixel_size=pixel)
+        pixel = self.pixel_size * (self.width / width)
+        pixel_y = self.pixel_size_y * (self.height / height)
+        return replace(self, height=height, width=width, pixel_size=pixel, pixel_size_y=pixel_y)
 
     @property
     def magnification(self) -> float:
@@ -99,11 +122,21 @@ class Geometry:
         return self.sdd / self.sid
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("sdd", "sid", "height", "width", "pixel_size", "step")}
+        """The fields as a plain dict (JSON-ready), every field included."""
+        return {name: getattr(self, name) for name in _GEOMETRY_FIELDS}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Geometry":
-        return cls(**{k: d[k] for k in ("sdd", "sid", "height", "width", "pixel_size", "step")})
+        """The Geometry of a :meth:`to_dict` dict. A dict without ``pixel_size_y``, ``x0`` or ``y0``
+        (saved before they existed) gets their defaults: square pixels, a centred detector."""
+        missing = [name for name in _GEOMETRY_FIELDS[:6] if name not in d]
+        if missing:
+            raise ValueError(f"a geometry dict needs {', '.join(missing)} (got keys {sorted(d)})")
+        return cls(**{name: d[name] for name in _GEOMETRY_FIELDS if name in d})
+
+
+# Geometry's fields in order; the first six are required in a dict, the last three optional.
+_GEOMETRY_FIELDS = ("sdd", "sid", "height", "width", "pixel_size", "step", "pixel_size_y", "x0", "y0")
 
 
 class Volume:
@@ -143,16 +176,12 @@ class Volume:
             raise ValueError(f"Volume is empty: shape {tuple(values.shape)}")
         if not bool(torch.isfinite(values.detach()).all()):
             raise ValueError("Volume values contain NaN or infinity")
-        spacing = tuple(float(s) for s in spacing)
-        if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
-            raise ValueError(f"Volume spacing must be three positive finite mm values, got {spacing}")
+        spacing = check_spacing(spacing, "Volume spacing")
         if hu is not None:
             hu = _check_hu(hu, values)
         self.values = values
         self.spacing = spacing
         self.hu = hu
-        self._occupancy_cache: dict = {}
-        self._padded_cache: tuple | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -172,77 +201,21 @@ class Volume:
         hu = None if self.hu is None else self.hu.to(device)
         return Volume(self.values.to(device), self.spacing, hu=hu)
 
-    def occupancy(self, cell: int) -> torch.Tensor:
-        """Empty-space map for the renderer: uint8 (nz, ny, nx), 1 where a cell of ``cell`` voxels
-        holds a sample whose 8 trilinear neighbours are not all zero.
-
-        Cell c along an axis covers continuous voxel indices [c*cell - 1, (c+1)*cell - 1); its samples
-        read voxels c*cell - 1 ... (c+1)*cell - 1, so the map is a max-pool of the non-zero mask with
-        a kernel of cell + 1 voxels and stride cell. Cached per cell size until ``values`` changes.
-        """
-        key = (cell, self.values._version, self.values.data_ptr())
-        cached = self._occupancy_cache.get(key)
-        if cached is not None:
-            return cached
-        with torch.no_grad():
-            nonzero = (self.values.detach() != 0).to(torch.float32)[None, None]
-            cells = [(n + 1 + cell - 1) // cell for n in self.shape]
-            pads = []
-            for n, c in zip(reversed(self.shape), reversed(cells)):
-                pads += [1, c * cell + 1 - (n + 1)]
-            padded = torch.nn.functional.pad(nonzero, pads)
-            occ = torch.nn.functional.max_pool3d(padded, kernel_size=cell + 1, stride=cell)[0, 0]
-            occ = occ.to(torch.uint8).contiguous()
-        self._occupancy_cache = {key: occ}  # drops the maps of older values
-        return occ
-
-    def empty_space(self, cell: int) -> torch.Tensor:
-        """What empty-space skipping reads: uint8 (nz, ny, nx) over the cells of :meth:`occupancy`,
-        0 for an occupied cell, else the Chebyshev distance in cells to the nearest occupied one
-        (255 at most). A value d > 0 says every cell within d - 1 cells of this one, on every axis, is
-        empty too, so a ray can leap to the exit of that (2d - 1)-cell cube with one probe instead of
-        probing each cell of it. Cached with the occupancy until ``values`` changes.
-        """
-        key = ("empty_space", cell, self.values._version, self.values.data_ptr())
-        cached = self._occupancy_cache.get(key)
-        if cached is not None:
-            return cached
-        occupied = self.occupancy(cell).bool()
-        with torch.no_grad():
-            distance = torch.full(occupied.shape, 255, dtype=torch.uint8, device=occupied.device)
-            distance = distance.masked_fill(occupied, 0)
-            # After d dilations by a 3 x 3 x 3 max-pool, reached holds the cells within d of an
-            # occupied one; those first reached at step d are at distance d. No early exit: testing
-            # for one would synchronise with the host (the map is made once per cell size).
-            reached = occupied.to(torch.float32)[None, None]
-            for d in range(1, min(max(occupied.shape), 255)):
-                reached = torch.nn.functional.max_pool3d(reached, kernel_size=3, stride=1, padding=1)
-                distance = distance.masked_fill((reached[0, 0] > 0) & (distance == 255), d)
-            distance = distance.contiguous()
-        self._occupancy_cache[key] = distance
-        return distance
-
-    def _padded_values(self, margin: int) -> torch.Tensor:
-        """The values with ``margin`` zero voxels on every side, float32 contiguous, detached: what
-        the renderer's samplers read, so their 8 corner loads need no bounds checks.
-
-        Cached until ``values`` change: the key holds the tensor itself (so its memory cannot be
-        reused by another tensor with the same address), its version counter (bumped by every
-        in-place write) and its data pointer (changed by ``.data`` or ``set_`` swaps).
-        """
-        values = self.values
-        key = (margin, values._version, values.data_ptr())
-        cached = self._padded_cache
-        if cached is not None and cached[0] is values and cached[1] == key:
-            return cached[2]
-        with torch.no_grad():
-            padded = torch.nn.functional.pad(values.detach(), (margin,) * 6).contiguous()
-        self._padded_cache = (values, key, padded)
-        return padded
-
     def __repr__(self) -> str:
         hu = ", with HU" if self.hu is not None else ""
         return f"Volume(shape={self.shape}, spacing={self.spacing} mm, device={self.device}{hu})"
+
+
+def check_spacing(spacing, name: str = "spacing") -> tuple[float, float, float]:
+    """``spacing`` (voxel size in mm along axes 0, 1, 2) as three floats, or TypeError / ValueError
+    naming ``name`` unless it is three positive finite numbers."""
+    try:
+        values = tuple(float(s) for s in spacing)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be three positive mm values, got {spacing!r}") from None
+    if len(values) != 3 or not all(math.isfinite(s) and s > 0 for s in values):
+        raise ValueError(f"{name} must be three positive finite mm values, got {spacing!r}")
+    return values
 
 
 def _check_hu(hu, values: torch.Tensor) -> torch.Tensor:
@@ -371,6 +344,25 @@ def check_pose(pose: torch.Tensor, name: str = "pose", finite: bool = True) -> t
     if finite and not bool(torch.isfinite(pose.detach()).all()):
         raise ValueError(f"{name} contains NaN or infinity (batch rows {nonfinite_rows(pose)})")
     return pose
+
+
+def check_scene(volume: "Volume", geometry: Geometry) -> None:
+    """TypeError unless ``volume`` is a :class:`Volume` and ``geometry`` a :class:`Geometry`."""
+    if not isinstance(volume, Volume):
+        raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
+    if not isinstance(geometry, Geometry):
+        raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
+
+
+def check_render_inputs(volume: "Volume", pose: torch.Tensor, geometry: Geometry, finite: bool = True) -> None:
+    """What every renderer checks of its inputs: :func:`check_scene`, the pose on the volume's
+    device, and :func:`check_pose` (``finite`` as there)."""
+    check_scene(volume, geometry)
+    if isinstance(pose, torch.Tensor) and pose.device != volume.device:
+        raise ValueError(
+            f"pose is on {pose.device} but the volume is on {volume.device}: move one with .to(device)"
+        )
+    check_pose(pose, finite=finite)
 
 
 def pose_to_rt(pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

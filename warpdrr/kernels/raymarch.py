@@ -3,7 +3,7 @@
 One source for CPU and CUDA. Nothing here knows about torch. Each thread reads its pose (B, 6: rx, ry,
 rz deg, tx, ty, tz mm) and turns it into a rotation R and translation t (camera <- volume, mm) with
 ``pose.pose_rt``: a few sines and cosines per thread cost less than a separate launch per call. The
-torch bridge in ``warpdrr/render.py`` launches and chains gradients.
+torch bridge in ``warpdrr/bridge.py`` launches and chains gradients.
 
 Ray model (shared with the torch reference ``render_reference``): the ray of pixel (i, j) leaves the
 source s = (0, 0, -sid) towards the pixel centre; samples sit at distances (k + 0.5) * step from the
@@ -27,7 +27,7 @@ scatters with atomics. The forward kernel can read the volume through a wp.Textu
 bits of the interpolation weights, so images differ from the exact interpolant by ~1e-3 relative;
 on CPU Warp filters in software, exactly).
 
-Empty-space skipping (a grid of cells of C voxels, ``Volume.empty_space``) marches the ray cell by
+Empty-space skipping (a grid of cells of C voxels, ``warpdrr.bridge.empty_space``) marches the ray cell by
 cell: one probe where the ray enters a cell, then either a dense loop over the samples inside it
 with no further probes (occupied), or a leap past every empty cell the map vouches for: an empty
 cell at Chebyshev distance d from the nearest occupied one is the centre of a cube of 2d - 1 empty
@@ -59,6 +59,7 @@ them remains in the generated code.
 """
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -98,7 +99,7 @@ def padded_base(x0: float, padded_size: int):
 
 
 @wp.func
-def padded_corner(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
+def padded_corner(padded: wp.array3d(dtype=Any), u: wp.vec3):
     """The low corner of u's voxel cube as padded indices (ix, iy, iz), and u's fractions past it
     (fx, fy, fz): what the trilinear value and gradient both start from."""
     x0 = wp.floor(u[0])
@@ -111,8 +112,9 @@ def padded_corner(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
 
 
 @wp.func
-def trilinear(padded: wp.array3d(dtype=wp.float32), u: wp.vec3):
-    """Trilinear interpolant with zero padding at u (indices of the unpadded grid)."""
+def trilinear(padded: wp.array3d(dtype=Any), u: wp.vec3):
+    """Trilinear interpolant with zero padding at u (indices of the unpadded grid), of a float32
+    volume or of a wp.vec4 one (four channels, each interpolated exactly as a float32 volume)."""
     ix, iy, iz, fx, fy, fz = padded_corner(padded, u)
     # Same expression order as the reference lerps, so the image is reproducible across versions.
     c00 = padded[iz, iy, ix] * (1.0 - fx) + padded[iz, iy, ix + 1] * fx
@@ -131,8 +133,20 @@ def texture_trilinear(padded: wp.array3d(dtype=wp.float32), texture: wp.Texture3
 
 
 @wp.func
-def exact_trilinear(padded: wp.array3d(dtype=wp.float32), texture: wp.Texture3D, u: wp.vec3):
+def exact_trilinear(padded: wp.array3d(dtype=Any), texture: wp.Texture3D, u: wp.vec3):
     return trilinear(padded, u)
+
+
+@wp.func
+def zero_sample(padded: wp.array3d(dtype=wp.float32)):
+    """A zero of the samples' type: float for a float32 volume..."""
+    return float(0.0)
+
+
+@wp.func
+def zero_sample(padded: wp.array3d(dtype=wp.vec4)):  # noqa: F811 (a Warp overload)
+    """... and wp.vec4 for a four-channel one."""
+    return wp.vec4()
 
 
 @wp.func
@@ -189,10 +203,13 @@ def scatter_trilinear(grad_values: wp.array3d(dtype=wp.float32), u: wp.vec3, wei
 
 
 @wp.func
-def ray_direction(i: int, j: int, height: int, width: int, sid: float, sdd: float, pixel_size: float):
-    """Unit direction (camera frame) from the source to the centre of pixel (row i, column j)."""
-    x = (float(j) - 0.5 * float(width - 1)) * pixel_size
-    y = (float(i) - 0.5 * float(height - 1)) * pixel_size
+def ray_direction(i: int, j: int, height: int, width: int, sdd: float, detector: wp.vec4):
+    """Unit direction (camera frame) from the source to the centre of pixel (row i, column j).
+
+    ``detector`` = (column pitch, row pitch, x0, y0) in mm (``warpdrr.Geometry``'s pixel_size,
+    pixel_size_y, x0, y0): one argument for the four, so a launch sets one parameter for them."""
+    x = (float(j) - 0.5 * float(width - 1)) * detector[0] + detector[2]
+    y = (float(i) - 0.5 * float(height - 1)) * detector[1] + detector[3]
     return wp.normalize(wp.vec3(x, y, sdd))
 
 
@@ -298,14 +315,14 @@ def ray_samples(
     spacing: wp.vec3,
     sid: float,
     sdd: float,
-    pixel_size: float,
+    detector: wp.vec4,
     step: float,
 ):
     """The ray of pixel (i, j) in voxel-index space and its samples: (direction, u0, du, k_first,
     k_end), sample k at ``sample_point(u0, du, k, step)`` for k in [k_first, k_end). The one
     definition every march uses, so that all kernels visit the same samples."""
     centre = 0.5 * (grid - wp.vec3(1.0, 1.0, 1.0))
-    direction = ray_direction(i, j, height, width, sid, sdd, pixel_size)
+    direction = ray_direction(i, j, height, width, sdd, detector)
     u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
     span = support_interval(u0, du, grid)
     # A NaN or infinite pose gives no samples. The renderer rejects such poses, but on CUDA only
@@ -318,7 +335,7 @@ def ray_samples(
 
 
 @wp.func
-def unpadded_grid(padded: wp.array3d(dtype=wp.float32)):
+def unpadded_grid(padded: wp.array3d(dtype=Any)):
     """(x, y, z) voxel counts of the volume inside the padded copy."""
     return wp.vec3(
         float(padded.shape[2] - 2 * _PAD), float(padded.shape[1] - 2 * _PAD), float(padded.shape[0] - 2 * _PAD)
@@ -363,12 +380,13 @@ POSE_ADJOINT_OPTIONS = {"cuda_max_registers": 64}
 
 def _make_segment_sum(sampler: str, skip: bool):
     """The sum of mu over samples [k, k_stop) of a ray, for ``sampler`` and skipping: the one loop
-    of every forward kernel (over a whole ray, or over one segment of it)."""
+    of every forward kernel (over a whole ray, or over one segment of it; of a float32 volume, or of
+    four channels at once for the exact sampler)."""
     value_at = texture_trilinear if sampler == "texture" else exact_trilinear
 
     @wp.func
     def segment_sum(
-        padded: wp.array3d(dtype=wp.float32),
+        padded: wp.array3d(dtype=Any),
         texture: wp.Texture3D,
         empty_space: wp.array3d(dtype=wp.uint8),
         cell: float,
@@ -378,7 +396,7 @@ def _make_segment_sum(sampler: str, skip: bool):
         k_stop: int,
         step: float,
     ):
-        total = float(0.0)
+        total = zero_sample(padded)
         if wp.static(skip):
             while k < k_stop:
                 occupied, k_next = cell_segment(empty_space, u0, du, k, k_stop, cell, step)
@@ -410,7 +428,7 @@ def _make_forward(sampler: str, skip: bool, **options):
         poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
-        pixel_size: float,
+        detector: wp.vec4,
         step: float,
         image: wp.array3d(dtype=wp.float32),
     ):
@@ -423,7 +441,7 @@ def _make_forward(sampler: str, skip: bool, **options):
             return
         rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
         )
         image[b, i, j] = wp.static(segment_sum)(padded, texture, empty_space, cell, u0, du, k, k_end, step) * step
 
@@ -444,7 +462,7 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
         poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
-        pixel_size: float,
+        detector: wp.vec4,
         step: float,
         segment_sums: wp.array3d(dtype=wp.float32),
         image: wp.array3d(dtype=wp.float32),
@@ -460,7 +478,7 @@ def _make_forward_segments(sampler: str, skip: bool, **options):
             return
         rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
         )
         k_start = k + s * _SEGMENT
         k_stop = wp.min(k_start + _SEGMENT, k_end)
@@ -493,6 +511,49 @@ def sum_segments(segment_sums: wp.array3d(dtype=wp.float32), step: float, image:
     image[b, i, j] = total * step
 
 
+def _make_forward_channels(skip: bool, **options):
+    segment_sum = _make_segment_sum("exact", skip)
+    name = "drr_forward_channels" + ("_skip" if skip else "") + options.pop("suffix", "")
+
+    @wp.kernel(name=name, enable_backward=False, **{**FORWARD_OPTIONS, **options})
+    def drr_forward_channels(
+        padded: wp.array3d(dtype=wp.vec4),
+        texture: wp.Texture3D,
+        empty_space: wp.array3d(dtype=wp.uint8),
+        cell: float,
+        spacing: wp.vec3,
+        poses: wp.array2d(dtype=wp.float32),
+        sid: float,
+        sdd: float,
+        detector: wp.vec4,
+        step: float,
+        first_channel: int,
+        image: wp.array4d(dtype=wp.float32),
+    ):
+        """One thread per ray, four channels per sample: the line integrals of the (up to) four
+        channels of ``padded`` go to image[b, first_channel + m, i, j] for the m < 4 channels the
+        image has. ``empty_space`` is the map of the four channels' union (a cell is empty when every
+        channel is zero there); ``texture`` is a placeholder the exact sampler never reads. The rays,
+        samples, loop and per-channel arithmetic are drr_forward's, so each channel is the image of a
+        float32 volume of its values; one march serves four."""
+        height = image.shape[2]
+        width = image.shape[3]
+        b, p = wp.tid()
+        i, j = tiled_pixel(p, height, width)
+        if i >= height or j >= width:
+            return
+        rot, trans = pose_rt(poses, b)
+        direction, u0, du, k, k_end = ray_samples(
+            i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
+        )
+        total = wp.static(segment_sum)(padded, texture, empty_space, cell, u0, du, k, k_end, step) * step
+        for m in range(4):
+            if first_channel + m < image.shape[1]:
+                image[b, first_channel + m, i, j] = total[m]
+
+    return drr_forward_channels
+
+
 def _make_pose_adjoint(skip: bool, **options):
     name = "drr_pose_adjoint" + ("_skip" if skip else "") + options.pop("suffix", "")
 
@@ -505,7 +566,7 @@ def _make_pose_adjoint(skip: bool, **options):
         poses: wp.array2d(dtype=wp.float32),
         sid: float,
         sdd: float,
-        pixel_size: float,
+        detector: wp.vec4,
         step: float,
         grad_image: wp.array3d(dtype=wp.float32),
         partials: wp.array3d(dtype=wp.float32),
@@ -537,7 +598,7 @@ def _make_pose_adjoint(skip: bool, **options):
             if weight != 0.0:
                 rot, trans = pose_rt(poses, b)
                 direction, u0, du, k_first, k_end = ray_samples(
-                    i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, pixel_size, step
+                    i, j, height, width, rot, trans, unpadded_grid(padded), spacing, sid, sdd, detector, step
                 )
                 k_ref = (k_first + k_end) // 2  # of the whole ray, so that segments' sums add up
                 k = k_first + segment * _SEGMENT
@@ -595,6 +656,9 @@ _FORWARD_SEGMENTS = {
     (sampler, skip): _make_forward_segments(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)
 }
 _POSE_ADJOINT = {skip: _make_pose_adjoint(skip) for skip in (False, True)}
+_FORWARD_CHANNELS = {skip: _make_forward_channels(skip) for skip in (False, True)}
+# Channels one march of ``forward_channels_kernel`` carries (its volume's wp.vec4 voxels).
+CHANNELS_PER_MARCH = 4
 # Threads per block of the pose adjoint, whose per-block sums the pose gradient kernel adds up.
 ADJOINT_BLOCK = 256
 
@@ -609,6 +673,11 @@ def forward_segments_kernel(sampler: str, skip_empty: bool):
     return _FORWARD_SEGMENTS[(sampler, bool(skip_empty))]
 
 
+def forward_channels_kernel(skip_empty: bool):
+    """The four-channel forward kernel (a wp.vec4 volume), with or without empty-space skipping."""
+    return _FORWARD_CHANNELS[bool(skip_empty)]
+
+
 def pose_adjoint_kernel(skip_empty: bool):
     """The pose-adjoint kernel, with or without empty-space skipping."""
     return _POSE_ADJOINT[bool(skip_empty)]
@@ -621,7 +690,7 @@ def drr_volume_adjoint(
     poses: wp.array2d(dtype=wp.float32),
     sid: float,
     sdd: float,
-    pixel_size: float,
+    detector: wp.vec4,
     step: float,
     grad_image: wp.array3d(dtype=wp.float32),
     grad_values: wp.array3d(dtype=wp.float32),
@@ -639,7 +708,7 @@ def drr_volume_adjoint(
         grid = wp.vec3(float(values.shape[2]), float(values.shape[1]), float(values.shape[0]))
         rot, trans = pose_rt(poses, b)
         direction, u0, du, k, k_end = ray_samples(
-            i, j, height, width, rot, trans, grid, spacing, sid, sdd, pixel_size, step
+            i, j, height, width, rot, trans, grid, spacing, sid, sdd, detector, step
         )
         while k < k_end:
             scatter_trilinear(grad_values, sample_point(u0, du, k, step), weight)
