@@ -142,8 +142,8 @@ def test_against_diffdrrs_renderer_at_a_non_trivial_pose_with_a_principal_point_
         theirs = drr(RigidTransform(P), n_points=2000)[0, 0].double()
     assert float(ours.max()) > 1.0  # the blobs are on the detector
     ncc = torch.corrcoef(torch.stack([ours.ravel(), theirs.ravel()]))[0, 1]
-    assert ncc > 0.999, ncc
-    torch.testing.assert_close(theirs, ours, atol=0.02 * float(ours.max()), rtol=0)
+    assert ncc > 0.99999, ncc  # 0.99999999 measured; a principal point of the wrong sign gives < 0.99
+    torch.testing.assert_close(theirs, ours, atol=2e-3 * float(ours.max()), rtol=0)
     # And back: DiffDRR's pose gives ours.
     torch.testing.assert_close(ic.pose_from_diffdrr(P.double(), geometry, world_from_volume, center=centre),
                                pose.double(), atol=1e-4, rtol=0)

@@ -7,7 +7,8 @@ grid and in the same storage frame as the :class:`warpdrr.Volume` it belongs to
 
 :func:`project_labels` renders each structure to its own channel: the length in mm of each ray's
 path through the structure, along exactly the rays and samples of :func:`warpdrr.render` (a channel
-is the DRR of a volume whose attenuation is the structure's occupancy per mm). Uses: overlays of a
+is the DRR of a volume whose attenuation is the structure's occupancy per mm), all structures in
+one :func:`warpdrr.render_channels` march per group of four. Uses: overlays of a
 registered pose, and registration masks (:func:`label_mask`: the pixels whose rays cross a
 structure).
 """
@@ -20,6 +21,7 @@ import numpy as np
 import torch
 
 from .geometry import Geometry
+from .render import render_channels
 
 __all__ = ["LabelMap", "project_labels", "label_mask"]
 
@@ -96,23 +98,6 @@ class LabelMap:
         return f"LabelMap({len(self)} structures {list(self.names)}, grid {self.shape}, spacing {self.spacing} mm)"
 
 
-def _render_channels(channels: torch.Tensor, spacing, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
-    """(B, C, H, W) line integrals of each channel, as ``warpdrr.render_channels`` will compute them
-    in one march; until it is available, one :func:`warpdrr.render` per channel (same rays and
-    samples, so the same numbers)."""
-    try:
-        from .render import render_channels
-    except ImportError:
-        render_channels = None
-    if render_channels is not None:
-        return render_channels(channels, spacing, pose, geometry)
-    from .geometry import Volume
-    from .render import render
-
-    with torch.no_grad():
-        return torch.stack([render(Volume(c.contiguous(), spacing), pose, geometry) for c in channels], 1)
-
-
 def project_labels(label_map: LabelMap, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
     """Render each structure of ``label_map`` to its own channel: (B, C, H, W) float32 path lengths
     in mm through the structure, for the (B, 6) ``pose`` (rx, ry, rz deg, tx, ty, tz mm) under
@@ -130,7 +115,7 @@ def project_labels(label_map: LabelMap, pose: torch.Tensor, geometry: Geometry) 
         raise TypeError(f"pose must be a (B, 6) tensor, got {type(pose).__name__}")
     if pose.device != label_map.device:
         raise ValueError(f"the label map is on {label_map.device} but the pose is on {pose.device}; use label_map.to(...)")
-    return _render_channels(label_map.channels, label_map.spacing, pose, geometry)
+    return render_channels(label_map.channels, label_map.spacing, pose, geometry)
 
 
 def label_mask(label_map: LabelMap, pose: torch.Tensor, geometry: Geometry, *, min_mm: float = 1.0,
