@@ -22,7 +22,8 @@ from .io import load_ct
 from .io.xray import read_xray
 from .labels import LabelMap, label_mask, project_labels
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
-from . import interchange, metrics, similarity
+from . import interchange, metrics, similarity, simulate
+from .simulate import simulate_xray
 from .register import register
 
 __version__ = "0.1.0"
@@ -40,6 +41,8 @@ __all__ = [
     "Volume",
     "render",
     "render_channels",
+    "simulate_xray",
+    "simulate",
     "GraphedLoss",
     "GraphedRenderer",
     "render_reference",
