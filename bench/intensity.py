@@ -28,6 +28,7 @@ import torch
 import warpdrr
 from bench.environment import machine_description
 from warpdrr.metrics import bone_points, pose_errors, summarize
+from warpdrr.register import Schedule
 
 STARTS = ("identity", "near")
 NEAR_ROT_DEG, NEAR_TRANS_MM = 5.0, 10.0
@@ -51,7 +52,8 @@ def make_cases(subjects, per_subject: int, start: str, seed: int, pose_range: st
 
 
 def run_cases(cases, geometry, device, shape: int, **register_kwargs):
-    """Register every case; returns (errors dict concatenated over subjects, iterations, wall seconds)."""
+    """Register every case; returns (errors dict concatenated over subjects, iterations, wall seconds).
+    ``register_kwargs`` are :class:`warpdrr.register.Schedule` fields."""
     all_errors, iterations, wall = [], [], 0.0
     for subject, (truth, init) in cases.items():
         volume = warpdrr.pelvis_phantom(subject, shape=shape).to(device)
@@ -59,7 +61,7 @@ def run_cases(cases, geometry, device, shape: int, **register_kwargs):
         with torch.no_grad():
             target = warpdrr.render(volume, truth_d, geometry)
         t0 = time.perf_counter()
-        result = warpdrr.register(volume, target, geometry, init_d, **register_kwargs)
+        result = warpdrr.register(volume, target, geometry, init_d, schedule=Schedule(**register_kwargs))
         wall += time.perf_counter() - t0
         points = bone_points(volume)
         all_errors.append(pose_errors(result.pose, truth_d, points))

@@ -15,9 +15,10 @@ Starts (theta0):
   default), trained on the same range. A start whose checkpoint is missing, or was made for another
   detector, is skipped with a note in the results.
 
-Estimators: names in ``warpdrr.register.METHODS`` (``intensity`` now; learned ones join when they are
-registered); an unknown name is skipped with a note. Registration: :func:`warpdrr.register` with its
-defaults (see the results file), ``--batch`` cases of one CT per call.
+Estimators: names in ``warpdrr.register.METHODS`` (``intensity``, ``miccai``, ``tmi``); an unknown name is
+skipped with a note. Registration: :func:`warpdrr.register` with ``method=<estimator>,
+similarity="grad_ncc"`` (the paper's Intensity, and the learned methods' refinement) and the default
+schedule (see the results file), ``--batch`` cases of one CT per call.
 
 Outputs in ``--out`` (at most 5 files): ``table1.md`` (tables beside the paper's numbers, paired
 one-tailed t-tests, a generated "Read it"), ``table1_cases.csv.gz`` (every case, rewritten after each
@@ -62,7 +63,7 @@ import warpdrr.learned
 from bench.environment import machine_description, versions
 from warpdrr.io import TOTALSEGMENTATOR_PELVIS
 from warpdrr.metrics import SUCCESS_THRESHOLD_MM, bone_points, pose_errors, summarize
-from warpdrr.register import DEFAULT_LEARNING_RATES, METHODS
+from warpdrr.register import DEFAULT_LEARNING_RATES, METHODS, Schedule
 
 from ._table1_paper import PAPER
 
@@ -81,6 +82,9 @@ SOURCES = {"phantom": "test phantoms (subjects 20-24)", "real_ct": "real CT (Tot
 # Seed offsets so that every (source, range) has its own stream of poses, independent of the others.
 _SEED_OFFSET = {("phantom", "gao"): 0, ("phantom", "extended"): 1, ("real_ct", "gao"): 2, ("real_ct", "extended"): 3}
 SIGNIFICANCE = 1e-4  # the paper's Figure 2 mark: * for p < 0.0001
+# The paper's similarity, named rather than left to register's default (whose default method may be
+# another estimator): "intensity" with it is the paper's Intensity, and the learned methods refine with it.
+SIMILARITY = "grad_ncc"
 # The authors' SGD learning rate 0.002 on (angle-axis rad, t / 149.25 mm), as (rad, mm) for t in mm.
 AUTHORS_LR = (0.002, 0.002 * 149.25**2)
 
@@ -276,7 +280,7 @@ def register_cases(cases: CaseSet, estimator: str, init: torch.Tensor, batch: in
             idx = index[lo: lo + batch]
             idx_d = torch.tensor(idx, device=device)
             result = warpdrr.register(cases.volumes[key], cases.targets[idx_d], geometry, init[idx].to(device),
-                                      method=estimator, max_iters=max_iters)
+                                      method=estimator, similarity=SIMILARITY, schedule=Schedule(max_iters=max_iters))
             pose[idx] = result.pose.float().cpu()
             iterations[idx] = result.iterations.cpu()
             for j, s in zip(idx, result.status):
@@ -297,7 +301,8 @@ def warm_up(volume, geometry, estimators, models, device) -> dict[str, str]:
     missing = {}
     for estimator in estimators:
         try:
-            warpdrr.register(volume, target, geometry, pose, method=estimator, max_iters=12)
+            warpdrr.register(volume, target, geometry, pose, method=estimator, similarity=SIMILARITY,
+                             schedule=Schedule(max_iters=12))
         except FileNotFoundError as exc:
             missing[estimator] = str(exc).splitlines()[0]
     for model in models.values():
@@ -739,7 +744,8 @@ def main(argv=None) -> int:
         + f"; poses uniform in the range, seed {a.seed}; the same targets for every start and estimator",
         f"- geometry: Geometry.paper() (sdd 1020 mm, sid 800 mm, 128 px of 2.176 mm) at a {a.detector}x{a.detector} "
         f"detector over the same field of view ({geometry.pixel_size:.4g} mm pixels), ray step {a.step} mm",
-        f"- registration: `warpdrr.register` defaults: authors' grad_ncc, SGD momentum 0.9, lr_rot {lr[0]} rad, "
+        f"- registration: `warpdrr.register(method=<estimator>, similarity='{SIMILARITY}')` with the default "
+        f"schedule: SGD momentum 0.9, lr_rot {lr[0]} rad, "
         f"lr_trans {lr[1]} mm (the authors' {AUTHORS_LR[0]} rad and {AUTHORS_LR[1]:.1f} mm), 'increment' rotation "
         f"parameterisation, stop when std of the last 10 losses < 1e-4 from iteration 10, at most {a.max_iters} "
         f"iterations; {a.batch} cases of one CT per call",

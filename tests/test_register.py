@@ -13,6 +13,7 @@ from warpdrr.register import (
     Method,
     Parameterisation,
     RegistrationOptions,
+    Schedule,
     Stage,
     register,
     register_method,
@@ -62,7 +63,7 @@ def test_converges_from_a_nearby_start():
 def test_stopping_rule_matches_the_authors_definition(volume):
     truth = torch.tensor([[2.0, 1.0, -2.0, 3.0, 2.0, -4.0]])
     target = render(volume, truth, GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), tol=1e-4, window=10)
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule=Schedule(tol=1e-4, window=10))
     losses = result.losses[0].double()
     n = int(result.iterations[0])
     assert losses.shape == (n,)
@@ -78,7 +79,7 @@ def test_stopping_rule_matches_the_authors_definition(volume):
 def test_max_iters_when_tolerance_is_never_met(volume):
     truth = torch.tensor([[5.0, 0.0, 0.0, 10.0, 0.0, 0.0]])
     target = render(volume, truth, GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), tol=1e-12, max_iters=12)
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule=Schedule(tol=1e-12, max_iters=12))
     assert result.iterations.tolist() == [12]
     assert result.converged.tolist() == [False]
     assert result.status == ["max_iters"]
@@ -89,10 +90,10 @@ def test_a_case_does_not_depend_on_its_batch(volume):
     truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
     init = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 2.0, 2.0, 2.0], [-3.0, 0.0, 0.0, 5.0, 5.0, 0.0]])
     target = render(volume, truth, GEOMETRY)
-    batched = register(volume, target, GEOMETRY, init, max_iters=60)
+    batched = register(volume, target, GEOMETRY, init, schedule=Schedule(max_iters=60))
     assert len(set(batched.iterations.tolist())) > 1, "cases should stop at different iterations"
     for b in (0, 2):
-        alone = register(volume, target[b : b + 1], GEOMETRY, init[b : b + 1], max_iters=60)
+        alone = register(volume, target[b : b + 1], GEOMETRY, init[b : b + 1], schedule=Schedule(max_iters=60))
         assert alone.iterations.tolist() == batched.iterations[b : b + 1].tolist()
         assert torch.equal(alone.pose[0], batched.pose[b])
         assert torch.equal(alone.losses[0], batched.losses[b])
@@ -120,17 +121,19 @@ def test_increment_rotates_about_camera_axes():
 def test_adam_and_other_similarities_run(volume):
     truth = torch.tensor([[2.0, -2.0, 2.0, 4.0, -3.0, 3.0]])
     target = render(volume, truth, GEOMETRY)
-    for kwargs in (dict(optimizer="adam"), dict(similarity="ncc", rotation="axis_angle"), dict(rotation="euler")):
-        result = register(volume, target, GEOMETRY, truth + 1.0, truth=truth, max_iters=40, **kwargs)
+    for similarity, schedule in (("grad_ncc", Schedule(optimizer="adam", max_iters=40)),
+                                 ("ncc", Schedule(rotation="axis_angle", max_iters=40)),
+                                 (None, Schedule(rotation="euler", max_iters=40))):
+        result = register(volume, target, GEOMETRY, truth + 1.0, similarity=similarity, schedule=schedule, truth=truth)
         before = pose_errors(truth + 1.0, truth, bone_points(volume))["mtre"]
-        assert float(result.errors["mtre"][0]) < float(before[0]), kwargs
+        assert float(result.errors["mtre"][0]) < float(before[0]), schedule
 
 
 def test_init_pose_broadcasts_and_target_may_be_2d(volume):
     target = render(volume, torch.zeros(2, 6), GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(6), max_iters=11)
+    result = register(volume, target, GEOMETRY, torch.zeros(6), schedule=Schedule(max_iters=11))
     assert result.pose.shape == (2, 6)
-    single = register(volume, target[0], GEOMETRY, torch.zeros(6), max_iters=11)
+    single = register(volume, target[0], GEOMETRY, torch.zeros(6), schedule=Schedule(max_iters=11))
     assert single.pose.shape == (1, 6)
 
 
@@ -142,7 +145,8 @@ class _TwoStage(Method):
             return render(volume, pose, geometry)
 
         coarse = Stage("coarse", drr, warpdrr.similarity.ncc, target, optimizer="adam", lr_rot=0.02, lr_trans=2.0, max_iters=15, tol=1e-3)
-        fine = Stage("fine", drr, warpdrr.similarity.grad_ncc, target, max_iters=options.max_iters, tol=options.tol)
+        schedule = options.schedule.resolved()
+        fine = Stage("fine", drr, warpdrr.similarity.grad_ncc, target, max_iters=schedule.max_iters, tol=schedule.tol)
         return [coarse, fine]
 
 
@@ -151,7 +155,7 @@ def test_methods_are_pluggable(volume):
     try:
         truth = torch.tensor([[3.0, 0.0, 0.0, 5.0, 0.0, 0.0]])
         target = render(volume, truth, GEOMETRY)
-        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), method="test_two_stage", max_iters=20)
+        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), method="test_two_stage", schedule=Schedule(max_iters=20))
         assert result.method == "test_two_stage"
         assert result.stage_names == ["coarse", "fine"]
         assert result.stage_iterations.shape == (1, 2)
@@ -170,8 +174,9 @@ def test_non_finite_loss_stops_only_that_case(volume):
         return loss + poison
 
     target = torch.stack([target[0], -target[1]])
-    with pytest.warns(UserWarning, match="non-finite"):
-        result = register(volume, target, GEOMETRY, torch.zeros(2, 6), similarity=bad_for_case_one, max_iters=15)
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        result = register(volume, target, GEOMETRY, torch.zeros(2, 6), similarity=bad_for_case_one,
+                          schedule=Schedule(max_iters=15))
     assert result.status[1] == "non_finite" and not bool(result.converged[1])
     assert int(result.iterations[1]) == 0
     assert torch.equal(result.pose[1], torch.zeros(6))
@@ -185,9 +190,9 @@ def test_bad_arguments_are_named(volume):
     with pytest.raises(ValueError, match="unknown similarity"):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), similarity="mi")
     with pytest.raises(ValueError, match="unknown optimizer"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), optimizer="lbfgs")
+        Schedule(optimizer="lbfgs")
     with pytest.raises(ValueError, match="unknown rotation"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), rotation="quaternion")
+        Schedule(rotation="quaternion")
     with pytest.raises(ValueError, match="detector"):
         register(volume, target[:, :16], GEOMETRY, torch.zeros(1, 6))
     with pytest.raises(ValueError, match="rows but there are"):
@@ -195,8 +200,14 @@ def test_bad_arguments_are_named(volume):
     with pytest.raises(ValueError, match="NaN"):
         register(volume, target * torch.nan, GEOMETRY, torch.zeros(1, 6))
     with pytest.raises(ValueError, match="lr_rot"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), lr_rot=-1.0)
+        Schedule(lr_rot=-1.0)
     with pytest.raises(ValueError, match="max_iters"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), max_iters=0)
+        Schedule(max_iters=0)
+    with pytest.raises(TypeError, match="schedule=warpdrr.register.Schedule"):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), max_iters=5)
+    with pytest.raises(TypeError, match="schedule must be"):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule={"max_iters": 5})
+    with pytest.raises(ValueError, match="unknown loop"):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), loop="gpu")
     with pytest.raises(TypeError, match="unknown options"):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), checkpoint="x.safetensors")

@@ -14,6 +14,7 @@ import init_net
 import warpdrr
 import warpdrr.learned
 from warpdrr.metrics import pose_errors
+from warpdrr.register import STATUSES
 from bench import table1
 from bench._table1_figures import pick_cases
 from bench._table1_paper import PAPER
@@ -95,7 +96,7 @@ def test_numbers_finite_and_plausible(smoke):
             # A learned estimator runs two stages (learned similarity, then refinement), each capped.
             stages = 2 if r["estimator"] in ("miccai", "tmi") else 1
             assert 1 <= int(r["iterations"]) <= stages * MAX_ITERS
-            assert r["status"] in ("converged", "max_iters", "non_finite")
+            assert r["status"] in STATUSES
         if r["start"] == "original":
             assert all(float(r[f"start_{a}"]) == 0.0 for a in ("rx", "ry", "rz", "tx", "ty", "tz"))
         rng = warpdrr.POSE_RANGES[r["range"]]

@@ -1,6 +1,7 @@
 """Registration traces: the .rrd is read back and its entities counted; failures only warn."""
 
 import warnings
+from types import SimpleNamespace
 
 import pytest
 import rerun as rr
@@ -8,7 +9,7 @@ import torch
 from rerun.chunk import RrdReader
 
 from warpdrr import Geometry, render
-from warpdrr.register import register
+from warpdrr.register import Schedule, register
 from warpdrr.trace import read_entities
 
 from test_register import phantom_like
@@ -27,7 +28,9 @@ def test_trace_file_content(volume, tmp_path):
     path = tmp_path / "run.rrd"
     global_before = rr.get_global_data_recording()
     result = register(
-        volume, target, GEOMETRY, torch.zeros(3, 6), truth=truth, trace=path, trace_every=3, trace_cases=[0, 1], max_iters=25
+        volume, target, GEOMETRY, torch.zeros(3, 6), truth=truth, schedule=Schedule(max_iters=25),
+        # TraceOptions's fields (warpdrr.trace.TraceOptions where the tracing module provides it)
+        trace=SimpleNamespace(target=path, every=3, cases=[0, 1]),
     )
     assert rr.get_global_data_recording() is global_before  # the user's global recording is untouched
     assert result.trace_path == str(path) and path.exists()
@@ -60,7 +63,7 @@ def test_trace_into_an_open_recording(volume, tmp_path):
     rec = rr.RecordingStream("user-app", recording_id="user-run")
     rec.save(str(path))
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, trace=rec, max_iters=12)
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, trace=rec, schedule=Schedule(max_iters=12))
     assert result.trace_path is None  # the caller owns the stream
     rec.flush()
     rec.disconnect()
@@ -71,10 +74,10 @@ def test_trace_into_an_open_recording(volume, tmp_path):
 def test_trace_failure_is_a_warning_not_an_error(volume, tmp_path):
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
     with pytest.warns(RuntimeWarning, match="trace disabled"):
-        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=tmp_path / "missing" / "x.rrd", max_iters=11)
+        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=tmp_path / "missing" / "x.rrd", schedule=Schedule(max_iters=11))
     assert result.trace_path is None and result.pose.shape == (1, 6)
     with pytest.warns(RuntimeWarning, match="must end in .rrd"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=tmp_path / "x.txt", max_iters=11)
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=tmp_path / "x.txt", schedule=Schedule(max_iters=11))
 
 
 def test_untraced_run_logs_nothing(volume, tmp_path, monkeypatch):
@@ -87,4 +90,4 @@ def test_untraced_run_logs_nothing(volume, tmp_path, monkeypatch):
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), max_iters=11)
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule=Schedule(max_iters=11))

@@ -126,10 +126,11 @@ def _add_registration(p: argparse.ArgumentParser) -> None:
 
 
 def _registration_kwargs(args) -> dict:
-    return dict(
-        similarity=args.similarity, optimizer=args.optimizer, lr_rot=args.lr_rot, lr_trans=args.lr_trans,
-        max_iters=args.max_iters, tol=args.tol,
-    )
+    from .register import Schedule
+
+    schedule = Schedule(optimizer=args.optimizer, lr_rot=args.lr_rot, lr_trans=args.lr_trans, max_iters=args.max_iters,
+                        tol=args.tol)
+    return dict(similarity=args.similarity, schedule=schedule)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -302,10 +302,13 @@ def matrix_to_euler(R: torch.Tensor) -> torch.Tensor:
     ry = torch.asin(sy)
     rx = torch.atan2(-R[..., 1, 2], R[..., 2, 2])
     rz = torch.atan2(-R[..., 0, 1], R[..., 0, 0])
+    # No branch on the values (a host synchronisation, which a CUDA graph cannot capture): the
+    # locked formula is always evaluated, on inputs replaced by (0, 1) where it is not used, so that
+    # its gradient there is 0, not 0 * NaN at atan2(0, 0).
     locked = sy.abs() > 1 - 1e-7
-    if bool(locked.any()):
-        rx = torch.where(locked, torch.atan2(R[..., 2, 1], R[..., 1, 1]), rx)
-        rz = torch.where(locked, torch.zeros_like(rz), rz)
+    rx_locked = torch.atan2(torch.where(locked, R[..., 2, 1], 0.0), torch.where(locked, R[..., 1, 1], 1.0))
+    rx = torch.where(locked, rx_locked, rx)
+    rz = torch.where(locked, torch.zeros_like(rz), rz)
     return torch.rad2deg(torch.stack([rx, ry, rz], -1))
 
 

@@ -4,40 +4,113 @@
 Estimators are :class:`Method` objects (see :mod:`warpdrr.register.methods`); ``"intensity"`` (the
 paper's Intensity: DRR + the authors' gradient NCC, SGD with momentum) is built in, learned ones are
 added with :func:`register_method`. The loop, the pose parameterisation and the stopping rule are
-documented in :mod:`warpdrr.register.optimize`.
+documented in :mod:`warpdrr.register.optimize`, what makes a result credible in
+:mod:`warpdrr.register.credibility`.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
+
 import torch
 
-from ..geometry import Geometry, Volume, check_pose
+from ..geometry import Geometry, Volume, check_pose, nonfinite_rows
+from .credibility import credible as assess_credibility
 from .methods import (
     DEFAULT_LEARNING_RATES,
     METHODS,
+    OPTIMIZERS,
+    ROTATIONS,
     IntensityMethod,
     Method,
     RegistrationOptions,
+    Schedule,
     Stage,
     get_method,
     register_method,
+    stage_settings,
 )
-from .optimize import ROTATIONS, Parameterisation, RegistrationResult, run_stages
+from .optimize import LOOPS, LoopResult, Parameterisation, run_stages
 from . import learned_methods  # noqa: F401,E402  registers "miccai" and "tmi" (weights load lazily)
 
 __all__ = [
     "register",
+    "DEFAULT_METHOD",
     "RegistrationResult",
+    "Schedule",
     "Method",
     "Stage",
+    "stage_settings",
     "RegistrationOptions",
     "IntensityMethod",
     "METHODS",
     "register_method",
     "get_method",
     "DEFAULT_LEARNING_RATES",
+    "OPTIMIZERS",
     "ROTATIONS",
+    "LOOPS",
+    "LoopResult",
+    "Parameterisation",
+    "run_stages",
+    "STATUSES",
 ]
+
+# The estimator register() uses when none is named.
+DEFAULT_METHOD = "intensity"
+
+# A case's status: the stopping rule fired in every stage / some stage hit its cap / not credible
+# (see warpdrr.register.credibility) / stopped on a NaN or infinity.
+STATUSES = ("converged", "max_iters", "diverged", "non_finite")
+
+
+@dataclass
+class RegistrationResult:
+    """What :func:`warpdrr.register` returns. Poses are (rx, ry, rz deg, tx, ty, tz mm).
+
+    Attributes:
+        pose: (B, 6) final poses.
+        init_pose: (B, 6) starting poses.
+        iterations: (B,) int64, iterations summed over stages (the paper's "Iters").
+        status: per case one of :data:`STATUSES`: "non_finite" (stopped on a NaN or infinite loss,
+            gradient or pose; later stages skipped), else "diverged" when not ``credible``, else
+            "converged" (every stage met the stopping rule) or "max_iters" (some stage hit its cap).
+        converged: (B,) bool, every stage of the case met the stopping rule (whether credible or not).
+        credible: (B,) bool, finite and not diverged: the volume's projection still overlaps the
+            detector, its centre lies between source and detector, and the final loss is below the
+            initial one (or within the stopping tolerance of 0); see :mod:`warpdrr.register.credibility`.
+        initial_loss: (B,) the last stage's loss at the start pose.
+        final_loss: (B,) the last stage's loss at the final pose.
+        losses: per case a 1-D tensor of the loss at each iteration (all stages, in order).
+        stage_names: names of the method's stages.
+        stage_iterations: (B, n_stages) int64 iterations per stage.
+        stage_loops: per stage "device" (each iteration one CUDA graph replay, or its eager twin on
+            the CPU) or "host" (see :mod:`warpdrr.register.optimize`).
+        wall_time: seconds for the whole call (all cases together).
+        method: the method's name.
+        errors: :func:`warpdrr.metrics.pose_errors` of ``pose`` against ``truth`` when truth was given.
+        trace_path: the .rrd written, when tracing to a file succeeded.
+    """
+
+    pose: torch.Tensor
+    init_pose: torch.Tensor
+    iterations: torch.Tensor
+    status: list
+    converged: torch.Tensor
+    credible: torch.Tensor
+    initial_loss: torch.Tensor
+    final_loss: torch.Tensor
+    losses: list
+    stage_names: list
+    stage_iterations: torch.Tensor
+    stage_loops: list
+    wall_time: float
+    method: str
+    errors: dict | None = None
+    trace_path: str | None = None
+
+    def __len__(self) -> int:
+        return self.pose.shape[0]
 
 
 def _as_batch(target: torch.Tensor, geometry: Geometry) -> torch.Tensor:
@@ -61,71 +134,139 @@ def _as_batch(target: torch.Tensor, geometry: Geometry) -> torch.Tensor:
     return target
 
 
+def _as_mask(mask, target: torch.Tensor) -> torch.Tensor | None:
+    if mask is None:
+        return None
+    if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
+        raise TypeError(f"mask must be a bool tensor of shape (B, H, W), got {getattr(mask, 'dtype', type(mask).__name__)}")
+    B, H, W = target.shape
+    if mask.ndim == 2:
+        mask = mask[None].expand(B, H, W)
+    if tuple(mask.shape) != (B, H, W):
+        raise ValueError(f"mask must have the targets' shape {(B, H, W)} (or {(H, W)}), got {tuple(mask.shape)}")
+    mask = mask.to(target.device).contiguous()
+    empty = (~mask.any(dim=(-2, -1))).nonzero().flatten().tolist()
+    if empty:
+        raise ValueError(f"mask selects no pixel of target case(s) {empty}")
+    return mask
+
+
+def _check_structure(volume: Volume, target: torch.Tensor, mask: torch.Tensor | None) -> None:
+    """ValueError before any work for what no registration can use: a volume without a non-zero voxel,
+    or a target case whose (masked) pixels all have one value."""
+    if not bool((volume.values.detach() != 0).any()):
+        raise ValueError("the volume has nothing in it (every voxel is 0): nothing to register")
+    if mask is None:
+        flat = target.reshape(target.shape[0], -1)
+        low, high = flat.amin(-1), flat.amax(-1)
+    else:
+        low = torch.where(mask, target, torch.inf).reshape(target.shape[0], -1).amin(-1)
+        high = torch.where(mask, target, -torch.inf).reshape(target.shape[0], -1).amax(-1)
+    constant = (low == high).nonzero().flatten().tolist()
+    if constant:
+        raise ValueError(f"target case(s) {constant} are constant images (no structure to register against)")
+
+
+def _trace_settings(trace, B: int):
+    """(where to trace, every, cases, names) from ``trace``: None, a path, a RecordingStream, or a
+    :class:`warpdrr.trace.TraceOptions` (any object with its ``target``, ``every``, ``cases`` and
+    ``names`` attributes)."""
+    if trace is None:
+        return None
+    if hasattr(trace, "target") and hasattr(trace, "every"):
+        target, every = trace.target, trace.every
+        cases, names = getattr(trace, "cases", None), getattr(trace, "names", None)
+    else:
+        target, every, cases, names = trace, 1, None, None
+    if not isinstance(every, int) or isinstance(every, bool) or every < 1:
+        raise ValueError(f"trace: every must be a positive integer, got {every!r}")
+    cases = list(range(min(B, 8))) if cases is None else [int(c) for c in cases]
+    bad = [c for c in cases if not 0 <= c < B]
+    if bad:
+        raise ValueError(f"trace: cases {bad} are outside the batch of {B} cases")
+    return target, every, cases, names
+
+
+_SCHEDULE_KEYS = {f.name for f in fields(Schedule)}
+
+
 def register(
     volume: Volume,
     target: torch.Tensor,
     geometry: Geometry,
     init_pose: torch.Tensor,
-    method="intensity",
-    similarity="grad_ncc",
-    optimizer: str = "sgd",
-    lr_rot: float | None = None,
-    lr_trans: float | None = None,
-    momentum: float = 0.9,
-    max_iters: int = 300,
-    tol: float = 1e-4,
-    window: int = 10,
-    rotation: str = "increment",
+    method=DEFAULT_METHOD,
+    *,
+    similarity=None,
+    schedule: Schedule | None = None,
+    mask: torch.Tensor | None = None,
     truth: torch.Tensor | None = None,
     trace=None,
-    trace_every: int = 1,
-    trace_cases=None,
     progress: bool = False,
     backend: str = "warp",
+    loop: str = "auto",
     **method_options,
 ) -> RegistrationResult:
     """Estimate the pose of ``volume`` in each target image by optimisation from ``init_pose``.
 
     Args:
         volume: the CT (attenuation per mm, see :class:`warpdrr.Volume`). Computation runs on its
-            device; ``target``, ``init_pose`` and ``truth`` are moved there.
+            device; ``target``, ``init_pose``, ``mask`` and ``truth`` are moved there. It must hold a
+            non-zero voxel.
         target: (B, H, W) target images (X-rays or DRRs, any intensity scale for the NCC-type
-            similarities), (H, W) for one case. H, W must match ``geometry``.
+            similarities), (H, W) for one case. H, W must match ``geometry``; no case may be a
+            constant image.
         geometry: the C-arm that took the targets.
         init_pose: (B, 6) or (6,)/(1, 6) (broadcast to every case) start poses: (rx, ry, rz deg,
             tx, ty, tz mm), the convention of :mod:`warpdrr.geometry`.
-        method: a name in :data:`METHODS` ("intensity") or a :class:`Method` instance.
+        method: a name in :data:`METHODS` or a :class:`Method` instance; default
+            :data:`DEFAULT_METHOD`. ``method="intensity", similarity="grad_ncc"`` is the paper's
+            Intensity estimator.
         similarity: loss name in :data:`warpdrr.similarity.SIMILARITIES` or a callable
-            (moving, target) -> (B,); default the authors' "grad_ncc".
-        optimizer: "sgd" (with ``momentum``, the authors') or "adam".
-        lr_rot, lr_trans: learning rates of the rotation parameters (radians) and translation (mm);
-            None takes :data:`DEFAULT_LEARNING_RATES` for the optimiser (measured, see
-            bench/results/learning_rates.md).
-        max_iters, tol, window: stopping rule: from iteration 10 on a case stops when the standard
-            deviation of its last ``window`` losses is below ``tol``; otherwise after ``max_iters``.
-        rotation: what the optimiser moves for the rotation: "increment" (default), "axis_angle"
-            (the authors') or "euler"; see :mod:`warpdrr.register.optimize`.
+            (moving, target) -> (B,); None takes the method's default (``"grad_ncc"`` for
+            ``"intensity"``).
+        schedule: a :class:`Schedule` of optimiser settings (optimizer, lr_rot, lr_trans, momentum,
+            max_iters, tol, window, rotation); None, or fields left None, take the method's defaults.
+        mask: optional (B, H, W) (or (H, W) for all cases) bool, the target pixels the similarity
+            uses (False: ignore, e.g. a collimated border); the similarity must take a ``mask``.
         truth: optional (B, 6) true poses: the result then carries :func:`warpdrr.metrics.pose_errors`
             (with mTRE over bone points of the volume), and the trace logs the pose error.
-        trace: None (no tracing, no cost), a path for an .rrd file, or an open ``rerun.RecordingStream``.
-            Tracing failures are warned about and never stop the registration.
-        trace_every: log images every this many iterations (scalars every iteration).
-        trace_cases: case indices to trace (default: the first 8).
+        trace: None (no tracing, no cost), a path for an .rrd file, an open
+            ``rerun.RecordingStream``, or a ``warpdrr.trace.TraceOptions`` (where, every how many
+            iterations images are logged, which cases, their names). Tracing failures are warned
+            about and never stop the registration; a traced call runs the host loop.
         progress: show a tqdm progress bar.
         backend: renderer backend for the DRR ("warp" or "torch").
+        loop: "auto" (the device loop, CUDA graphs, for every capturable stage on CUDA; the host
+            loop otherwise), "host" or "device"; see :mod:`warpdrr.register.optimize`. The loops give
+            the same result (to float rounding on CUDA).
         **method_options: passed to the method (learned methods take e.g. their checkpoint).
 
     Returns:
         :class:`RegistrationResult`. Cases are independent: a case's result does not depend on which
-        other cases share the call.
+        other cases share the call. A case that meets a NaN or infinity stops with status
+        "non_finite" while the others go on.
+
+    Raises:
+        TypeError / ValueError naming the problem, before any iteration, for bad arguments, a volume
+        with nothing in it or a constant target.
     """
     if not isinstance(volume, Volume):
         raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
     if not isinstance(geometry, Geometry):
         raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
+    misplaced = sorted(set(method_options) & _SCHEDULE_KEYS)
+    if misplaced:
+        raise TypeError(f"register: {', '.join(misplaced)} belong in schedule=warpdrr.register.Schedule(...)")
+    if {"trace_every", "trace_cases"} & set(method_options):
+        raise TypeError("register: trace_every / trace_cases belong in trace=warpdrr.trace.TraceOptions(...)")
+    if schedule is None:
+        schedule = Schedule()
+    if not isinstance(schedule, Schedule):
+        raise TypeError(f"schedule must be a warpdrr.register.Schedule or None, got {type(schedule).__name__}")
+    if loop not in LOOPS:
+        raise ValueError(f"unknown loop {loop!r}: choose one of {LOOPS}")
     estimator = get_method(method)
-    if rotation not in ROTATIONS:
-        raise ValueError(f"unknown rotation parameterisation {rotation!r}: choose one of {ROTATIONS}")
     device = volume.device
     target = _as_batch(target, geometry).to(device)
     B = target.shape[0]
@@ -137,6 +278,9 @@ def register(
     if init_pose.shape[0] != B:
         raise ValueError(f"init_pose has {init_pose.shape[0]} rows but there are {B} target images")
     init_pose = init_pose.detach().to(device).clone()
+    beyond = nonfinite_rows(init_pose.to(torch.float32))
+    if beyond:
+        raise ValueError(f"init_pose rows {beyond} are beyond float32's range, which the renderer computes in")
     if truth is not None:
         if isinstance(truth, torch.Tensor) and truth.ndim == 1:
             truth = truth[None]
@@ -144,21 +288,14 @@ def register(
         if truth.shape[0] != B:
             raise ValueError(f"truth has {truth.shape[0]} rows but there are {B} target images")
         truth = truth.detach().to(device=device, dtype=init_pose.dtype)
-    if not isinstance(trace_every, int) or trace_every < 1:
-        raise ValueError(f"trace_every must be a positive integer, got {trace_every!r}")
+    mask = _as_mask(mask, target)
+    traced = _trace_settings(trace, B)
+    _check_structure(volume, target, mask)
 
     options = RegistrationOptions(
-        similarity=similarity,
-        optimizer=optimizer,
-        lr_rot=lr_rot,
-        lr_trans=lr_trans,
-        momentum=momentum,
-        max_iters=max_iters,
-        tol=tol,
-        window=window,
-        backend=backend,
-        extra=dict(method_options),
+        similarity=similarity, schedule=schedule, mask=mask, backend=backend, extra=dict(method_options)
     )
+    rotation = schedule.resolved(estimator.default_schedule).rotation
     stages = estimator.stages(volume, target, geometry, options)
     if not stages:
         raise ValueError(f"method {estimator.name!r} returned no stages")
@@ -170,42 +307,50 @@ def register(
         points = bone_points(volume)
 
     tracer = None
-    if trace is not None:
+    if traced is not None:
         from ..trace import RegistrationTracer
 
-        cases = list(range(min(B, 8))) if trace_cases is None else [int(c) for c in trace_cases]
-        bad = [c for c in cases if not 0 <= c < B]
-        if bad:
-            raise ValueError(f"trace_cases {bad} are outside the batch of {B} cases")
+        where, every, cases, names = traced
+        extra = {} if names is None else {"names": names}
         tracer = RegistrationTracer.open(
-            trace, volume=volume, geometry=geometry, target=target, truth=truth, cases=cases, every=trace_every,
-            stage_names=[st.name for st in stages], method=estimator.name,
+            where, volume=volume, geometry=geometry, target=target, truth=truth, cases=cases, every=every,
+            stage_names=[st.name for st in stages], method=estimator.name, **extra,
         )
 
     param = Parameterisation(rotation, init_pose)
-    pose, iterations, converged, status, losses, final_loss, stage_iters, wall = run_stages(
-        stages, param, tracer=tracer, progress=progress
-    )
-    trace_path = None
-    if tracer is not None:
-        trace_path = tracer.close()
+    outcome = run_stages(stages, param, tracer=tracer, progress=progress, loop=loop)
+    trace_path = tracer.close() if tracer is not None else None
+
+    checks = assess_credibility(volume, geometry, outcome.pose, outcome.initial_loss, outcome.final_loss,
+                                stages[-1].tol, outcome.non_finite)
+    status = []
+    for b in range(B):
+        if bool(outcome.non_finite[b]):
+            status.append("non_finite")
+        elif not bool(checks["credible"][b]):
+            status.append("diverged")
+        else:
+            status.append("converged" if bool(outcome.converged[b]) else "max_iters")
 
     errors = None
     if truth is not None:
         from ..metrics import pose_errors
 
-        errors = pose_errors(pose, truth, points)
+        errors = pose_errors(outcome.pose, truth, points)
     return RegistrationResult(
-        pose=pose,
+        pose=outcome.pose,
         init_pose=init_pose,
-        iterations=iterations,
-        converged=converged,
+        iterations=outcome.iterations,
         status=status,
-        losses=losses,
-        final_loss=final_loss,
+        converged=outcome.converged,
+        credible=checks["credible"],
+        initial_loss=outcome.initial_loss,
+        final_loss=outcome.final_loss,
+        losses=outcome.losses,
         stage_names=[st.name for st in stages],
-        stage_iterations=stage_iters,
-        wall_time=wall,
+        stage_iterations=outcome.stage_iterations,
+        stage_loops=outcome.stage_loops,
+        wall_time=outcome.wall_time,
         method=estimator.name,
         errors=errors,
         trace_path=trace_path,

@@ -12,8 +12,9 @@
    optimiser, learning rates, ``tol``), from where stage 1 stopped. The authors refined MICCAI this
    way; for TMI it is this package's default too (``refine=False`` runs the learned stage alone).
 
-Each stage has its own iteration cap (``max_iters`` of :func:`warpdrr.register` unless the options
-below say otherwise); the reported iterations are their sum.
+Each stage has its own iteration cap (the schedule's ``max_iters`` unless the options below say
+otherwise); the reported iterations are their sum. Both stages render DRRs of volumes (the channel
+volumes, then the CT), so on CUDA both run as CUDA graphs where their losses can be captured.
 
 Method options (keyword arguments of :func:`warpdrr.register`):
 
@@ -24,10 +25,12 @@ Method options (keyword arguments of :func:`warpdrr.register`):
   divides a first step of :data:`FIRST_STEP` (0.25 deg, 0.5 mm) by the checkpoint's median gradient
   norms on its validation set: the network is trained for its gradient's direction only, so its
   gradient's scale (and the authors' lr 0.01, which belonged to their network) carries no meaning here;
-* ``learned_tol`` (default 0.003, the authors'), ``learned_max_iters`` (default ``max_iters``).
+* ``learned_tol`` (default 0.003, the authors'), ``learned_max_iters`` (default: the schedule's
+  ``max_iters``).
 
-The ``lr_rot`` / ``lr_trans`` / ``optimizer`` / ``similarity`` / ``tol`` options of
-:func:`warpdrr.register` apply to the refinement stage, as they do to "intensity".
+The ``similarity`` and ``schedule`` of :func:`warpdrr.register` apply to the refinement stage, as they
+do to "intensity"; stage 1 takes the schedule's ``momentum``, ``window`` and ``max_iters`` (SGD). The
+learned similarities take no ``mask``.
 """
 
 from __future__ import annotations
@@ -99,12 +102,14 @@ class LearnedMethod(Method):
         if unknown:
             raise TypeError(f"method {self.name!r} got unknown options {unknown}; it takes {list(OPTIONS)}")
         from ..learned.checkpoint import default_checkpoint
-        from ..learned.models import project, resample_images
+        from ..learned.models import resample_images
 
         path = Path(extra.get("checkpoint") or default_checkpoint(self.name))
         refine = extra.get("refine", True)
         if not isinstance(refine, bool):
             raise TypeError(f"refine must be True or False, got {refine!r}")
+        if options.mask is not None:
+            raise ValueError(f"method {self.name!r} takes no mask: its learned similarity compares whole images")
         model, meta = _load(path, self.name, volume.device)
         proj = Geometry.from_dict(meta["projection_geometry"])
         seen = replace(geometry.with_detector(proj.height, proj.width), step=proj.step)
@@ -128,29 +133,29 @@ class LearnedMethod(Method):
         else:
             lr_trans = FIRST_STEP[1] / _positive(f"{path}: gradient_scale.trans_per_mm", g_trans)
         tol = _positive("learned_tol", extra.get("learned_tol", AUTHORS_LEARNED_TOL))
-        max_iters = extra.get("learned_max_iters", options.max_iters)
+        schedule = options.schedule.resolved(self.default_schedule)
+        max_iters = extra.get("learned_max_iters", schedule.max_iters)
 
         with torch.no_grad():
-            channels = [Volume(v.values.detach().contiguous(), v.spacing) for v in model.channel_volumes(volume)]
+            channels = tuple(Volume(v.values.detach().contiguous(), v.spacing) for v in model.channel_volumes(volume))
             prepared = model.prepare_target(resample_images(target, proj.height, proj.width))
-        backend = options.backend
-
-        def render_channels(pose: torch.Tensor) -> torch.Tensor:
-            return project(channels, pose, proj, backend)
 
         stages = [
             Stage(
                 name=f"{self.name}_similarity",
-                render=render_channels,
+                render=None,
                 similarity=model.similarity,
                 target=prepared,
+                volume=channels,
+                geometry=proj,
+                backend=options.backend,
                 optimizer="sgd",
                 lr_rot=lr_rot,
                 lr_trans=lr_trans,
-                momentum=options.momentum,
+                momentum=schedule.momentum,
                 max_iters=max_iters,
                 tol=tol,
-                window=options.window,
+                window=schedule.window,
             )
         ]
         if refine:

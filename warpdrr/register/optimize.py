@@ -1,6 +1,6 @@
 """The batched optimisation loop shared by every method: parameterisation, optimisers, stopping rule.
 
-Parameterisation (what the optimiser moves; ``rotation=`` in :func:`warpdrr.register`):
+Parameterisation (what the optimiser moves; ``Schedule.rotation``):
 
 * ``"increment"`` (default): a rotation vector ``w`` (radians) composed on the left of the start
   rotation, ``R = Exp(w) R0``, starting at ``w = 0``. ``w`` rotates the volume about its own centre
@@ -15,33 +15,53 @@ same trajectory as optimising mm with ``lr_trans = lr * 149.25**2``. The pose ha
 always (rx, ry, rz deg, tx, ty, tz mm) via :func:`warpdrr.matrix_to_euler`, exact away from the
 ry = +-90 deg gimbal lock (far outside the paper's pose ranges).
 
-Optimisers are written out here rather than taken from ``torch.optim`` so that each case has its own
-state and a case that stops is simply not updated any more: SGD is torch's (``v = m v + g``,
-``x -= lr v``), Adam is torch's with a per-case step count for the bias correction.
+Optimisers are written out (:class:`warpdrr.register.state.CaseState`) rather than taken from
+``torch.optim`` so that each case has its own state and a case that stops is simply not updated any
+more: SGD is torch's (``v = m v + g``, ``x -= lr v``), Adam is torch's with a per-case step count for
+the bias correction.
 
 Stopping rule (the authors' ProST scripts): after each update a case that has done ``k >= min_iters``
 iterations stops when the population standard deviation of its last ``window`` losses is below
 ``tol``; its iteration count is ``k`` and its pose the one after the k-th update. (Their loop tests
 the same condition at the top of iteration ``k`` with ``k > 10``, i.e. from 11 on; we start at 10 as
 the paper's text says.) Otherwise it stops at ``max_iters``. A case whose loss or gradient is not
-finite stops at once with status ``"non_finite"`` and keeps its last finite pose.
+finite at iteration ``k`` stops at once with status ``"non_finite"``, ``k`` iterations and its pose
+at that iteration; one whose update made its pose non-finite (in float32, what the kernels compute
+in) stops likewise at the next iteration, with the pose before that update. Either way the other
+cases go on, and later stages skip the case.
+
+Two loops apply these rules, with the same result (to float rounding on CUDA; exactly on the CPU):
+
+* the **host loop** renders, at each iteration, the cases still running (a batch that shrinks as
+  cases stop) through the stage's renderer and autograd; it traces, and it runs any stage;
+* the **device loop** keeps every case's state on the device (:class:`CaseState`) and runs each
+  iteration over the whole batch without the host: on CUDA one CUDA graph replay of the ray march, the
+  similarity, its backward, the pose adjoint, the parameterisation's chain rule, the optimiser
+  update and the stopping rule (:mod:`warpdrr.register.device`). The host only checks every
+  ``check_every`` iterations whether any case is still running. Cases that have stopped are rendered
+  at a pose that shows nothing, so their rays cost next to nothing, and their state is masked.
+
+``loop="auto"`` takes the device loop on CUDA for every stage that renders DRRs of volumes with the
+"warp" backend and whose similarity can be captured (it falls back to the host loop, with a
+warning, for one that cannot), and the host loop on the CPU and when tracing.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from tqdm.auto import tqdm
 
 from ..geometry import axis_angle_to_matrix, euler_to_matrix, matrix_to_axis_angle, matrix_to_euler
-from .methods import Stage
+from .methods import ROTATIONS, Stage
+from .state import CaseState
 
-__all__ = ["ROTATIONS", "Parameterisation", "run_stages", "RegistrationResult"]
+__all__ = ["ROTATIONS", "LOOPS", "Parameterisation", "run_stages", "LoopResult", "evaluate"]
 
-ROTATIONS = ("increment", "axis_angle", "euler")
+LOOPS = ("auto", "host", "device")
 
 
 class Parameterisation:
@@ -63,85 +83,46 @@ class Parameterisation:
             rot = torch.deg2rad(self.start[:, :3])
         return torch.cat([rot, self.start[:, 3:]], -1).clone()
 
-    def pose(self, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        """(b, 6) parameters of cases ``index`` -> (b, 6) poses (deg, mm), differentiable."""
+    def pose(self, x: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        """(b, 6) parameters of cases ``index`` (all B when None) -> (b, 6) poses (deg, mm),
+        differentiable, without host synchronisation (capturable in a CUDA graph)."""
         if self.kind == "euler":
             angles = torch.rad2deg(x[:, :3])
         else:
             R = axis_angle_to_matrix(x[:, :3])
             if self.kind == "increment":
-                R = R @ self.R0[index]
+                R = R @ (self.R0 if index is None else self.R0[index])
             angles = matrix_to_euler(R)
         return torch.cat([angles, x[:, 3:]], -1)
 
 
-class _Optimizer:
-    """Per-case SGD-with-momentum or Adam over x (B, 6); only rows in ``index`` are updated."""
-
-    def __init__(self, stage: Stage, like: torch.Tensor):
-        self.kind = stage.optimizer
-        self.momentum = stage.momentum
-        lr = [stage.lr_rot] * 3 + [stage.lr_trans] * 3
-        self.lr = torch.tensor(lr, dtype=like.dtype, device=like.device)
-        self.v = torch.zeros_like(like)
-        self.s = torch.zeros_like(like)
-        self.steps = torch.zeros(like.shape[0], dtype=like.dtype, device=like.device)
-
-    def step(self, x: torch.Tensor, grad: torch.Tensor, index: torch.Tensor) -> None:
-        if self.kind == "sgd":
-            v = self.momentum * self.v[index] + grad
-            self.v[index] = v
-            x[index] = x[index] - self.lr * v
-            return
-        beta1, beta2, eps = self.momentum, 0.999, 1e-8
-        t = self.steps[index] + 1
-        self.steps[index] = t
-        m = beta1 * self.v[index] + (1 - beta1) * grad
-        s = beta2 * self.s[index] + (1 - beta2) * grad * grad
-        self.v[index], self.s[index] = m, s
-        m_hat = m / (1 - beta1 ** t)[:, None]
-        s_hat = s / (1 - beta2 ** t)[:, None]
-        x[index] = x[index] - self.lr * m_hat / (s_hat.sqrt() + eps)
-
-
 @dataclass
-class RegistrationResult:
-    """What :func:`warpdrr.register` returns. Poses are (rx, ry, rz deg, tx, ty, tz mm).
+class LoopResult:
+    """What :func:`run_stages` returns; poses (deg, mm) and tensors on the cases' device unless said.
 
     Attributes:
         pose: (B, 6) final poses.
-        init_pose: (B, 6) starting poses.
-        iterations: (B,) int64, iterations summed over stages (the paper's "Iters").
-        converged: (B,) bool, True when every stage of the case met the stopping rule.
-        status: per case "converged" (every stage met the stopping rule), "max_iters" (some stage hit
-            its cap) or "non_finite" (stopped on a NaN/inf loss or gradient; later stages skipped).
-        losses: per case a 1-D tensor of the loss at each iteration (all stages, in order).
-        final_loss: (B,) loss of the last stage's similarity at the final pose.
-        stage_names: names of the method's stages.
-        stage_iterations: (B, n_stages) int64 iterations per stage.
-        wall_time: seconds for the whole call (all cases together).
-        method: the method's name.
-        errors: :func:`warpdrr.metrics.pose_errors` of ``pose`` against ``truth`` when truth was given.
-        trace_path: the .rrd written, when tracing to a file succeeded.
+        iterations: (B,) int64 (CPU), iterations summed over stages.
+        stage_iterations: (B, n_stages) int64 (CPU) per stage.
+        converged: (B,) bool (CPU), every stage of the case met the stopping rule.
+        non_finite: (B,) bool (CPU), stopped on a non-finite loss, gradient or pose.
+        losses: per case a 1-D float32 CPU tensor of its loss at each iteration, all stages in order.
+        initial_loss: (B,) the last stage's loss at the start poses.
+        final_loss: (B,) the last stage's loss at the final poses.
+        stage_loops: per stage "device" or "host", the loop that ran it.
+        wall_time: seconds for the whole run (all cases together).
     """
 
     pose: torch.Tensor
-    init_pose: torch.Tensor
     iterations: torch.Tensor
-    converged: torch.Tensor
-    status: list
-    losses: list
-    final_loss: torch.Tensor
-    stage_names: list
     stage_iterations: torch.Tensor
+    converged: torch.Tensor
+    non_finite: torch.Tensor
+    losses: list
+    initial_loss: torch.Tensor
+    final_loss: torch.Tensor
+    stage_loops: list
     wall_time: float
-    method: str
-    errors: dict | None = None
-    trace_path: str | None = None
-    extras: dict = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return self.pose.shape[0]
 
 
 def _sync(device: torch.device) -> None:
@@ -149,87 +130,168 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def run_stages(stages: list[Stage], param: Parameterisation, tracer=None, progress: bool = False):
-    """Run ``stages`` in order over all cases; returns (pose, iterations, converged, status, losses,
-    final_loss, stage_iterations, wall_time). See the module docstring for the rules."""
+def evaluate(stage: Stage, pose: torch.Tensor) -> torch.Tensor:
+    """(B,) ``stage``'s loss at ``pose`` (B, 6) for every case, without gradients (its hook first)."""
+    with torch.no_grad():
+        if stage.hook is not None:
+            stage.hook(pose, torch.ones(pose.shape[0], dtype=torch.bool, device=pose.device))
+        return stage.loss(stage.moving(pose)).detach()
+
+
+def _call_hook(stage: Stage, param: Parameterisation, state: CaseState, k: int) -> None:
+    if stage.hook is not None and k % stage.hook_every == 0:
+        with torch.no_grad():
+            stage.hook(param.pose(state.x).detach(), state.active.clone())
+
+
+def _host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer, offset: list, bar, progress: bool):
+    """Run ``stage`` by rendering, at each iteration, the cases still running (see the module docstring)."""
+    B, device = state.x.shape[0], state.x.device
+    for k in range(stage.max_iters):
+        _call_hook(stage, param, state, k)
+        rows = state.active.nonzero().flatten()
+        if rows.numel() == 0:
+            break
+        xs = state.x[rows].detach().requires_grad_(True)
+        pose = param.pose(xs, rows)
+        pose_ok = torch.isfinite(pose.detach().to(torch.float32)).all(-1)
+        fine = bool(pose_ok.all())
+        shown = rows if fine else rows[pose_ok]
+        loss = torch.full((B,), float("nan"), dtype=pose.dtype, device=device)
+        grad = torch.zeros((B, 6), dtype=xs.dtype, device=device)
+        if shown.numel():
+            moving = stage.moving(pose if fine else pose[pose_ok])
+            value = stage.loss(moving, shown)
+            (grad_rows,) = torch.autograd.grad(value.sum(), xs)
+            loss[shown] = value.detach().to(loss.dtype)
+            grad[rows] = grad_rows.detach()
+            if tracer is not None:
+                cases = shown.tolist()
+                tracer.log_iteration(cases, [offset[b] + k for b in cases], (pose if fine else pose[pose_ok]).detach(),
+                                     value.detach().double().cpu(), moving.detach())
+        ran = torch.zeros(B, dtype=torch.bool, device=device)
+        ran[shown] = True
+        pose_ok_all = torch.ones(B, dtype=torch.bool, device=device)
+        pose_ok_all[rows] = pose_ok
+        state.advance(loss, grad, ran, pose_ok_all)
+        bar.update(1)
+        if progress:
+            bar.set_postfix(stage=stage.name, active=int(state.active.sum()), refresh=False)
+
+
+def _device_stage(step, stage: Stage, param: Parameterisation, state: CaseState, bar, check_every: int) -> None:
+    """Run ``stage`` as replays of ``step`` (a :class:`warpdrr.register.device.DeviceStep`), checking
+    every ``check_every`` iterations (and at each hook call) whether a case is still running."""
+    k = 0
+    while k < stage.max_iters:
+        _call_hook(stage, param, state, k)
+        n = min(check_every, stage.max_iters - k)
+        if stage.hook is not None:
+            n = min(n, stage.hook_every - k % stage.hook_every)
+        step.run(n)
+        k += n
+        bar.update(n)
+        if not bool(state.active.any()):
+            break
+
+
+def _choose_loop(loop: str, stage: Stage, device: torch.device, tracing: bool) -> str:
+    if loop == "host" or tracing or not stage.volumes or stage.backend != "warp":
+        return "host"
+    if loop == "device":
+        return "device"
+    return "device" if device.type == "cuda" else "host"
+
+
+def run_stages(
+    stages: list[Stage],
+    param: Parameterisation,
+    tracer=None,
+    progress: bool = False,
+    loop: str = "auto",
+    check_every: int = 10,
+) -> LoopResult:
+    """Run ``stages`` in order over all cases from ``param``'s start; see the module docstring.
+
+    Args:
+        loop: "auto", "host" or "device" (see the module docstring). "device" runs a stage that
+            renders volumes with the device loop on any device (on the CPU the same step runs
+            eagerly: what the tests compare with the host loop); stages with their own ``render``,
+            the "torch" backend, and tracing always take the host loop.
+        check_every: device loop: iterations between the host's checks for running cases.
+    """
+    if loop not in LOOPS:
+        raise ValueError(f"unknown loop {loop!r}: choose one of {LOOPS}")
+    if not isinstance(check_every, int) or check_every < 1:
+        raise ValueError(f"check_every must be a positive integer, got {check_every!r}")
     start = param.start
     device, B = start.device, start.shape[0]
     _sync(device)
     t0 = time.perf_counter()
     x = param.initial()
-    history = [[] for _ in range(B)]
+    last = stages[-1]
+    initial_loss = evaluate(last, param.pose(x).detach())
+    non_finite = torch.zeros(B, dtype=torch.bool, device=device)
+    capped_any = torch.zeros(B, dtype=torch.bool, device=device)
     stage_iters = torch.zeros((B, len(stages)), dtype=torch.int64)
-    converged = torch.ones(B, dtype=torch.bool)
-    status = ["converged"] * B
-    offset = [0] * B  # iterations already done by each case in earlier stages (trace timeline)
-    total = sum(stage.max_iters for stage in stages)
-    bar = tqdm(total=total, disable=not progress, desc="register", unit="it", leave=False)
+    histories = [[] for _ in range(B)]
+    offset = [0] * B  # iterations each case did in earlier stages (trace timeline)
+    loops = []
+    bar = tqdm(total=sum(stage.max_iters for stage in stages), disable=not progress, desc="register", unit="it",
+               leave=False)
     for s, stage in enumerate(stages):
-        opt = _Optimizer(stage, x)
-        active = torch.tensor([st != "non_finite" for st in status], dtype=torch.bool)
-        losses = torch.full((B, stage.max_iters), float("nan"), dtype=torch.float64)
-        target_all = stage.target
+        state = CaseState(x, non_finite, stage)
+        before = non_finite.clone()
         if tracer is not None:
             tracer.stage(s, stage.name, offset)
-        for k in range(stage.max_iters):
-            index_cpu = active.nonzero().flatten()
-            if index_cpu.numel() == 0:
-                break
-            index = index_cpu.to(device)
-            xs = x[index].detach().requires_grad_(True)
-            pose = param.pose(xs, index)
-            moving = stage.render(pose)
-            loss = stage.similarity(moving, target_all[index])
-            if loss.shape != (index.numel(),):
-                raise ValueError(
-                    f"stage {stage.name!r}: similarity returned shape {tuple(loss.shape)}, expected ({index.numel()},)"
-                )
-            (grad,) = torch.autograd.grad(loss.sum(), xs)
-            loss_cpu = loss.detach().double().cpu()
-            finite = (torch.isfinite(loss_cpu) & torch.isfinite(grad.detach()).all(-1).cpu())
-            if tracer is not None:
-                tracer.log_iteration(
-                    index_cpu.tolist(), [offset[b] + k for b in index_cpu.tolist()], pose.detach(), loss_cpu, moving.detach()
-                )
-            losses[index_cpu, k] = loss_cpu
-            good = finite.nonzero().flatten()
-            if good.numel() < index_cpu.numel():
-                bad = index_cpu[~finite].tolist()
-                warnings.warn(f"registration: non-finite loss or gradient at iteration {k} in cases {bad}; stopping them")
-                for b in bad:
-                    active[b] = False
-                    converged[b] = False
-                    status[b] = "non_finite"
-                    stage_iters[b, s] = k
-            if good.numel():
-                opt.step(x, grad.detach()[good], index[good.to(device)])
-            done = k + 1
-            if done >= max(stage.min_iters, stage.window):
-                recent = losses[index_cpu[good], done - stage.window : done]
-                stop = recent.std(dim=1, unbiased=False) < stage.tol
-                for b in index_cpu[good][stop].tolist():
-                    active[b] = False
-                    stage_iters[b, s] = done
-            bar.update(1)
-            if progress:
-                bar.set_postfix(stage=stage.name, active=int(active.sum()), loss=f"{float(loss_cpu.mean()):.4f}", refresh=False)
-        for b in active.nonzero().flatten().tolist():
-            stage_iters[b, s] = stage.max_iters
-            converged[b] = False
-            status[b] = "max_iters"
+        chosen = _choose_loop(loop, stage, device, tracer is not None)
+        step = None
+        if chosen == "device":
+            from .device import DeviceStep, UncapturableStep
+
+            try:
+                step = DeviceStep(stage, param, state)
+            except UncapturableStep as exc:
+                warnings.warn(f"registration: stage {stage.name!r} runs on the host loop: {exc}", RuntimeWarning,
+                              stacklevel=3)
+                chosen = "host"
+        loops.append(chosen)
+        if step is not None:
+            _device_stage(step, stage, param, state, bar, check_every)
+        else:
+            _host_stage(stage, param, state, tracer, offset, bar, progress)
+        capped_any |= state.finish()
+        iterations = state.iterations.cpu()
+        stage_iters[:, s] = iterations
+        history = state.history.cpu()
         for b in range(B):
-            n = int(stage_iters[b, s])
-            history[b].append(losses[b, :n].float())
+            n = int(iterations[b])
+            histories[b].append(history[b, :n].float())
             offset[b] += n
+        newly = (non_finite & ~before).cpu()
+        if bool(newly.any()):
+            cases = newly.nonzero().flatten().tolist()
+            warnings.warn(
+                f"registration: non-finite loss, gradient or pose in stage {stage.name!r} in cases {cases} "
+                f"(at iterations {iterations[cases].tolist()}); they stop with status 'non_finite'",
+                RuntimeWarning, stacklevel=3)
     bar.close()
-    with torch.no_grad():
-        all_index = torch.arange(B, device=device)
-        pose = param.pose(x, all_index).detach()
-        last = stages[-1]
-        final_loss = last.similarity(last.render(pose), last.target).detach()
+    pose = param.pose(x).detach()
+    final_loss = evaluate(last, pose)
     if tracer is not None:
         tracer.final(pose, final_loss.double().cpu(), offset)
     _sync(device)
     wall = time.perf_counter() - t0
-    losses_out = [torch.cat(h) for h in history]
-    return pose, stage_iters.sum(1), converged, status, losses_out, final_loss, stage_iters, wall
+    non_finite_cpu = non_finite.cpu()
+    return LoopResult(
+        pose=pose,
+        iterations=stage_iters.sum(1),
+        stage_iterations=stage_iters,
+        converged=~(capped_any.cpu() | non_finite_cpu),
+        non_finite=non_finite_cpu,
+        losses=[torch.cat(h) for h in histories],
+        initial_loss=initial_loss,
+        final_loss=final_loss,
+        stage_loops=loops,
+        wall_time=wall,
+    )

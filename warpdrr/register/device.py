@@ -1,0 +1,185 @@
+"""The device loop's iteration: one registration step over the whole batch, as one CUDA graph.
+
+:class:`DeviceStep` queues, for every case of a stage that renders DRRs of volumes, the parameters'
+pose (:class:`warpdrr.register.optimize.Parameterisation`), the ray march of each volume into the
+buffers of a :class:`warpdrr.GraphedRenderer`, the stage's loss and its backward to the images, the
+pose adjoint, the parameterisation's chain rule, and :meth:`CaseState.advance` (optimiser update,
+stopping rule). On CUDA it captures that into one ``torch.cuda.CUDAGraph``, so an iteration costs the
+host one replay; on the CPU the same step runs eagerly (what the tests compare with the host loop).
+
+Cases that take no part in an iteration (stopped, or with a non-finite pose) are rendered at a pose
+that puts the volume beside the field of view (:func:`park_pose`): no ray meets its box, so the march
+does no sampling for them, and :meth:`CaseState.advance` ignores their values. The graph reads every
+tensor at a fixed address: the state's buffers, the stage's target and mask (a stage hook may refresh
+them in place between replays) and the renderers' buffers.
+
+Capture follows ``GraphedLoss``: a warm-up on the renderer's capture stream, a second one in which
+torch's synchronising operations raise (an uncapturable similarity is refused here, before any
+capture begins: :class:`UncapturableStep`, and the loop takes the host path), then the capture. The
+warm-ups advance the state, which is restored afterwards, so the first replay is iteration 0.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import warnings
+
+import torch
+
+from ..graphed import GraphedRenderer
+from .credibility import detector_bounds
+from .state import CaseState
+
+__all__ = ["DeviceStep", "UncapturableStep", "park_pose"]
+
+
+class UncapturableStep(Exception):
+    """The stage's step cannot be captured in a CUDA graph (its loss synchronises with the host)."""
+
+
+def park_pose(volumes, geometry) -> list[float]:
+    """A pose (deg, mm) at which no ray of ``geometry`` meets the box of any of ``volumes``: the
+    volume's centre moved sideways (camera +x) far enough that every ray, which stays within
+    ``slope * depth`` of the beam axis, passes beside a ball holding the box."""
+    radius = max(0.5 * math.sqrt(sum(e * e for e in v.extent)) + 2 * max(v.spacing) for v in volumes)
+    x_min, x_max, y_min, y_max = detector_bounds(geometry)
+    slope = max(abs(x_min), abs(x_max), abs(y_min), abs(y_max)) / geometry.sdd
+    reach = slope * (geometry.sid + radius) + radius
+    return [0.0, 0.0, 0.0, 2.0 * reach + 100.0, 0.0, 0.0]
+
+
+class _March:
+    """A :class:`warpdrr.GraphedRenderer`'s ray march and buffers, queued as part of a larger step
+    (the renderer's own calls and graphs are not used): pose buffer ``pose`` (B, 6) float32,
+    :meth:`forward` -> the (B, H, W) image buffer, :meth:`adjoint` (B, H, W) dL/dimage -> its
+    (B, 6) float32 pose-gradient buffer, launched on ``stream`` (None on the CPU)."""
+
+    # The one place that reaches into GraphedRenderer: its buffers and launch methods have no public
+    # names yet; warpdrr's Warp bridge module is to give them some.
+    def __init__(self, volume, geometry, batch: int):
+        renderer = GraphedRenderer(volume, geometry, batch)
+        self.renderer = renderer
+        self.pose = renderer._pose
+        self.stream = renderer._capture_stream
+
+    def forward(self) -> torch.Tensor:
+        self.renderer._march_image()
+        return self.renderer._image
+
+    def adjoint(self, grad_image: torch.Tensor) -> torch.Tensor:
+        return self.renderer._march_pose_gradient(grad_image)
+
+
+@contextlib.contextmanager
+def _joined(stream):
+    """Launches inside go to ``stream`` (a march's own): make it wait for the current stream's work
+    first and the current stream wait for it after (a fork and join, also inside a capture)."""
+    if stream is None:
+        yield
+        return
+    current = torch.cuda.current_stream(stream.device)
+    if current.cuda_stream == stream.cuda_stream:
+        yield
+        return
+    stream.wait_stream(current)
+    yield
+    current.wait_stream(stream)
+
+
+@contextlib.contextmanager
+def _synchronisation_raises():
+    """torch's CUDA operations that synchronise with the host raise RuntimeError inside this block."""
+    previous = torch.cuda.get_sync_debug_mode()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Synchronization debug mode is a prototype")
+        torch.cuda.set_sync_debug_mode("error")
+    try:
+        yield
+    finally:
+        torch.cuda.set_sync_debug_mode(previous)
+
+
+class DeviceStep:
+    """One iteration of ``stage`` over every case of ``state``, replayable (see the module docstring).
+
+    Args:
+        stage: a :class:`warpdrr.register.Stage` with ``volume`` and ``geometry`` (backend "warp").
+        param: the registration's :class:`~warpdrr.register.optimize.Parameterisation`.
+        state: the stage's :class:`CaseState` (its buffers are what the step reads and writes).
+
+    Raises:
+        UncapturableStep: on CUDA, when the step synchronises with the host (state left as it was).
+    """
+
+    def __init__(self, stage, param, state: CaseState):
+        if not stage.volumes or stage.backend != "warp":
+            raise ValueError(f"stage {stage.name!r} does not render volumes with the warp backend")
+        self.stage, self.param, self.state = stage, param, state
+        batch = state.x.shape[0]
+        self.marches = [_March(volume, stage.geometry, batch) for volume in stage.volumes]
+        self.stacked = isinstance(stage.volume, tuple)
+        self.park = torch.tensor(park_pose(stage.volumes, stage.geometry), dtype=torch.float32, device=state.x.device)
+        self.graph = None
+        if state.x.device.type == "cuda":
+            self._capture()
+
+    def _step(self) -> None:
+        state, stage = self.state, self.stage
+        xs = state.x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            pose = self.param.pose(xs)
+        pose32 = pose.detach().to(torch.float32)
+        pose_ok = torch.isfinite(pose32).all(-1)
+        ran = state.active & pose_ok
+        shown = torch.where(ran[:, None], pose32, self.park)
+        images = []
+        for march in self.marches:
+            march.pose.copy_(shown)
+            with _joined(march.stream):
+                images.append(march.forward())
+        moving = (torch.stack(images, 1) if self.stacked else images[0]).detach().requires_grad_(True)
+        with torch.enable_grad():
+            loss = stage.loss(moving)
+            (grad_image,) = torch.autograd.grad(loss.sum(), moving)
+        grad_image = grad_image.to(torch.float32)
+        grad_pose = None
+        for c, march in enumerate(self.marches):
+            part = (grad_image[:, c] if self.stacked else grad_image).contiguous()
+            with _joined(march.stream):
+                part = march.adjoint(part)
+            grad_pose = part if grad_pose is None else grad_pose + part
+        with torch.enable_grad():
+            (grad,) = torch.autograd.grad(pose, xs, grad_pose.to(pose.dtype))
+        state.advance(loss.detach(), grad.detach(), ran, pose_ok)
+
+    def _capture(self) -> None:
+        state = self.state
+        device = state.x.device
+        side = self.marches[0].stream
+        saved = state.snapshot()
+        side.wait_stream(torch.cuda.current_stream(device))
+        try:
+            with torch.cuda.stream(side):
+                self._step()  # lazy initialisation (kernel modules, handles) outside the capture
+                try:
+                    with _synchronisation_raises():
+                        self._step()
+                except RuntimeError as error:
+                    text = str(error).strip()
+                    raise UncapturableStep(text.splitlines()[0] if text else type(error).__name__) from error
+                graph = torch.cuda.CUDAGraph()
+                with torch.cuda.graph(graph, stream=side):
+                    self._step()
+        finally:
+            torch.cuda.current_stream(device).wait_stream(side)
+            state.restore(saved)
+        self.graph = graph
+
+    def run(self, iterations: int) -> None:
+        """Queue ``iterations`` iterations (graph replays on torch's current stream on CUDA)."""
+        for _ in range(iterations):
+            if self.graph is not None:
+                self.graph.replay()
+            else:
+                self._step()
