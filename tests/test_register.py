@@ -1,6 +1,7 @@
 """Registration: convergence from a nearby start, the stopping rule, batching, extensibility, errors."""
 
 import math
+import sys
 
 import pytest
 import torch
@@ -8,8 +9,10 @@ import torch
 import warpdrr
 from warpdrr import Geometry, Volume, render
 from warpdrr.metrics import bone_points, pose_errors
+from warpdrr.register import credibility
 from warpdrr.register import (
     METHODS,
+    IntensityMethod,
     Method,
     Parameterisation,
     RegistrationOptions,
@@ -211,3 +214,220 @@ def test_bad_arguments_are_named(volume):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), loop="gpu")
     with pytest.raises(TypeError, match="unknown options"):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), checkpoint="x.safetensors")
+
+
+# ----------------------------------------------------------------------------- honest statuses
+
+
+def test_a_good_run_is_credible_and_records_its_initial_loss(volume):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    target = render(volume, truth, GEOMETRY)
+    result = register(volume, target, GEOMETRY, torch.zeros(2, 6), schedule=Schedule(max_iters=60))
+    assert result.status == ["converged", "converged"]
+    assert result.credible.tolist() == [True, True]
+    assert result.initial_loss.shape == (2,)
+    for b in range(2):  # one stage: the initial loss is the loss of the first iteration, at the start
+        assert float(result.initial_loss[b]) == float(result.losses[b][0])
+        assert float(result.final_loss[b]) < float(result.initial_loss[b])
+
+
+def test_a_start_at_the_truth_stays_credible(volume):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0]])
+    result = register(volume, render(volume, truth, GEOMETRY), GEOMETRY, truth, schedule=Schedule(max_iters=60))
+    assert result.status == ["converged"] and bool(result.credible[0])
+
+
+def test_a_pose_driven_off_the_detector_is_diverged_not_converged(volume):
+    # The issue's case: lr_trans 1e4 throws tx to about two metres, after which every DRR is empty,
+    # the loss is flat and the stopping rule fires.
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    target = render(volume, truth, GEOMETRY)
+    result = register(volume, target, GEOMETRY, torch.zeros(2, 6), schedule=Schedule(lr_trans=1e4, max_iters=60))
+    assert bool((result.pose[:, 3:5].abs().amax(-1) > 500).all()), result.pose
+    assert result.status == ["diverged", "diverged"]
+    assert result.credible.tolist() == [False, False]
+    assert not bool(credibility.on_detector(credibility.content_corners(volume), result.pose, GEOMETRY).any())
+
+
+def test_a_final_loss_no_better_than_the_start_is_diverged(volume):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0]])
+    target = render(volume, truth, GEOMETRY)
+    # Two steps of 3 rad per unit gradient: the rotation overshoots, the volume stays in view.
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule=Schedule(lr_rot=3.0, max_iters=2))
+    assert float(result.final_loss[0]) > float(result.initial_loss[0])
+    assert bool(credibility.on_detector(credibility.content_corners(volume), result.pose, GEOMETRY)[0])
+    assert bool(credibility.depth_in_range(result.pose, GEOMETRY)[0])
+    assert result.status == ["diverged"] and not bool(result.credible[0])
+
+
+def test_credibility_checks_of_the_pose():
+    volume = phantom_like(16)
+    corners = credibility.content_corners(volume)
+    assert corners.shape == (8, 3)
+    poses = torch.tensor([[0.0, 0, 0, 0, 0, 0], [0, 0, 0, 2000, 0, 0], [0, 0, 0, 0, -2000, 0], [0, 0, 0, 0, 0, -1000],
+                          [0, 0, 0, 0, 0, 300], [30, 20, 10, 40, -30, 50]])
+    assert credibility.on_detector(corners, poses, GEOMETRY).tolist() == [True, False, False, False, True, True]
+    assert credibility.depth_in_range(poses, GEOMETRY).tolist() == [True, True, True, False, False, True]
+    empty = Volume(torch.zeros(8, 8, 8), (1.0, 1.0, 1.0))
+    assert credibility.content_corners(empty).shape == (0, 3)
+
+
+def test_a_constant_target_is_an_error_before_the_loop(volume, monkeypatch):
+    def no_loop(*args, **kwargs):
+        raise AssertionError("the loop ran")
+
+    monkeypatch.setattr(sys.modules["warpdrr.register"], "run_stages", no_loop)
+    target = render(volume, torch.zeros(3, 6), GEOMETRY)
+    for bad in (torch.zeros_like(target[0]), torch.full_like(target[0], 0.7)):
+        images = torch.stack([target[0], bad, target[2]])
+        with pytest.raises(ValueError, match=r"target case\(s\) \[1\] are constant"):
+            register(volume, images, GEOMETRY, torch.zeros(6))
+
+
+def test_a_volume_with_nothing_in_it_is_an_error_before_the_loop(volume):
+    target = render(volume, torch.zeros(1, 6), GEOMETRY)
+    empty = Volume(torch.zeros(volume.shape), volume.spacing)
+    with pytest.raises(ValueError, match="nothing in it"):
+        register(empty, target, GEOMETRY, torch.zeros(6))
+
+
+def test_a_learning_rate_that_overflows_gives_non_finite_not_an_exception(volume):
+    # lr_trans 1e39 is inf in float32: the first update sends the translation to infinity, where the
+    # renderer would raise. The cases stop with their start pose instead; nothing raises.
+    target = render(volume, torch.tensor([[2.0, 1.0, -2.0, 3.0, 2.0, -4.0], [0.0, 0.0, 0.0, 4.0, 0.0, 0.0]]), GEOMETRY)
+    # float64: the parameters stay finite, but the pose is beyond float32, which the kernels compute in.
+    for dtype, lr_trans in ((torch.float32, 1e39), (torch.float64, 1e42)):
+        with pytest.warns(RuntimeWarning, match="non-finite"):
+            result = register(volume, target, GEOMETRY, torch.zeros(2, 6, dtype=dtype),
+                              schedule=Schedule(lr_trans=lr_trans, max_iters=20))
+        assert result.status == ["non_finite", "non_finite"]
+        assert result.iterations.tolist() == [1, 1]
+        assert torch.equal(result.pose, torch.zeros(2, 6, dtype=dtype))
+        assert result.credible.tolist() == [False, False] and result.converged.tolist() == [False, False]
+
+
+def _explode_case_one(moving, target):
+    """grad_ncc, times 1e30 for the case whose target is negated: a finite gradient whose update
+    takes that case's rotation (and so its pose) beyond float32."""
+    scale = torch.where(target.sum(dim=(-2, -1)) < 0, 1e30, 1.0)
+    return warpdrr.similarity.grad_ncc(moving, target) * scale
+
+
+@pytest.mark.parametrize("loop", ["host", "device"])
+def test_a_non_finite_pose_in_one_case_stops_it_and_the_others_finish(volume, loop):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0], [2.0, 1.0, -2.0, 3.0, 2.0, -4.0]])
+    target = render(volume, truth, GEOMETRY)
+    target[1] = -target[1]
+    with pytest.warns(RuntimeWarning, match=r"cases \[1\]"):
+        result = register(volume, target, GEOMETRY, torch.zeros(3, 6), similarity=_explode_case_one,
+                          schedule=Schedule(max_iters=60), loop=loop)
+    assert result.status[1] == "non_finite" and result.iterations[1] == 1
+    assert torch.equal(result.pose[1], torch.zeros(6))  # the last finite pose
+    assert result.losses[1].shape == (1,)
+    alone = register(volume, target[[0, 2]], GEOMETRY, torch.zeros(2, 6), schedule=Schedule(max_iters=60), loop=loop)
+    assert result.status[0] == result.status[2] == "converged"
+    assert torch.equal(result.pose[[0, 2]], alone.pose)
+    assert result.iterations[[0, 2]].tolist() == alone.iterations.tolist()
+
+
+# ------------------------------------------------------------------------ the device-resident loop
+
+
+def _assert_same(a, b):
+    assert a.status == b.status
+    assert torch.equal(a.iterations, b.iterations) and torch.equal(a.stage_iterations, b.stage_iterations)
+    assert torch.equal(a.pose, b.pose)
+    assert all(torch.equal(x, y) for x, y in zip(a.losses, b.losses))
+    assert torch.equal(a.final_loss, b.final_loss) and torch.equal(a.initial_loss, b.initial_loss)
+
+
+@pytest.mark.parametrize("schedule", [Schedule(max_iters=40), Schedule(optimizer="adam", max_iters=30),
+                                      Schedule(rotation="axis_angle", max_iters=25, tol=1e-3)])
+def test_the_device_loop_gives_the_host_loops_result(volume, schedule):
+    # On the CPU the device loop's step runs eagerly over the whole batch, stopped cases parked out
+    # of view and masked: every number must equal the host loop's, which renders the running cases.
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    init = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 2.0, 2.0, 2.0], [-3.0, 0.0, 0.0, 5.0, 5.0, 0.0]])
+    target = render(volume, truth, GEOMETRY)
+    host = register(volume, target, GEOMETRY, init, schedule=schedule, loop="host")
+    device = register(volume, target, GEOMETRY, init, schedule=schedule, loop="device")
+    assert host.stage_loops == ["host"] and device.stage_loops == ["device"]
+    assert len(set(host.iterations.tolist())) > 1 or schedule.max_iters == 25  # cases stop at different times
+    _assert_same(host, device)
+
+
+class _ChannelsWithHook(Method):
+    """Two stages: a stack of two channel volumes compared by MSE under a mask that a hook refreshes
+    every 3 iterations (from the poses it is given), then grad_ncc. Records the hook's calls."""
+
+    name = "test_channels_with_hook"
+
+    def __init__(self):
+        self.calls = []
+
+    def stages(self, volume, target, geometry, options):
+        half = Volume(volume.values * 0.5, volume.spacing)
+        stacked = torch.stack([target, 0.5 * target], 1)
+        mask = torch.ones(target.shape, dtype=torch.bool)
+
+        def refresh(pose, active):
+            self.calls.append((pose.clone(), active.clone()))
+            mask.fill_(True)
+            mask[:, :2] = pose[:, 3:4, None] < 100  # depends on the pose, so both loops must agree on it
+
+        def masked_mse(moving, target, mask):
+            weight = mask[:, None].to(moving.dtype)
+            return ((moving - target) ** 2 * weight).mean(dim=(1, 2, 3))
+
+        coarse = Stage("channels", None, masked_mse, stacked, mask=mask, volume=(volume, half), geometry=geometry,
+                       optimizer="adam", lr_rot=0.01, lr_trans=1.0, max_iters=12, tol=1e-3, hook=refresh, hook_every=3)
+        fine = IntensityMethod().stages(volume, target, geometry, options)[0]
+        return [coarse, fine]
+
+
+def test_the_device_loop_runs_channel_stacks_and_hooks_as_the_host_loop_does(volume):
+    truth = torch.tensor([[3.0, 0.0, 0.0, 5.0, 0.0, 0.0], [0.0, -2.0, 1.0, -3.0, 4.0, 2.0]])
+    target = render(volume, truth, GEOMETRY)
+    results, calls = {}, {}
+    for loop in ("host", "device"):
+        method = _ChannelsWithHook()
+        results[loop] = register(volume, target, GEOMETRY, torch.zeros(2, 6), method=method,
+                                 schedule=Schedule(max_iters=20), loop=loop)
+        calls[loop] = method.calls
+    assert results["device"].stage_loops == ["device", "device"]
+    _assert_same(results["host"], results["device"])
+    # Before iterations 0, 3, 6, 9 of the first stage, plus at the start and final poses' evaluation.
+    assert len(calls["host"]) == len(calls["device"]) >= 4
+    for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["device"]):
+        assert torch.equal(pose_a, pose_b) and torch.equal(active_a, active_b)
+
+
+class _NoHostReads(torch.overrides.TorchFunctionMode):
+    """Raises on the tensor operations that read values on the host (a synchronisation on CUDA,
+    which a CUDA graph cannot capture)."""
+
+    READS = {"__bool__", "item", "tolist", "nonzero", "__int__", "__float__", "__index__", "numpy", "cpu", "any_"}
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if getattr(func, "__name__", "") in self.READS:
+            raise AssertionError(f"the step read values on the host ({func.__name__})")
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("rotation", ["increment", "axis_angle", "euler"])
+def test_the_device_step_never_reads_values_on_the_host(volume, rotation):
+    from warpdrr.register.device import DeviceStep
+    from warpdrr.register.state import CaseState
+
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    target = render(volume, truth, GEOMETRY)
+    schedule = Schedule(rotation=rotation, max_iters=15)
+    for optimizer in ("sgd", "adam"):
+        options = RegistrationOptions(schedule=Schedule(optimizer=optimizer, max_iters=15))
+        (stage,) = IntensityMethod().stages(volume, target, GEOMETRY, options)
+        param = Parameterisation(schedule.rotation, torch.zeros(2, 6))
+        state = CaseState(param.initial(), torch.zeros(2, dtype=torch.bool), stage)
+        step = DeviceStep(stage, param, state)
+        with _NoHostReads():
+            step.run(12)
+        assert int(state.k) == 12 and bool(state.active.any() | (state.iterations > 0).any())
