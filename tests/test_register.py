@@ -431,3 +431,79 @@ def test_the_device_step_never_reads_values_on_the_host(volume, rotation):
         with _NoHostReads():
             step.run(12)
         assert int(state.k) == 12 and bool(state.active.any() | (state.iterations > 0).any())
+
+
+# ------------------------------------------------------------------ CUDA: the graphs (pytest -m cuda)
+
+
+def _cuda_cases(n: int, size: int = 64, seed: int = 0):
+    volume = warpdrr.pelvis_phantom(20, shape=size).to("cuda")
+    geometry = Geometry.paper().with_detector(size)
+    gen = torch.Generator().manual_seed(seed)
+    truth = warpdrr.sample_poses(n, "gao", generator=gen)
+    init = truth + (torch.rand(truth.shape, generator=gen) * 2 - 1) * torch.tensor([6.0] * 3 + [8.0] * 3)
+    target = render(volume, truth.to("cuda"), geometry)
+    return volume, geometry, target, init.to("cuda"), truth.to("cuda")
+
+
+def _assert_close(host, device, atol_pose=1e-3):
+    assert device.status == host.status
+    assert torch.equal(device.iterations, host.iterations), (host.iterations, device.iterations)
+    torch.testing.assert_close(device.pose, host.pose, atol=atol_pose, rtol=0)
+    for a, b in zip(host.losses, device.losses):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(device.final_loss, host.final_loss, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("schedule", [Schedule(), Schedule(optimizer="adam", max_iters=120),
+                                      Schedule(rotation="euler", max_iters=120)])
+def test_cuda_graphs_give_the_host_loops_result(schedule):
+    volume, geometry, target, init, _ = _cuda_cases(12)
+    host = register(volume, target, geometry, init, schedule=schedule, loop="host")
+    device = register(volume, target, geometry, init, schedule=schedule)  # loop="auto": graphs on CUDA
+    assert host.stage_loops == ["host"] and device.stage_loops == ["device"]
+    _assert_close(host, device)
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_keep_cases_independent_of_their_batch():
+    volume, geometry, target, init, _ = _cuda_cases(6, seed=1)
+    batched = register(volume, target, geometry, init)
+    for rows in ([0], [2, 5], [1, 3, 4]):
+        alone = register(volume, target[rows], geometry, init[rows])
+        assert alone.iterations.tolist() == batched.iterations[rows].tolist()
+        torch.testing.assert_close(alone.pose, batched.pose[rows], atol=1e-4, rtol=0)
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_stop_non_finite_cases_without_raising():
+    volume, geometry, target, init, _ = _cuda_cases(3, seed=2)
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        result = register(volume, target, geometry, init, schedule=Schedule(lr_trans=1e39, max_iters=30))
+    assert result.stage_loops == ["device"]
+    assert result.status == ["non_finite"] * 3 and torch.equal(result.pose, init)
+
+
+@pytest.mark.cuda
+def test_cuda_an_uncapturable_similarity_falls_back_to_the_host_loop():
+    # multiscale_ncc checks its weights on the host: the second warm-up refuses it before any capture.
+    volume, geometry, target, init, _ = _cuda_cases(2, seed=3)
+    with pytest.warns(RuntimeWarning, match="runs on the host loop"):
+        result = register(volume, target, geometry, init, similarity="multiscale_ncc", schedule=Schedule(max_iters=30))
+    assert result.stage_loops == ["host"]
+    torch.rand(4, device="cuda")  # the device's random generator still works
+    again = register(volume, target, geometry, init, schedule=Schedule(max_iters=30))
+    assert again.stage_loops == ["device"]
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("method", ["miccai", "tmi"])
+def test_cuda_learned_methods_run_both_stages_as_graphs(method):
+    volume, geometry, target, init, _ = _cuda_cases(6, seed=4)
+    schedule = Schedule(max_iters=60)
+    host = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule, loop="host")
+    device = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule)
+    assert device.stage_loops == ["device", "device"]
+    assert torch.equal(device.stage_iterations, host.stage_iterations)
+    torch.testing.assert_close(device.pose, host.pose, atol=1e-2, rtol=0)
