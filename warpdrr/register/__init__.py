@@ -112,6 +112,30 @@ class RegistrationResult:
     def __len__(self) -> int:
         return self.pose.shape[0]
 
+    @classmethod
+    def concatenate(cls, parts: list["RegistrationResult"]) -> "RegistrationResult":
+        """One result of the cases of ``parts`` in order (calls of the same method on one volume, e.g.
+        by several processes: :func:`warpdrr.distributed.register`). ``wall_time`` is the longest
+        part's (they ran side by side); a stage's loop is "device" only where every part's was."""
+        if not parts:
+            raise ValueError("concatenate needs at least one result")
+        first = parts[0]
+        if any(p.method != first.method or p.stage_names != first.stage_names for p in parts):
+            raise ValueError("concatenate joins results of the same method and stages only")
+        cat = lambda name: torch.cat([getattr(p, name) for p in parts])  # noqa: E731
+        errors = None
+        if all(p.errors is not None for p in parts):
+            errors = {key: torch.cat([p.errors[key] for p in parts]) for key in first.errors}
+        loops = ["device" if all(p.stage_loops[s] == "device" for p in parts) else "host"
+                 for s in range(len(first.stage_loops))]
+        return cls(
+            pose=cat("pose"), init_pose=cat("init_pose"), iterations=cat("iterations"),
+            status=[s for p in parts for s in p.status], converged=cat("converged"), credible=cat("credible"),
+            initial_loss=cat("initial_loss"), final_loss=cat("final_loss"), losses=[x for p in parts for x in p.losses],
+            stage_names=list(first.stage_names), stage_iterations=cat("stage_iterations"), stage_loops=loops,
+            wall_time=max(p.wall_time for p in parts), method=first.method, errors=errors, trace_path=None,
+        )
+
 
 def _as_batch(target: torch.Tensor, geometry: Geometry) -> torch.Tensor:
     if not isinstance(target, torch.Tensor):
