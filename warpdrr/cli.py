@@ -153,15 +153,17 @@ def _add_registration(p: argparse.ArgumentParser) -> None:
                    help=f"registration method (default {_default_method()})")
     p.add_argument("--similarity", choices=sorted(SIMILARITIES), default=None,
                    help="similarity of the intensity stage (default: the method's own, grad_ncc for intensity)")
-    p.add_argument("--optimizer", choices=("sgd", "adam"), default="sgd", help="optimiser (default sgd, the authors')")
+    p.add_argument("--optimizer", choices=("sgd", "adam"), default=None,
+                   help="optimiser (default: the method's own, sgd for intensity, as the authors')")
     p.add_argument("--lr-rot", type=_positive, default=None, metavar="RAD",
                    help="rotation learning rate (radians); default the measured one")
     p.add_argument("--lr-trans", type=_positive, default=None, metavar="MM",
                    help="translation learning rate (mm); default the measured one")
-    p.add_argument("--max-iters", type=_int_in(*MAX_ITERS_RANGE), default=300, metavar="N",
-                   help="iteration cap per stage (default 300)")
-    p.add_argument("--tol", type=_positive, default=1e-4,
-                   help="stop when the std of the last 10 losses is below this (default 1e-4)")
+    p.add_argument("--max-iters", type=_int_in(*MAX_ITERS_RANGE), default=None, metavar="N",
+                   help="iteration cap per stage (default: the method's, 300 for intensity)")
+    p.add_argument("--tol", type=_positive, default=None,
+                   help="stop when the std of the last 10 losses is below this (default: the method's, 1e-4 for "
+                        "intensity)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -371,22 +373,6 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
-def _credibility(result) -> tuple[list[bool], list[float]]:
-    """Per case: credible, and the loss at the start pose. ``warpdrr.register`` says so itself
-    (``RegistrationResult.credible``, ``initial_loss``) where it does; else: finite and a final
-    similarity better than at the start (the first loss of its history)."""
-    initial = getattr(result, "initial_loss", None)
-    if initial is None:
-        initial = torch.tensor([float(h[0]) if len(h) else float("nan") for h in result.losses])
-    credible = getattr(result, "credible", None)
-    if credible is None:
-        credible = torch.tensor([
-            s != "non_finite" and bool(torch.isfinite(f)) and float(f) < float(i)
-            for s, f, i in zip(result.status, result.final_loss.cpu(), initial.cpu())
-        ])
-    return [bool(c) for c in credible], [float(i) for i in initial]
-
-
 def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tensor]], truth=None, trace=None,
                     progress=True, **kwargs):
     """Register one target from several named starts in one batched call (case i = start i).
@@ -394,7 +380,8 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
     Args:
         target: (H, W) or (1, H, W) image; starts: [(name, (6,) or (1, 6) pose)]; truth: optional (6,)
             or (1, 6). Returns (result, rows) where rows = [(name, dict of per-start numbers)] for
-            :func:`format_table`, each with "credible" and "initial_loss" (see :func:`_credibility`).
+            :func:`format_table`, each with the case's status, ``credible`` and ``initial_loss``
+            (:class:`warpdrr.register.RegistrationResult`).
     """
     from .register import register
 
@@ -406,7 +393,6 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
     target = target.reshape(1, *target.shape[-2:]).to(device).expand(n, -1, -1)
     truth_b = None if truth is None else truth.reshape(1, 6).float().to(device).expand(n, -1)
     result = register(volume, target, geometry, init, truth=truth_b, trace=trace, progress=progress, **kwargs)
-    credible, initial = _credibility(result)
     start_errors = None
     if truth_b is not None:
         from .metrics import bone_points, pose_errors
@@ -418,8 +404,8 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
             "iterations": int(result.iterations[i]),
             "converged": bool(result.converged[i]),
             "status": result.status[i],
-            "credible": credible[i],
-            "initial_loss": initial[i],
+            "credible": bool(result.credible[i]),
+            "initial_loss": float(result.initial_loss[i]),
             "final_loss": float(result.final_loss[i]),
             "pose": result.pose[i].tolist(),
         }
@@ -436,11 +422,12 @@ def _fmt_pose(pose) -> str:
 
 
 def _registration_kwargs(args) -> dict:
-    kwargs = dict(method=args.method, optimizer=args.optimizer, lr_rot=args.lr_rot, lr_trans=args.lr_trans,
-                  max_iters=args.max_iters, tol=args.tol)
-    if args.similarity is not None:
-        kwargs["similarity"] = args.similarity
-    return kwargs
+    """register()'s method, similarity and schedule from the options (None: the method's default)."""
+    from .register import Schedule
+
+    schedule = Schedule(optimizer=args.optimizer, lr_rot=args.lr_rot, lr_trans=args.lr_trans,
+                        max_iters=args.max_iters, tol=args.tol)
+    return dict(method=args.method, similarity=args.similarity, schedule=schedule)
 
 
 def _read_target(args):
@@ -552,8 +539,9 @@ def _json_result(args, geometry, world_from_volume, result, row, start_name) -> 
         "final_similarity": row["final_loss"],
         "similarity_note": "a loss: lower is better",
         "credible": row["credible"],
-        "check": "credible: finite, the similarity better than at the start"
-                 + (", the CT projecting onto the detector at a sane depth" if hasattr(result, "credible") else ""),
+        "check": "credible (warpdrr.register.credibility): the values stayed finite, the CT still projects onto "
+                 "the detector with its centre between source and detector, and the final similarity is better "
+                 "than at the start; not the stopping rule (see converged)",
         "wall_time_s": result.wall_time,
     }
     if "mtre" in row:
