@@ -1,6 +1,7 @@
 """Registration: convergence from a nearby start, the stopping rule, batching, extensibility, errors."""
 
 import math
+import sys
 
 import pytest
 import torch
@@ -8,11 +9,14 @@ import torch
 import warpdrr
 from warpdrr import Geometry, Volume, render
 from warpdrr.metrics import bone_points, pose_errors
+from warpdrr.register import credibility
 from warpdrr.register import (
     METHODS,
+    IntensityMethod,
     Method,
     Parameterisation,
     RegistrationOptions,
+    Schedule,
     Stage,
     register,
     register_method,
@@ -62,7 +66,7 @@ def test_converges_from_a_nearby_start():
 def test_stopping_rule_matches_the_authors_definition(volume):
     truth = torch.tensor([[2.0, 1.0, -2.0, 3.0, 2.0, -4.0]])
     target = render(volume, truth, GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), tol=1e-4, window=10)
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule=Schedule(tol=1e-4, window=10))
     losses = result.losses[0].double()
     n = int(result.iterations[0])
     assert losses.shape == (n,)
@@ -78,7 +82,7 @@ def test_stopping_rule_matches_the_authors_definition(volume):
 def test_max_iters_when_tolerance_is_never_met(volume):
     truth = torch.tensor([[5.0, 0.0, 0.0, 10.0, 0.0, 0.0]])
     target = render(volume, truth, GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), tol=1e-12, max_iters=12)
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule=Schedule(tol=1e-12, max_iters=12))
     assert result.iterations.tolist() == [12]
     assert result.converged.tolist() == [False]
     assert result.status == ["max_iters"]
@@ -89,10 +93,10 @@ def test_a_case_does_not_depend_on_its_batch(volume):
     truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
     init = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 2.0, 2.0, 2.0], [-3.0, 0.0, 0.0, 5.0, 5.0, 0.0]])
     target = render(volume, truth, GEOMETRY)
-    batched = register(volume, target, GEOMETRY, init, max_iters=60)
+    batched = register(volume, target, GEOMETRY, init, schedule=Schedule(max_iters=60))
     assert len(set(batched.iterations.tolist())) > 1, "cases should stop at different iterations"
     for b in (0, 2):
-        alone = register(volume, target[b : b + 1], GEOMETRY, init[b : b + 1], max_iters=60)
+        alone = register(volume, target[b : b + 1], GEOMETRY, init[b : b + 1], schedule=Schedule(max_iters=60))
         assert alone.iterations.tolist() == batched.iterations[b : b + 1].tolist()
         assert torch.equal(alone.pose[0], batched.pose[b])
         assert torch.equal(alone.losses[0], batched.losses[b])
@@ -120,17 +124,19 @@ def test_increment_rotates_about_camera_axes():
 def test_adam_and_other_similarities_run(volume):
     truth = torch.tensor([[2.0, -2.0, 2.0, 4.0, -3.0, 3.0]])
     target = render(volume, truth, GEOMETRY)
-    for kwargs in (dict(optimizer="adam"), dict(similarity="ncc", rotation="axis_angle"), dict(rotation="euler")):
-        result = register(volume, target, GEOMETRY, truth + 1.0, truth=truth, max_iters=40, **kwargs)
+    for similarity, schedule in (("grad_ncc", Schedule(optimizer="adam", max_iters=40)),
+                                 ("ncc", Schedule(rotation="axis_angle", max_iters=40)),
+                                 (None, Schedule(rotation="euler", max_iters=40))):
+        result = register(volume, target, GEOMETRY, truth + 1.0, similarity=similarity, schedule=schedule, truth=truth)
         before = pose_errors(truth + 1.0, truth, bone_points(volume))["mtre"]
-        assert float(result.errors["mtre"][0]) < float(before[0]), kwargs
+        assert float(result.errors["mtre"][0]) < float(before[0]), schedule
 
 
 def test_init_pose_broadcasts_and_target_may_be_2d(volume):
     target = render(volume, torch.zeros(2, 6), GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(6), max_iters=11)
+    result = register(volume, target, GEOMETRY, torch.zeros(6), schedule=Schedule(max_iters=11))
     assert result.pose.shape == (2, 6)
-    single = register(volume, target[0], GEOMETRY, torch.zeros(6), max_iters=11)
+    single = register(volume, target[0], GEOMETRY, torch.zeros(6), schedule=Schedule(max_iters=11))
     assert single.pose.shape == (1, 6)
 
 
@@ -142,7 +148,8 @@ class _TwoStage(Method):
             return render(volume, pose, geometry)
 
         coarse = Stage("coarse", drr, warpdrr.similarity.ncc, target, optimizer="adam", lr_rot=0.02, lr_trans=2.0, max_iters=15, tol=1e-3)
-        fine = Stage("fine", drr, warpdrr.similarity.grad_ncc, target, max_iters=options.max_iters, tol=options.tol)
+        schedule = options.schedule.resolved()
+        fine = Stage("fine", drr, warpdrr.similarity.grad_ncc, target, max_iters=schedule.max_iters, tol=schedule.tol)
         return [coarse, fine]
 
 
@@ -151,7 +158,7 @@ def test_methods_are_pluggable(volume):
     try:
         truth = torch.tensor([[3.0, 0.0, 0.0, 5.0, 0.0, 0.0]])
         target = render(volume, truth, GEOMETRY)
-        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), method="test_two_stage", max_iters=20)
+        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), method="test_two_stage", schedule=Schedule(max_iters=20))
         assert result.method == "test_two_stage"
         assert result.stage_names == ["coarse", "fine"]
         assert result.stage_iterations.shape == (1, 2)
@@ -170,8 +177,9 @@ def test_non_finite_loss_stops_only_that_case(volume):
         return loss + poison
 
     target = torch.stack([target[0], -target[1]])
-    with pytest.warns(UserWarning, match="non-finite"):
-        result = register(volume, target, GEOMETRY, torch.zeros(2, 6), similarity=bad_for_case_one, max_iters=15)
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        result = register(volume, target, GEOMETRY, torch.zeros(2, 6), similarity=bad_for_case_one,
+                          schedule=Schedule(max_iters=15))
     assert result.status[1] == "non_finite" and not bool(result.converged[1])
     assert int(result.iterations[1]) == 0
     assert torch.equal(result.pose[1], torch.zeros(6))
@@ -185,9 +193,9 @@ def test_bad_arguments_are_named(volume):
     with pytest.raises(ValueError, match="unknown similarity"):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), similarity="mi")
     with pytest.raises(ValueError, match="unknown optimizer"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), optimizer="lbfgs")
+        Schedule(optimizer="lbfgs")
     with pytest.raises(ValueError, match="unknown rotation"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), rotation="quaternion")
+        Schedule(rotation="quaternion")
     with pytest.raises(ValueError, match="detector"):
         register(volume, target[:, :16], GEOMETRY, torch.zeros(1, 6))
     with pytest.raises(ValueError, match="rows but there are"):
@@ -195,8 +203,307 @@ def test_bad_arguments_are_named(volume):
     with pytest.raises(ValueError, match="NaN"):
         register(volume, target * torch.nan, GEOMETRY, torch.zeros(1, 6))
     with pytest.raises(ValueError, match="lr_rot"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), lr_rot=-1.0)
+        Schedule(lr_rot=-1.0)
     with pytest.raises(ValueError, match="max_iters"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), max_iters=0)
+        Schedule(max_iters=0)
+    with pytest.raises(TypeError, match="schedule=warpdrr.register.Schedule"):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), max_iters=5)
+    with pytest.raises(TypeError, match="schedule must be"):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule={"max_iters": 5})
+    with pytest.raises(ValueError, match="unknown loop"):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), loop="gpu")
     with pytest.raises(TypeError, match="unknown options"):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), checkpoint="x.safetensors")
+
+
+# ----------------------------------------------------------------------------- honest statuses
+
+
+def test_a_good_run_is_credible_and_records_its_initial_loss(volume):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    target = render(volume, truth, GEOMETRY)
+    result = register(volume, target, GEOMETRY, torch.zeros(2, 6), schedule=Schedule(max_iters=60))
+    assert result.status == ["converged", "converged"]
+    assert result.credible.tolist() == [True, True]
+    assert result.initial_loss.shape == (2,)
+    for b in range(2):  # one stage: the initial loss is the loss of the first iteration, at the start
+        assert float(result.initial_loss[b]) == float(result.losses[b][0])
+        assert float(result.final_loss[b]) < float(result.initial_loss[b])
+
+
+def test_a_start_at_the_truth_stays_credible(volume):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0]])
+    result = register(volume, render(volume, truth, GEOMETRY), GEOMETRY, truth, schedule=Schedule(max_iters=60))
+    assert result.status == ["converged"] and bool(result.credible[0])
+
+
+def test_a_pose_driven_off_the_detector_is_diverged_not_converged(volume):
+    # The issue's case: lr_trans 1e4 throws tx to about two metres, after which every DRR is empty,
+    # the loss is flat and the stopping rule fires.
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    target = render(volume, truth, GEOMETRY)
+    result = register(volume, target, GEOMETRY, torch.zeros(2, 6), schedule=Schedule(lr_trans=1e4, max_iters=60))
+    assert bool((result.pose[:, 3:5].abs().amax(-1) > 500).all()), result.pose
+    assert result.status == ["diverged", "diverged"]
+    assert result.credible.tolist() == [False, False]
+    assert not bool(credibility.on_detector(credibility.content_corners(volume), result.pose, GEOMETRY).any())
+
+
+def test_a_final_loss_no_better_than_the_start_is_diverged(volume):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0]])
+    target = render(volume, truth, GEOMETRY)
+    # Two steps of 3 rad per unit gradient: the rotation overshoots, the volume stays in view.
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), schedule=Schedule(lr_rot=3.0, max_iters=2))
+    assert float(result.final_loss[0]) > float(result.initial_loss[0])
+    assert bool(credibility.on_detector(credibility.content_corners(volume), result.pose, GEOMETRY)[0])
+    assert bool(credibility.depth_in_range(result.pose, GEOMETRY)[0])
+    assert result.status == ["diverged"] and not bool(result.credible[0])
+
+
+def test_credibility_checks_of_the_pose():
+    volume = phantom_like(16)
+    corners = credibility.content_corners(volume)
+    assert corners.shape == (8, 3)
+    poses = torch.tensor([[0.0, 0, 0, 0, 0, 0], [0, 0, 0, 2000, 0, 0], [0, 0, 0, 0, -2000, 0], [0, 0, 0, 0, 0, -1000],
+                          [0, 0, 0, 0, 0, 300], [30, 20, 10, 40, -30, 50]])
+    assert credibility.on_detector(corners, poses, GEOMETRY).tolist() == [True, False, False, False, True, True]
+    assert credibility.depth_in_range(poses, GEOMETRY).tolist() == [True, True, True, False, False, True]
+    empty = Volume(torch.zeros(8, 8, 8), (1.0, 1.0, 1.0))
+    assert credibility.content_corners(empty).shape == (0, 3)
+
+
+def test_a_constant_target_is_an_error_before_the_loop(volume, monkeypatch):
+    def no_loop(*args, **kwargs):
+        raise AssertionError("the loop ran")
+
+    monkeypatch.setattr(sys.modules["warpdrr.register"], "run_stages", no_loop)
+    target = render(volume, torch.zeros(3, 6), GEOMETRY)
+    for bad in (torch.zeros_like(target[0]), torch.full_like(target[0], 0.7)):
+        images = torch.stack([target[0], bad, target[2]])
+        with pytest.raises(ValueError, match=r"target case\(s\) \[1\] are constant"):
+            register(volume, images, GEOMETRY, torch.zeros(6))
+
+
+def test_a_volume_with_nothing_in_it_is_an_error_before_the_loop(volume):
+    target = render(volume, torch.zeros(1, 6), GEOMETRY)
+    empty = Volume(torch.zeros(volume.shape), volume.spacing)
+    with pytest.raises(ValueError, match="nothing in it"):
+        register(empty, target, GEOMETRY, torch.zeros(6))
+
+
+def test_a_learning_rate_that_overflows_gives_non_finite_not_an_exception(volume):
+    # lr_trans 1e39 is inf in float32: the first update sends the translation to infinity, where the
+    # renderer would raise. The cases stop with their start pose instead; nothing raises.
+    target = render(volume, torch.tensor([[2.0, 1.0, -2.0, 3.0, 2.0, -4.0], [0.0, 0.0, 0.0, 4.0, 0.0, 0.0]]), GEOMETRY)
+    # float64: the parameters stay finite, but the pose is beyond float32, which the kernels compute in.
+    for dtype, lr_trans in ((torch.float32, 1e39), (torch.float64, 1e42)):
+        with pytest.warns(RuntimeWarning, match="non-finite"):
+            result = register(volume, target, GEOMETRY, torch.zeros(2, 6, dtype=dtype),
+                              schedule=Schedule(lr_trans=lr_trans, max_iters=20))
+        assert result.status == ["non_finite", "non_finite"]
+        assert result.iterations.tolist() == [1, 1]
+        assert torch.equal(result.pose, torch.zeros(2, 6, dtype=dtype))
+        assert result.credible.tolist() == [False, False] and result.converged.tolist() == [False, False]
+
+
+def _explode_case_one(moving, target):
+    """grad_ncc, times 1e30 for the case whose target is negated: a finite gradient whose update
+    takes that case's rotation (and so its pose) beyond float32."""
+    scale = torch.where(target.sum(dim=(-2, -1)) < 0, 1e30, 1.0)
+    return warpdrr.similarity.grad_ncc(moving, target) * scale
+
+
+@pytest.mark.parametrize("loop", ["host", "device"])
+def test_a_non_finite_pose_in_one_case_stops_it_and_the_others_finish(volume, loop):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0], [2.0, 1.0, -2.0, 3.0, 2.0, -4.0]])
+    target = render(volume, truth, GEOMETRY)
+    target[1] = -target[1]
+    with pytest.warns(RuntimeWarning, match=r"cases \[1\]"):
+        result = register(volume, target, GEOMETRY, torch.zeros(3, 6), similarity=_explode_case_one,
+                          schedule=Schedule(max_iters=60), loop=loop)
+    assert result.status[1] == "non_finite" and result.iterations[1] == 1
+    assert torch.equal(result.pose[1], torch.zeros(6))  # the last finite pose
+    assert result.losses[1].shape == (1,)
+    alone = register(volume, target[[0, 2]], GEOMETRY, torch.zeros(2, 6), schedule=Schedule(max_iters=60), loop=loop)
+    assert result.status[0] == result.status[2] == "converged"
+    assert torch.equal(result.pose[[0, 2]], alone.pose)
+    assert result.iterations[[0, 2]].tolist() == alone.iterations.tolist()
+
+
+# ------------------------------------------------------------------------ the device-resident loop
+
+
+def _assert_same(a, b):
+    assert a.status == b.status
+    assert torch.equal(a.iterations, b.iterations) and torch.equal(a.stage_iterations, b.stage_iterations)
+    assert torch.equal(a.pose, b.pose)
+    assert all(torch.equal(x, y) for x, y in zip(a.losses, b.losses))
+    assert torch.equal(a.final_loss, b.final_loss) and torch.equal(a.initial_loss, b.initial_loss)
+
+
+@pytest.mark.parametrize("schedule", [Schedule(max_iters=40), Schedule(optimizer="adam", max_iters=30),
+                                      Schedule(rotation="axis_angle", max_iters=25, tol=1e-3)])
+def test_the_device_loop_gives_the_host_loops_result(volume, schedule):
+    # On the CPU the device loop's step runs eagerly over the whole batch, stopped cases parked out
+    # of view and masked: every number must equal the host loop's, which renders the running cases.
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    init = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 2.0, 2.0, 2.0], [-3.0, 0.0, 0.0, 5.0, 5.0, 0.0]])
+    target = render(volume, truth, GEOMETRY)
+    host = register(volume, target, GEOMETRY, init, schedule=schedule, loop="host")
+    device = register(volume, target, GEOMETRY, init, schedule=schedule, loop="device")
+    assert host.stage_loops == ["host"] and device.stage_loops == ["device"]
+    assert len(set(host.iterations.tolist())) > 1 or schedule.max_iters == 25  # cases stop at different times
+    _assert_same(host, device)
+
+
+class _ChannelsWithHook(Method):
+    """Two stages: a stack of two channel volumes compared by MSE under a mask that a hook refreshes
+    every 3 iterations (from the poses it is given), then grad_ncc. Records the hook's calls."""
+
+    name = "test_channels_with_hook"
+
+    def __init__(self):
+        self.calls = []
+
+    def stages(self, volume, target, geometry, options):
+        half = Volume(volume.values * 0.5, volume.spacing)
+        stacked = torch.stack([target, 0.5 * target], 1)
+        mask = torch.ones(target.shape, dtype=torch.bool)
+
+        def refresh(pose, active):
+            self.calls.append((pose.clone(), active.clone()))
+            mask.fill_(True)
+            mask[:, :2] = pose[:, 3:4, None] < 100  # depends on the pose, so both loops must agree on it
+
+        def masked_mse(moving, target, mask):
+            weight = mask[:, None].to(moving.dtype)
+            return ((moving - target) ** 2 * weight).mean(dim=(1, 2, 3))
+
+        coarse = Stage("channels", None, masked_mse, stacked, mask=mask, volume=(volume, half), geometry=geometry,
+                       optimizer="adam", lr_rot=0.01, lr_trans=1.0, max_iters=12, tol=1e-3, hook=refresh, hook_every=3)
+        fine = IntensityMethod().stages(volume, target, geometry, options)[0]
+        return [coarse, fine]
+
+
+def test_the_device_loop_runs_channel_stacks_and_hooks_as_the_host_loop_does(volume):
+    truth = torch.tensor([[3.0, 0.0, 0.0, 5.0, 0.0, 0.0], [0.0, -2.0, 1.0, -3.0, 4.0, 2.0]])
+    target = render(volume, truth, GEOMETRY)
+    results, calls = {}, {}
+    for loop in ("host", "device"):
+        method = _ChannelsWithHook()
+        results[loop] = register(volume, target, GEOMETRY, torch.zeros(2, 6), method=method,
+                                 schedule=Schedule(max_iters=20), loop=loop)
+        calls[loop] = method.calls
+    assert results["device"].stage_loops == ["device", "device"]
+    _assert_same(results["host"], results["device"])
+    # Before iterations 0, 3, 6, 9 of the first stage, plus at the start and final poses' evaluation.
+    assert len(calls["host"]) == len(calls["device"]) >= 4
+    for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["device"]):
+        assert torch.equal(pose_a, pose_b) and torch.equal(active_a, active_b)
+
+
+class _NoHostReads(torch.overrides.TorchFunctionMode):
+    """Raises on the tensor operations that read values on the host (a synchronisation on CUDA,
+    which a CUDA graph cannot capture)."""
+
+    READS = {"__bool__", "item", "tolist", "nonzero", "__int__", "__float__", "__index__", "numpy", "cpu", "any_"}
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if getattr(func, "__name__", "") in self.READS:
+            raise AssertionError(f"the step read values on the host ({func.__name__})")
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("rotation", ["increment", "axis_angle", "euler"])
+def test_the_device_step_never_reads_values_on_the_host(volume, rotation):
+    from warpdrr.register.device import DeviceStep
+    from warpdrr.register.state import CaseState
+
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    target = render(volume, truth, GEOMETRY)
+    schedule = Schedule(rotation=rotation, max_iters=15)
+    for optimizer in ("sgd", "adam"):
+        options = RegistrationOptions(schedule=Schedule(optimizer=optimizer, max_iters=15))
+        (stage,) = IntensityMethod().stages(volume, target, GEOMETRY, options)
+        param = Parameterisation(schedule.rotation, torch.zeros(2, 6))
+        state = CaseState(param.initial(), torch.zeros(2, dtype=torch.bool), stage)
+        step = DeviceStep(stage, param, state)
+        with _NoHostReads():
+            step.run(12)
+        assert int(state.k) == 12 and bool(state.active.any() | (state.iterations > 0).any())
+
+
+# ------------------------------------------------------------------ CUDA: the graphs (pytest -m cuda)
+
+
+def _cuda_cases(n: int, size: int = 64, seed: int = 0):
+    volume = warpdrr.pelvis_phantom(20, shape=size).to("cuda")
+    geometry = Geometry.paper().with_detector(size)
+    gen = torch.Generator().manual_seed(seed)
+    truth = warpdrr.sample_poses(n, "gao", generator=gen)
+    init = truth + (torch.rand(truth.shape, generator=gen) * 2 - 1) * torch.tensor([6.0] * 3 + [8.0] * 3)
+    target = render(volume, truth.to("cuda"), geometry)
+    return volume, geometry, target, init.to("cuda"), truth.to("cuda")
+
+
+def _assert_close(host, device, atol_pose=1e-3):
+    assert device.status == host.status
+    assert torch.equal(device.iterations, host.iterations), (host.iterations, device.iterations)
+    torch.testing.assert_close(device.pose, host.pose, atol=atol_pose, rtol=0)
+    for a, b in zip(host.losses, device.losses):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(device.final_loss, host.final_loss, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("schedule", [Schedule(), Schedule(optimizer="adam", max_iters=120),
+                                      Schedule(rotation="euler", max_iters=120)])
+def test_cuda_graphs_give_the_host_loops_result(schedule):
+    volume, geometry, target, init, _ = _cuda_cases(12)
+    host = register(volume, target, geometry, init, schedule=schedule, loop="host")
+    device = register(volume, target, geometry, init, schedule=schedule)  # loop="auto": graphs on CUDA
+    assert host.stage_loops == ["host"] and device.stage_loops == ["device"]
+    _assert_close(host, device)
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_keep_cases_independent_of_their_batch():
+    volume, geometry, target, init, _ = _cuda_cases(6, seed=1)
+    batched = register(volume, target, geometry, init)
+    for rows in ([0], [2, 5], [1, 3, 4]):
+        alone = register(volume, target[rows], geometry, init[rows])
+        assert alone.iterations.tolist() == batched.iterations[rows].tolist()
+        torch.testing.assert_close(alone.pose, batched.pose[rows], atol=1e-4, rtol=0)
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_stop_non_finite_cases_without_raising():
+    volume, geometry, target, init, _ = _cuda_cases(3, seed=2)
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        result = register(volume, target, geometry, init, schedule=Schedule(lr_trans=1e39, max_iters=30))
+    assert result.stage_loops == ["device"]
+    assert result.status == ["non_finite"] * 3 and torch.equal(result.pose, init)
+
+
+@pytest.mark.cuda
+def test_cuda_an_uncapturable_similarity_falls_back_to_the_host_loop():
+    # multiscale_ncc checks its weights on the host: the second warm-up refuses it before any capture.
+    volume, geometry, target, init, _ = _cuda_cases(2, seed=3)
+    with pytest.warns(RuntimeWarning, match="runs on the host loop"):
+        result = register(volume, target, geometry, init, similarity="multiscale_ncc", schedule=Schedule(max_iters=30))
+    assert result.stage_loops == ["host"]
+    torch.rand(4, device="cuda")  # the device's random generator still works
+    again = register(volume, target, geometry, init, schedule=Schedule(max_iters=30))
+    assert again.stage_loops == ["device"]
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("method", ["miccai", "tmi"])
+def test_cuda_learned_methods_run_both_stages_as_graphs(method):
+    volume, geometry, target, init, _ = _cuda_cases(6, seed=4)
+    schedule = Schedule(max_iters=60)
+    host = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule, loop="host")
+    device = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule)
+    assert device.stage_loops == ["device", "device"]
+    assert torch.equal(device.stage_iterations, host.stage_iterations)
+    torch.testing.assert_close(device.pose, host.pose, atol=1e-2, rtol=0)

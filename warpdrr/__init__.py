@@ -19,8 +19,10 @@ from .reference import ray_directions, render_reference
 from .render import render, render_channels
 from .graphed import GraphedLoss, GraphedRenderer
 from .io import load_ct
+from .io.xray import read_xray
+from .labels import LabelMap, label_mask, project_labels
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
-from . import metrics, similarity, simulate
+from . import interchange, metrics, similarity, simulate
 from .simulate import simulate_xray
 from .register import register
 
@@ -28,6 +30,10 @@ __version__ = "0.1.0"
 
 __all__ = [
     "load_ct",
+    "read_xray",
+    "LabelMap",
+    "project_labels",
+    "label_mask",
     "pelvis_phantom",
     "TRAIN_SUBJECTS",
     "TEST_SUBJECTS",
@@ -52,4 +58,5 @@ __all__ = [
     "register",
     "similarity",
     "metrics",
+    "interchange",
 ]
