@@ -30,7 +30,14 @@ Resuming: ``--resume`` takes the runs already in ``--out``'s CSV (from an earlie
 same settings, e.g. one stopped by a time limit) instead of registering them again, after checking
 that their targets and starts are the ones this invocation makes; the report covers all runs.
 
+Several GPUs: launch it with ``torchrun`` (one process per GPU; any number). Every process makes the
+same cases and registers its share of each run (:func:`warpdrr.distributed.shard` of each CT's
+cases), rank 0 gathers the results, takes the starts and every decision, and alone writes.
+
     python -m bench.table1 --device cuda                                   # full run, ~minutes on an H100
+    python -m bench.table1 --cases 2200 --real-ct-cases 500 --estimators intensity miccai tmi   # the paper's count
+    torchrun --standalone --nproc-per-node 8 -m bench.table1 --cases 2200 --real-ct-cases 500 \
+        --estimators intensity miccai tmi                                   # the same on 8 GPUs
     python -m bench.table1 --device cpu --cases 4 --real-ct-cases 2 --detector 32 --shape 48 \\
         --max-iters 30 --out /tmp/table1                                    # CPU smoke run
     timeout 550 python -m bench.table1 --out /tmp/t1 --resume ...          # continue where it stopped
@@ -60,6 +67,7 @@ from tqdm.auto import tqdm
 import init_net
 import warpdrr
 import warpdrr.learned
+from warpdrr import distributed
 from bench.environment import machine_description, versions
 from warpdrr.io import TOTALSEGMENTATOR_PELVIS
 from warpdrr.metrics import SUCCESS_THRESHOLD_MM, bone_points, pose_errors, summarize
@@ -264,30 +272,39 @@ def _errors(pose: torch.Tensor, cases: CaseSet) -> dict:
 
 
 def register_cases(cases: CaseSet, estimator: str, init: torch.Tensor, batch: int, device, geometry,
-                   max_iters: int, bar=None) -> tuple[torch.Tensor, torch.Tensor, list, torch.Tensor]:
-    """Register every case from ``init``; (pose (N, 6) CPU, iterations (N,), status, wall s per case (N,)).
+                   max_iters: int, bar=None, context: distributed.Context | None = None):
+    """Register every case from ``init``; (pose (N, 6) CPU, iterations (N,), status, wall s per case (N,))
+    on rank 0 of ``context``, None on the other ranks.
 
-    Wall time per case is a call's wall time divided by its number of cases (batched cases share
-    the device; a call lasts until its slowest case stops).
+    Each rank registers its :func:`warpdrr.distributed.shard` of each CT's cases, ``batch`` per call,
+    and rank 0 gathers them. Wall time per case is a call's wall time divided by its number of cases
+    (batched cases share the device; a call lasts until its slowest case stops).
     """
+    context = context or distributed.Context(0, 1, 0, torch.device(device))
+    mine: list[int] = []
+    for key, index in cases.groups.items():
+        share = [index[i] for i in distributed.shard(len(index), context)]
+        for lo in range(0, len(share), batch):
+            idx = share[lo: lo + batch]
+            idx_d = torch.tensor(idx, device=device)
+            result = warpdrr.register(cases.volumes[key], cases.targets[idx_d], geometry, init[idx].to(device),
+                                      method=estimator, similarity=SIMILARITY, schedule=Schedule(max_iters=max_iters))
+            mine.append((idx, result.pose.float().cpu(), result.iterations.cpu(), list(result.status),
+                         result.wall_time / len(idx)))
+            if bar is not None:
+                bar.update(len(idx) * context.world_size)
+    parts = distributed.gather(mine, context)
+    if parts is None:
+        return None
     n = len(cases)
     pose = torch.zeros((n, 6))
     iterations = torch.zeros(n, dtype=torch.int64)
     status = [""] * n
     wall = torch.zeros(n, dtype=torch.float64)
-    for key, index in cases.groups.items():
-        for lo in range(0, len(index), batch):
-            idx = index[lo: lo + batch]
-            idx_d = torch.tensor(idx, device=device)
-            result = warpdrr.register(cases.volumes[key], cases.targets[idx_d], geometry, init[idx].to(device),
-                                      method=estimator, similarity=SIMILARITY, schedule=Schedule(max_iters=max_iters))
-            pose[idx] = result.pose.float().cpu()
-            iterations[idx] = result.iterations.cpu()
-            for j, s in zip(idx, result.status):
-                status[j] = s
-            wall[idx] = result.wall_time / len(idx)
-            if bar is not None:
-                bar.update(len(idx))
+    for idx, p, it, st, w in (call for part in parts for call in part):
+        pose[idx], iterations[idx], wall[idx] = p, it, w
+        for j, value in zip(idx, st):
+            status[j] = value
     return pose, iterations, status, wall
 
 
@@ -574,9 +591,9 @@ def parse_args(argv=None):
 RESULT_SETTINGS = ("cases", "real_ct_cases", "seed", "detector", "shape", "step", "max_iters", "ct", "ct_labels")
 
 
-def run_record(a, out: Path, command: str, device) -> dict:
+def run_record(a, out: Path, command: str, device, processes: int = 1) -> dict:
     """The settings and invocations of the run in ``out``: a fresh record, or with ``--resume`` the
-    earlier one (settings checked) with this invocation appended."""
+    earlier one (settings checked) with this invocation appended (its ``processes``: one per GPU)."""
     settings = {k: getattr(a, k) for k in RESULT_SETTINGS}
     path = out / RUN_RECORD_NAME
     record = {"settings": settings, "invocations": []}
@@ -593,8 +610,24 @@ def run_record(a, out: Path, command: str, device) -> dict:
                 + ", ".join(f"{k} ({old!r} then, {new!r} now)" for k, (old, new) in differ.items()))
     record["invocations"].append({
         "command": command, "commit": git_state(a.commit), "machine": machine_description(device),
-        "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "seconds": None})
+        "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "seconds": None,
+        "processes": processes})
     return record
+
+
+def registration_rate(runs: dict) -> tuple[int, float, dict]:
+    """(DRR forward+backward renders, device-seconds of registration, {estimator: renders per second})
+    over the registration runs: a case's iterations are its renders; its wall time (the batched call's
+    wall time / its cases, on whichever device ran it) less its start's predict time."""
+    renders, seconds = {}, {}
+    for (source, pose_range, estimator, start), run in runs.items():
+        if estimator == "initializer":
+            continue
+        predict = runs[(source, pose_range, "initializer", start)].wall_s
+        renders[estimator] = renders.get(estimator, 0) + int(run.iterations.sum())
+        seconds[estimator] = seconds.get(estimator, 0.0) + float((run.wall_s - predict).sum())
+    rates = {e: renders[e] / seconds[e] for e in renders if seconds[e] > 0}
+    return sum(renders.values()), sum(seconds.values()), rates
 
 
 def save_record(record: dict, out: Path) -> None:
@@ -607,17 +640,26 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     argv_list = list(sys.argv[1:] if argv is None else argv)
     t_start = time.perf_counter()
-    device = torch.device(a.device)
+    # Under torchrun, one process per GPU: every process makes the same cases, registers its share of
+    # each run and sends it to rank 0, which alone reads earlier runs, decides and writes.
+    context = distributed.setup(a.device)
+    root = context.is_root
+    device = context.device
     geometry = warpdrr.Geometry.paper(step=a.step).with_detector(a.detector)
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    show = not a.no_progress
+    show = not a.no_progress and root
     notes: list[str] = []
-    command = "python -m bench.table1 " + shlex.join(argv_list)
-    record = run_record(a, out, command.strip(), device)
+    command = ("python -m bench.table1 " + shlex.join(argv_list)).strip()
+    if context.world_size > 1:
+        command = f"torchrun --nproc-per-node {context.world_size} -m bench.table1 {shlex.join(argv_list)}".strip()
     csv_path = out / CSV_NAME
-    earlier = read_csv(csv_path) if a.resume and csv_path.is_file() else {}
-    save_record(record, out)
+    record, earlier = None, {}
+    if root:
+        out.mkdir(parents=True, exist_ok=True)
+        record = run_record(a, out, command, device, context.world_size)
+        earlier = read_csv(csv_path) if a.resume and csv_path.is_file() else {}
+        save_record(record, out)
+    resumed_keys = distributed.broadcast(set(earlier), context)
 
     estimators = []
     for name in dict.fromkeys(a.estimators):
@@ -662,31 +704,38 @@ def main(argv=None) -> int:
         for start in a.starts:
             if start != "original" and (pose_range, start) not in models:
                 continue
-            init, init_s = predict_starts(cases, models.get((pose_range, start)), a.batch, device)
+            starts = predict_starts(cases, models.get((pose_range, start)), a.batch, device) if root else None
+            init, init_s = distributed.broadcast(starts, context)  # every rank registers from rank 0's starts
             runs[(source, pose_range, "initializer", start)] = Run(
                 source, pose_range, "initializer", start, init, init, _errors(init, cases), None,
                 ["theta0"] * len(cases), init_s)
             for estimator in estimators:
                 key = (source, pose_range, estimator, start)
-                if key in earlier:
-                    runs[key] = resumed_run(earlier[key], key, cases, init, csv_path)
+                if key in resumed_keys:
+                    if root:
+                        runs[key] = resumed_run(earlier[key], key, cases, init, csv_path)
                     bar.update(len(cases))
                     continue
                 if a.time_budget is not None:
                     guess = run_seconds.get(estimator, max(run_seconds.values(), default=0.0))
-                    if time.perf_counter() - t_start + guess > a.time_budget:
+                    late = distributed.broadcast(time.perf_counter() - t_start + guess > a.time_budget, context)
+                    if late:
                         pending.append(key)
                         bar.update(len(cases))
                         continue
                 bar.set_postfix_str(f"{source} {pose_range} {estimator} {LABELS[start]}")
                 t_run = time.perf_counter()
-                pose, iters, status, wall = register_cases(cases, estimator, init, a.batch, device, geometry,
-                                                           a.max_iters, bar)
+                gathered = register_cases(cases, estimator, init, a.batch, device, geometry, a.max_iters, bar, context)
                 run_seconds[estimator] = time.perf_counter() - t_run
-                runs[key] = Run(source, pose_range, estimator, start, init, pose, _errors(pose, cases), iters, status,
-                                wall + init_s)
-                write_csv(csv_path, runs, cases_by)
+                if root:
+                    pose, iters, status, wall = gathered
+                    runs[key] = Run(source, pose_range, estimator, start, init, pose, _errors(pose, cases), iters,
+                                    status, wall + init_s)
+                    write_csv(csv_path, runs, cases_by)
     bar.close()
+    if not root:
+        distributed.teardown(context)
+        return 0
     # Order runs: source, range, estimator (initializer first), start, for the CSV.
     order = {k: i for i, k in enumerate(["initializer", *estimators])}
     runs = dict(sorted(runs.items(), key=lambda kv: (sources.index(kv[0][0]), a.ranges.index(kv[0][1]),
@@ -711,19 +760,18 @@ def main(argv=None) -> int:
     record["invocations"][-1]["seconds"] = round(elapsed, 1)
     save_record(record, out)
     reg_runs = [r for k, r in runs.items() if k[2] != "initializer"]
-    renders = int(sum(int(r.iterations.sum()) for r in reg_runs))
-    reg_wall = float(sum(float((r.wall_s - runs[(r.source, r.pose_range, 'initializer', r.start)].wall_s).sum())
-                         for r in reg_runs))
+    renders, reg_wall, rates = registration_rate(runs)
     n_resumed = sum(1 for r in reg_runs if r.extra.get("resumed"))
     lr = DEFAULT_LEARNING_RATES["sgd"]
     invocations = record["invocations"]
     if len(invocations) == 1:
-        made_by = [f"- command: `{command.strip()}`", f"- git commit: {git_state(a.commit)}"]
+        made_by = [f"- command: `{command}`", f"- git commit: {git_state(a.commit)}"]
     else:
         made_by = [f"- made by {len(invocations)} invocations with the same settings, each continuing the last "
                    f"(`--resume`; {n_resumed} of {len(reg_runs)} registration runs came from earlier ones):"]
         made_by += [f"  - `{inv['command']}` at commit {inv['commit']}, {inv['started']}, "
                     + (f"{inv['seconds']:.0f} s" if inv.get("seconds") is not None else "stopped before it finished")
+                    + f" on {inv.get('processes', 1)} process(es)"
                     for inv in invocations]
     lines = [
         "# Table 1 reproduction: naive vs learned registration starts",
@@ -733,8 +781,11 @@ def main(argv=None) -> int:
         f"- machine: {machine_description(device)}; device `{device}`",
         f"- versions: {versions('numpy', 'scipy', 'matplotlib')}",
         f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}; this invocation {elapsed:.0f} s "
-        f"({renders:,} DRR forward+backward renders in {reg_wall:.0f} s of registration over all invocations"
-        + (f", {renders / reg_wall:,.0f} per second" if reg_wall > 0 else "") + ")",
+        f"on {context.world_size} process(es), one per device",
+        f"- registration rate: {renders:,} DRR forward+backward renders in {reg_wall:.0f} device-seconds of "
+        "registration over all invocations"
+        + (f", {renders / reg_wall:,.0f} per second per device (" if reg_wall > 0 else " (")
+        + ", ".join(f"{ESTIMATOR_LABELS.get(e, e)} {r:,.0f}" for e, r in rates.items()) + " per second)",
         f"- test cases: {a.cases} per range of the test phantoms `warpdrr.pelvis_phantom(s, shape={a.shape})`, "
         f"s = 20..24 in turn"
         + (f"; {a.real_ct_cases} per range of the real CT `{ct_path.name}` ("
@@ -805,6 +856,7 @@ def main(argv=None) -> int:
         if size >= 16e6:  # the GPU machine returns files under 16 MB only
             print(f"warning: {path.name} is {size / 1e6:.1f} MB, over 16 MB: rerun with fewer --cases", file=sys.stderr)
     print(f"total {elapsed:.0f} s" + (f"; {len(pending)} runs left for --resume" if pending else ""))
+    distributed.teardown(context)
     return 0
 
 

@@ -323,3 +323,31 @@ def test_read_it_follows_the_numbers(better):
     else:
         assert "reduces both rotation and translation RMSE does not hold (0 of 1)" in text
     assert "z-MAE above xy-MAE, holds (2 of 2)" in text
+
+
+def test_two_processes_under_torchrun_give_one_processs_table(tmp_path):
+    """bench.table1 launched by torchrun on two CPU processes (gloo): the cases are split, rank 0
+    gathers them and alone writes; every estimate equals a one-process run's."""
+    import os
+    import subprocess
+    import sys
+
+    small = ["--device", "cpu", "--cases", "6", "--real-ct-cases", "0", "--detector", "16", "--shape", "24",
+             "--max-iters", "12", "--starts", "original", "--ranges", "gao", "--no-progress", "--batch", "2"]
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1")
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                          "-m", "bench.table1", *small, "--out", str(tmp_path / "two")],
+                         cwd=root, env=env, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert table1.main([*small, "--out", str(tmp_path / "one")]) == 0
+
+    def rows(folder):
+        with gzip.open(folder / "table1_cases.csv.gz", "rt", newline="") as f:
+            return [{k: v for k, v in r.items() if k != "wall_ms"} for r in csv.DictReader(f)]
+
+    assert rows(tmp_path / "two") == rows(tmp_path / "one")
+    md = (tmp_path / "two" / "table1.md").read_text()
+    assert "- command: `torchrun --nproc-per-node 2 -m bench.table1 --device cpu" in md
+    assert "on 2 process(es), one per device" in md and "per second per device (Intensity " in md
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(p.name for p in (tmp_path / "one").iterdir())
