@@ -28,7 +28,7 @@ import torch
 
 from .geometry import Volume, check_pose, euler_to_matrix, matrix_to_axis_angle
 
-__all__ = ["pose_errors", "success", "summarize", "bone_points", "SUCCESS_THRESHOLD_MM"]
+__all__ = ["pose_errors", "success", "summarize", "bone_points", "bone_threshold", "SUCCESS_THRESHOLD_MM"]
 
 # The TMI paper's and the issue's success criterion: mean target registration error below 10 mm.
 SUCCESS_THRESHOLD_MM = 10.0
@@ -145,6 +145,22 @@ def summarize(errors: dict, threshold_mm: float = SUCCESS_THRESHOLD_MM) -> dict:
     return out
 
 
+def bone_threshold(volume: Volume) -> float:
+    """The attenuation (1/mm) above which a voxel counts as bone: half of the volume's 99.5th
+    percentile of non-zero values, which picks cortical and dense trabecular bone in a pelvis CT and
+    every voxel of a bone-segmented volume whose values are roughly uniform. ValueError for a volume
+    with no positive value."""
+    if not isinstance(volume, Volume):
+        raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
+    values = volume.values.detach().cpu()
+    nonzero = values[values > 0]
+    if nonzero.numel() == 0:
+        raise ValueError("the volume has no positive attenuation values: it holds no bone")
+    # quantile() has an input-size limit; a strided subsample estimates the percentile well.
+    sample = nonzero[:: max(1, nonzero.numel() // 1_000_000)]
+    return 0.5 * float(torch.quantile(sample.float(), 0.995))
+
+
 def bone_points(
     volume: Volume,
     threshold: float | None = None,
@@ -155,10 +171,8 @@ def bone_points(
 
     Args:
         volume: the CT (attenuation per mm).
-        threshold: attenuation (1/mm) above which a voxel counts as bone. Default: half of the
-            volume's 99.5th percentile of non-zero values, which picks cortical and dense trabecular
-            bone in a pelvis CT and every voxel of a bone-segmented volume whose values are roughly
-            uniform.
+        threshold: attenuation (1/mm) above which a voxel counts as bone; default
+            :func:`bone_threshold`.
         max_points: keep at most this many, drawn without replacement (seeded by ``generator``;
             a fixed seed 0 when none is given, so metrics are reproducible).
     """
@@ -167,13 +181,8 @@ def bone_points(
     if not isinstance(max_points, int) or max_points < 1:
         raise ValueError(f"max_points must be a positive integer, got {max_points!r}")
     values = volume.values.detach().cpu()
-    nonzero = values[values > 0]
-    if nonzero.numel() == 0:
-        raise ValueError("bone_points: the volume has no positive attenuation values")
     if threshold is None:
-        # quantile() has an input-size limit; a strided subsample estimates the percentile well.
-        sample = nonzero[:: max(1, nonzero.numel() // 1_000_000)]
-        threshold = 0.5 * float(torch.quantile(sample.float(), 0.995))
+        threshold = bone_threshold(volume)
     index = (values > threshold).nonzero()
     if index.shape[0] == 0:
         raise ValueError(f"bone_points: no voxel above threshold {threshold} /mm")
