@@ -285,22 +285,27 @@ class Initializer(nn.Module):
             info = {}
         info.update({"format": storage, "bytes": ckpt.stored_bytes(tensors)})
         self.metadata["storage"] = info
-        return ckpt.write_checkpoint(path, tensors, self.metadata)
+        # Overwrites as before: init-net train, which checks --out before it trains, owns that choice.
+        return ckpt.write_checkpoint(path, tensors, self.metadata, overwrite=True)
 
     @classmethod
     def load(cls, path, device="cpu") -> "Initializer":
         """Read a checkpoint written by :meth:`save` (no code executes: safetensors + JSON); weights
         are dequantised to float32 and the module is returned in eval mode on ``device``."""
         tensors, meta = ckpt.read_checkpoint(path)
-        try:
-            model = cls(
-                variant=meta["variant"],
-                geometry=Geometry.from_dict(meta["geometry"]),
-                pose_range=meta["pose_range"],
-                eight_bit=bool(meta["normalization"]["eight_bit"]),
-            )
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{path}: checkpoint metadata lacks a field the initializer needs: {exc}") from exc
+        # Every field that changes predictions is checked, and the ones that must agree do.
+        fields = ckpt.MetadataFields(meta, path)
+        variant = fields.get("variant", str, choices=sorted(VARIANTS))
+        pose_range = fields.get("pose_range", str, choices=sorted(POSE_RANGES))
+        fields.get("input_channels", int, choices=[channel_count(variant)])
+        rot, trans = POSE_RANGES[pose_range]
+        fields.get("pose_range_half_widths", dict, choices=[{"rotation_deg": rot, "translation_mm": trans}])
+        model = cls(
+            variant=variant,
+            geometry=fields.geometry("geometry"),
+            pose_range=pose_range,
+            eight_bit=fields.get("normalization.eight_bit", bool),
+        )
         state = ckpt.dequantize_state(tensors)
         try:
             model.load_state_dict(state, strict=True)

@@ -18,14 +18,31 @@ Weight storage formats (``metadata["storage"]["format"]``):
   exact up to float rounding.
 
 Loading dequantises everything to float32.
+
+What loading checks (:func:`read_checkpoint`), so that a corrupt or edited file never loads silently:
+
+* Integrity. :func:`write_checkpoint` stores a SHA-256 of the metadata and tensors in the header
+  (key ``"init_net_sha256"``) and writes a ``.json`` copy of the metadata beside the file holding the
+  file's own SHA-256 (key ``"sha256"``). A shipped checkpoint (one inside the installed package)
+  must match the SHA-256 in its ``.json``: a mismatch, or a missing ``.json``, is an error. For a
+  user's file either mismatch is a warning (the file changed after it was written) and a missing
+  ``.json`` is fine.
+* Values. Every tensor is finite (NaN or infinite weights, scales or statistics are an error), the
+  storage format is a known one and matches the tensors, and the loaders check their own fields
+  through :class:`MetadataFields` (types, known values, geometry positive, fields that must agree).
+
+Writing goes through :mod:`warpdrr.outputs`: checked first, atomic, mode 0644, never into the
+installed package, never over an existing file unless asked.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import subprocess
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -33,10 +50,17 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from .outputs import atomic_write, atomic_write_text, check_output, package_folders
+
 __all__ = [
     "STORAGE_FORMATS",
     "METADATA_KEY",
+    "DIGEST_KEY",
     "FORMAT_TAG",
+    "MetadataFields",
+    "sidecar_path",
+    "sha256_file",
+    "is_shipped",
     "quantize_state",
     "dequantize_state",
     "write_checkpoint",
@@ -50,6 +74,7 @@ __all__ = [
 
 STORAGE_FORMATS = ("int8", "fp16", "fp32")
 METADATA_KEY = "init_net"
+DIGEST_KEY = "init_net_sha256"
 FORMAT_TAG = "init_net-checkpoint/1"
 _INT8 = ":int8"
 _SCALE = ":scale"
@@ -118,19 +143,128 @@ def stored_bytes(tensors: dict[str, torch.Tensor]) -> int:
     return sum(t.numel() * t.element_size() for t in tensors.values())
 
 
-def write_checkpoint(path, tensors: dict[str, torch.Tensor], metadata: dict) -> Path:
-    """Write ``tensors`` and ``metadata`` (JSON in the safetensors header, key ``"init_net"``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    header = {METADATA_KEY: json.dumps(metadata, sort_keys=True)}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=header)
-    tmp.replace(path)  # atomic: a crash mid-write never leaves a truncated checkpoint behind
-    return path
+def sidecar_path(path) -> Path:
+    """The ``.json`` copy of a checkpoint's metadata beside it (``x.safetensors`` -> ``x.json``)."""
+    return Path(path).with_suffix(".json")
+
+
+def sha256_file(path) -> str:
+    """SHA-256 of a file's bytes, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def is_shipped(path) -> bool:
+    """Whether ``path`` lies inside the installed warpdrr or init_net package (a shipped file)."""
+    resolved = Path(path).resolve()
+    return any(folder in resolved.parents for folder in package_folders())
+
+
+def _content_digest(metadata_json: str, tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the metadata string as stored and every tensor's name, dtype, shape and bytes."""
+    h = hashlib.sha256(metadata_json.encode("utf-8"))
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode("utf-8"))
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _check_finite(tensors: dict[str, torch.Tensor], where: str) -> None:
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).sum())
+            raise ValueError(f"{where}: tensor {name!r} holds {bad} NaN or infinite values")
+
+
+def write_checkpoint(path, tensors: dict[str, torch.Tensor], metadata: dict, *, overwrite: bool = False) -> Path:
+    """Write ``tensors`` and ``metadata`` to ``path`` (``.safetensors``) and the metadata's ``.json``
+    copy beside it (with the file's SHA-256); returns ``path``.
+
+    The metadata is JSON in the safetensors header (key ``"init_net"``) with a digest of metadata and
+    tensors (key ``"init_net_sha256"``). Both files go through :func:`warpdrr.outputs.check_output`
+    and :func:`~warpdrr.outputs.atomic_write`: ValueError, before anything is written, for a place
+    inside the installed package, a missing folder, or an existing file (unless ``overwrite``), and
+    for non-finite tensors (a diverged training run is not saved as a model).
+    """
+    path = check_output(path, suffixes=(".safetensors",), overwrite=overwrite, what="checkpoint")
+    sidecar = check_output(sidecar_path(path), suffixes=(".json",), overwrite=overwrite, what="checkpoint metadata")
+    if "sha256" in metadata:
+        raise ValueError("checkpoint metadata must not hold the key 'sha256' (the .json copy records the file's there)")
+    _check_finite(tensors, f"checkpoint {str(path)!r} not written")
+    tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    text = json.dumps(metadata, sort_keys=True)
+    header = {METADATA_KEY: text, DIGEST_KEY: _content_digest(text, tensors)}
+
+    def write(tmp: Path) -> None:
+        save_file(tensors, str(tmp), metadata=header)
+        # The .json lands first and the checkpoint last, so whoever finds the checkpoint finds both.
+        copy_ = {**metadata, "sha256": sha256_file(tmp)}
+        atomic_write_text(sidecar, json.dumps(copy_, indent=1, sort_keys=True) + "\n", overwrite=overwrite)
+
+    return atomic_write(path, write, overwrite=overwrite)
+
+
+def _integrity_problem(path: Path, shipped: bool, message: str) -> None:
+    if shipped:
+        raise ValueError(f"shipped checkpoint {path}: {message}; reinstall the package")
+    warnings.warn(f"checkpoint {path}: {message}", RuntimeWarning, stacklevel=4)
+
+
+def _verify_integrity(path: Path, header: dict, tensors: dict[str, torch.Tensor]) -> None:
+    """The SHA-256 checks of the module docstring."""
+    shipped = is_shipped(path)
+    sidecar = sidecar_path(path)
+    recorded = None
+    if sidecar.is_file():
+        try:
+            recorded = json.loads(sidecar.read_text(encoding="utf-8")).get("sha256")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as exc:
+            _integrity_problem(path, shipped, f"its metadata copy {sidecar.name} is unreadable ({exc})")
+            recorded = None
+        if recorded is not None and not (isinstance(recorded, str) and len(recorded) == 64):
+            _integrity_problem(path, shipped, f"{sidecar.name} holds no valid SHA-256 (got {recorded!r})")
+            recorded = None
+    if recorded is None and shipped:
+        raise ValueError(f"shipped checkpoint {path} has no SHA-256 recorded in {sidecar.name}; reinstall the package")
+    if recorded is not None:
+        actual = sha256_file(path)
+        if actual != recorded.lower():
+            _integrity_problem(
+                path, shipped,
+                f"SHA-256 {actual[:16]}... differs from the {recorded[:16]}... recorded in {sidecar.name} "
+                "(the file changed after it was written)",
+            )
+    digest = header.get(DIGEST_KEY)
+    if digest is not None and digest != _content_digest(header[METADATA_KEY], tensors):
+        _integrity_problem(path, shipped, "its metadata or tensors changed after it was written (header digest differs)")
+
+
+def _check_storage(path: Path, metadata: dict, tensors: dict[str, torch.Tensor]) -> None:
+    storage = metadata.get("storage")
+    fmt = storage.get("format") if isinstance(storage, dict) else None
+    if fmt not in STORAGE_FORMATS:
+        raise ValueError(f"{path}: metadata field 'storage.format' must be one of {STORAGE_FORMATS}, got {fmt!r}")
+    has_int8 = any(name.endswith(_INT8) for name in tensors)
+    has_fp16 = any(t.dtype == torch.float16 for t in tensors.values())
+    if has_int8 != (fmt == "int8") or (has_fp16 and fmt != "fp16"):
+        found = "int8" if has_int8 else "fp16" if has_fp16 else "fp32"
+        raise ValueError(f"{path}: metadata says {fmt!r} storage but the tensors are stored as {found}")
+    for name, t in tensors.items():
+        if name.endswith(_SCALE) and bool((t <= 0).any()):
+            raise ValueError(f"{path}: int8 scales {name!r} must be positive")
 
 
 def read_checkpoint(path) -> tuple[dict[str, torch.Tensor], dict]:
-    """(tensors, metadata) from an init_net checkpoint; FileNotFoundError / ValueError naming the file."""
+    """(tensors, metadata) from an init_net checkpoint after the checks of the module docstring.
+
+    Raises FileNotFoundError for a missing file and ValueError naming the file and the problem for
+    a corrupt, truncated, foreign, edited (shipped files) or non-finite one; warns (RuntimeWarning)
+    when a user's file no longer matches its recorded SHA-256.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no init_net checkpoint at {path}")
@@ -150,7 +284,71 @@ def read_checkpoint(path) -> tuple[dict[str, torch.Tensor], dict]:
         raise ValueError(f"{path}: the init_net metadata is not valid JSON: {exc}") from exc
     if not isinstance(metadata, dict) or metadata.get("format") != FORMAT_TAG:
         raise ValueError(f"{path}: unsupported checkpoint format {metadata.get('format') if isinstance(metadata, dict) else metadata!r}, expected {FORMAT_TAG!r}")
+    _verify_integrity(path, header, tensors)
+    _check_finite(tensors, str(path))
+    _check_storage(path, metadata, tensors)
     return tensors, metadata
+
+
+_MISSING = object()
+
+
+class MetadataFields:
+    """Checked reads of a checkpoint's metadata: each names the file and the field when it fails.
+
+    ``fields.get("normalization.eight_bit", bool)`` returns the value of a (dotted) field after
+    checking its type; ``int`` refuses booleans and ``float`` accepts integers and refuses
+    non-finite numbers; ``choices`` limits the values; ``optional`` lets a missing or null field
+    return None. All failures are ValueError.
+    """
+
+    _NAMES = {bool: "true or false", str: "a string", int: "an integer", float: "a finite number",
+              dict: "an object", list: "a list"}
+
+    def __init__(self, metadata: dict, path) -> None:
+        self.metadata = metadata
+        self.path = path
+
+    def fail(self, key: str, message: str):
+        raise ValueError(f"{self.path}: metadata field {key!r} {message}")
+
+    def get(self, key: str, kind, *, choices=None, optional: bool = False):
+        value = self.metadata
+        for part in key.split("."):
+            value = value.get(part, _MISSING) if isinstance(value, dict) else _MISSING
+        if value is _MISSING or value is None:
+            if optional:
+                return None
+            self.fail(key, "is missing" if value is _MISSING else "is null")
+        if kind is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        elif kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, kind)
+        if not ok:
+            self.fail(key, f"must be {self._NAMES.get(kind, kind.__name__)}, got {value!r} ({type(value).__name__})")
+        if choices is not None and value not in choices:
+            self.fail(key, f"must be one of {list(choices)}, got {value!r}")
+        return value
+
+    def positive(self, key: str, *, optional: bool = False):
+        value = self.get(key, float, optional=optional)
+        if value is not None and value <= 0:
+            self.fail(key, f"must be positive, got {value!r}")
+        return value
+
+    def geometry(self, key: str, *, optional: bool = False):
+        """A :class:`warpdrr.Geometry` from a ``Geometry.to_dict()`` field (positive sizes, sid < sdd)."""
+        from .geometry import Geometry
+
+        d = self.get(key, dict, optional=optional)
+        if d is None:
+            return None
+        try:
+            return Geometry.from_dict(d)
+        except (KeyError, TypeError, ValueError) as exc:
+            self.fail(key, f"is not a valid C-arm geometry: {exc}")
 
 
 def describe_checkpoint(path, history: bool = False) -> str:

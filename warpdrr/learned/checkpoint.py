@@ -3,23 +3,24 @@ the header, :mod:`warpdrr.checkpoint`), so loading runs no code and int8 / fp16 
 the same way. What marks a learned-similarity file is ``metadata["kind"] == KIND``; the metadata also
 holds the model config, the geometry it was trained for and how it was trained.
 
-Default files: ``warpdrr/learned/checkpoints/<method>.safetensors`` (with a ``.json`` copy of the
-metadata beside it), made by ``warpdrr-learn train --method <method>``.
+Shipped files: ``warpdrr/learned/checkpoints/<method>.safetensors`` with a ``.json`` copy of the
+metadata beside it that records the file's SHA-256 (checked on every load, see
+:mod:`warpdrr.checkpoint`). ``warpdrr-learn train --method <method>`` makes new ones in a folder of
+the user's; nothing writes into the package.
 """
 
 from __future__ import annotations
 
-import json
+import math
 from pathlib import Path
 
 import torch
 
 from .. import checkpoint as ckpt
+from ..geometry import POSE_RANGES
+from .models import MODELS, LearnedSimilarity, build_model
 
-from ..geometry import Geometry
-from .models import LearnedSimilarity, build_model
-
-__all__ = ["KIND", "CHECKPOINT_DIR", "default_checkpoint", "save_model", "load_model", "train_command"]
+__all__ = ["KIND", "CHECKPOINT_DIR", "default_checkpoint", "save_model", "load_model", "check_metadata", "train_command"]
 
 KIND = "warpdrr-learned-similarity/1"
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -31,15 +32,17 @@ def default_checkpoint(method: str) -> Path:
 
 
 def train_command(method: str) -> str:
-    """The command that makes the default checkpoint (quoted in error messages)."""
-    return f"warpdrr-learn train --method {method} --device cuda --time-budget 240 --out {CHECKPOINT_DIR}"
+    """The command that trains a checkpoint of ``method`` (quoted in error messages)."""
+    return f"warpdrr-learn train --method {method} --device cuda --time-budget 240"
 
 
-def save_model(model: LearnedSimilarity, path, metadata: dict, storage: str = "fp16") -> Path:
+def save_model(model: LearnedSimilarity, path, metadata: dict, storage: str = "fp16", *, overwrite: bool = False) -> Path:
     """Write ``model`` and ``metadata`` (which must hold ``projection_geometry``) to ``path``.
 
-    ``storage``: "fp32", "fp16" or "int8" (see :mod:`warpdrr.checkpoint`). A ``.json`` copy of the
-    metadata is written beside the file and the full metadata is left in ``model.metadata``. Returns the path.
+    ``storage``: "fp32", "fp16" or "int8" (see :mod:`warpdrr.checkpoint`). The file and its ``.json``
+    copy of the metadata (with the file's SHA-256) are written by
+    :func:`warpdrr.checkpoint.write_checkpoint`: atomically, never into the package, never over an
+    existing file unless ``overwrite``. The full metadata is left in ``model.metadata``. Returns the path.
     """
     if "projection_geometry" not in metadata:
         raise ValueError("metadata must hold 'projection_geometry' (Geometry.to_dict() of the projection)")
@@ -50,35 +53,63 @@ def save_model(model: LearnedSimilarity, path, metadata: dict, storage: str = "f
         format=ckpt.FORMAT_TAG, kind=KIND, method=model.method, model_config=model.config,
         storage={**dict(meta.get("storage") or {}), "format": storage, "bytes": ckpt.stored_bytes(tensors)},
     )
-    path = ckpt.write_checkpoint(path, tensors, meta)
+    path = ckpt.write_checkpoint(path, tensors, meta, overwrite=overwrite)
     model.metadata = meta
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     return path
+
+
+def check_metadata(meta: dict, path) -> None:
+    """Validate a learned-similarity checkpoint's metadata (ValueError naming the file and field).
+
+    Checks the method and model config, that ``projection_geometry`` (and ``target_geometry`` when
+    present) are valid C-arms showing the same field of view from the same source, that a TMI
+    scorer reads images of the projection's size, that the gradient scales the registration derives
+    its step sizes from are positive, and that the pose ranges are known names.
+    """
+    fields = ckpt.MetadataFields(meta, path)
+    method = fields.get("method", str, choices=sorted(MODELS))
+    config = fields.get("model_config", dict)
+    proj = fields.geometry("projection_geometry")
+    target = fields.geometry("target_geometry", optional=True)
+    if target is not None:
+        seen = target.with_detector(proj.height, proj.width)
+        differ = [k for k in ("sdd", "sid", "pixel_size") if not math.isclose(getattr(seen, k), getattr(proj, k), rel_tol=1e-6)]
+        if differ:
+            fields.fail(
+                "projection_geometry",
+                f"({proj.height} x {proj.width} px of {proj.pixel_size} mm) does not show the field of view of "
+                f"target_geometry ({target.height} x {target.width} px of {target.pixel_size} mm): {', '.join(differ)} differ",
+            )
+    if method == "tmi" and "image_size" in config and list(config["image_size"]) != [proj.height, proj.width]:
+        fields.fail("model_config.image_size", f"is {config['image_size']} but the projection is {proj.height} x {proj.width}")
+    fields.positive("gradient_scale.rot_per_rad", optional=True)
+    fields.positive("gradient_scale.trans_per_mm", optional=True)
+    for key in ("pose_range", "offset_range"):
+        fields.get(key, str, choices=sorted(POSE_RANGES), optional=True)
 
 
 def load_model(path, device="cpu", method: str | None = None) -> tuple[LearnedSimilarity, dict]:
     """(model in eval mode on ``device`` with weights dequantised to float32, metadata).
 
     Raises FileNotFoundError (with the command that makes it) for a missing file and ValueError for a
-    file that is corrupt, not a learned-similarity checkpoint, or (with ``method``) of another method.
+    file that is corrupt, edited (a shipped one), not a learned-similarity checkpoint, of another
+    method (with ``method``), or whose metadata fails :func:`check_metadata` or whose tensors are not
+    finite (:func:`warpdrr.checkpoint.read_checkpoint`).
     """
     path = Path(path)
     if not path.is_file():
         name = method or "<method>"
         raise FileNotFoundError(
             f"no learned-similarity checkpoint at {path}; make one with\n  {train_command(name)}\n"
-            "or pass checkpoint=<path> to warpdrr.register"
+            "and pass checkpoint=<the .safetensors it writes> to warpdrr.register"
         )
     tensors, meta = ckpt.read_checkpoint(path)
     if meta.get("kind") != KIND:
         raise ValueError(f"{path} is an init_net checkpoint of kind {meta.get('kind', 'initializer')!r}, not {KIND!r}")
     if method is not None and meta.get("method") != method:
         raise ValueError(f"{path} holds a {meta.get('method')!r} similarity, not {method!r}")
-    try:
-        model = build_model(meta["method"], meta["model_config"])
-        Geometry.from_dict(meta["projection_geometry"])
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: checkpoint metadata lacks a field the model needs: {exc}") from exc
+    check_metadata(meta, path)
+    model = build_model(meta["method"], meta["model_config"])
     try:
         model.load_state_dict(ckpt.dequantize_state(tensors), strict=True)
     except RuntimeError as exc:
