@@ -1,57 +1,252 @@
 """Registration traces for the rerun viewer (rerun-sdk 0.41): ``warpdrr.register(..., trace="run.rrd")``.
 
+``trace`` is a ``.rrd`` path, an open ``rr.RecordingStream`` (the caller's: logged into, never closed)
+or a :class:`TraceOptions` (target, image interval, which cases, a tab name per case). Open a trace
+with ``rerun run.rrd``.
+
+Files. The target path is checked when the options are made, before any work: it must end in
+``.rrd``, lie in an existing writable folder outside the installed package, and not exist unless
+``overwrite``. The recording is written to ``<stem>.incomplete.rrd`` beside the target, which is
+locked (``flock``) while written: a second registration tracing to the same target gets a ValueError
+at once instead of both writing one file. :meth:`RegistrationTracer.close` renames it into place; a
+trace that was interrupted (an exception, Ctrl-C, a killed process) or stopped after a logging error
+keeps the ``.incomplete.rrd`` name, and rerun still opens it. The next trace to that target warns
+and replaces such a leftover.
+
 Everything goes to a dedicated ``rr.RecordingStream`` (never rerun's global or thread-local
-recording), so tracing is thread-safe and leaves the user's own recording alone. Open a trace with
-``rerun run.rrd``.
+recording), so tracing is thread-safe and leaves the user's own recording alone. Once the recording
+is set up, a failure while logging only warns and stops the trace; it never stops the registration.
 
 Entities (``c`` is the case index), on the sequence timeline ``"iteration"`` (each case's own count,
 summed over stages):
 
-* ``case/c/target`` (static), ``case/c/moving``: uint8 images, each min-max normalised for display.
-* ``case/c/difference``: moving minus target (both normalised), colour-mapped (blue < 0 < red) over
-  the fixed range [-1, 1], so colours compare across iterations.
+* ``case/c/target`` (static), ``world/case_c/carm/moving``: uint8 images on one intensity window per
+  case, shared by target and moving and fixed over the run (the range of the target and of the
+  first moving image together; later values outside it saturate), so equal grey means equal line
+  integral and brightness changes over iterations are real. The moving image lies under the C-arm's
+  pinhole, so the 3-D view shows it on the detector plane; the 2-D view shows the same entity.
+* ``case/c/difference``: (moving - target) / window width, colour-mapped (blue < 0 < red) over the
+  fixed range [-1, 1].
 * ``case/c/loss``: the stage's loss; ``case/c/pose/{rx,ry,rz,tx,ty,tz}``: the pose (deg, mm).
 * ``case/c/error/{rotation_deg,translation_mm,mtre_mm}`` when a ground truth is given: geodesic
   rotation error, translation distance and mTRE over the bone points.
-* ``world/volume`` (Boxes3D, the voxel grid's box), ``world/bone`` (Points3D, bone voxels): static,
-  in the volume frame (mm). ``world/case_c/carm``: Transform3D (camera -> volume frame, the source at
-  the camera's origin) and a Pinhole with the detector's intrinsics (camera_xyz RDF = +x columns,
-  +y rows, +z beam, the convention of :mod:`warpdrr.geometry`); ``world/case_c/truth`` likewise
-  at the true pose when given.
-* ``case/c/stage``: a text entry each time the case enters a stage.
+* ``world/volume`` (Boxes3D, the voxel grid's box), ``world/bone`` (Mesh3D, the bone surface of
+  :func:`warpdrr.mesh.bone_mesh`): static, in the volume frame (mm). ``world/case_c/carm``:
+  Transform3D (camera -> volume frame, the source at the camera's origin) per logged image and a
+  static Pinhole with the detector's intrinsics (camera_xyz RDF = +x columns, +y rows, +z beam, the
+  convention of :mod:`warpdrr.geometry`; image plane at sdd, the detector); ``world/case_c/truth``
+  likewise at the true pose when given.
+* ``case/c/stage``: a text entry when the case starts (its name), enters a stage, and ends.
 
-The default blueprint has one tab per traced case: the three images, the loss / pose / error plots
-and the 3-D view.
+The default blueprint has one tab per traced case, named by :attr:`TraceOptions.names` (e.g. the
+start: "zero", "Proposed,1") or "case c": the three images, the loss / pose / error plots and the
+3-D view. :func:`read_entities` and :func:`read_tab_names` read a recording back.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
+import os
 import uuid
 import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .geometry import Geometry, Volume, euler_to_matrix
+from .outputs import FILE_MODE, check_output
 
-__all__ = ["RegistrationTracer", "recording_blueprint", "read_entities"]
+__all__ = [
+    "TraceOptions",
+    "RegistrationTracer",
+    "recording_blueprint",
+    "incomplete_path",
+    "read_entities",
+    "read_tab_names",
+    "DEFAULT_CASES",
+]
 
 _POSE_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
+DEFAULT_CASES = 8  # cases traced when none are named: images of more are rarely looked at
+_INCOMPLETE = ".incomplete.rrd"
 
 
-def _normalise_u8(image: np.ndarray) -> np.ndarray:
-    lo, hi = float(image.min()), float(image.max())
+def incomplete_path(target) -> Path:
+    """Where the trace to ``target`` is written until it is complete: ``run.rrd`` -> ``run.incomplete.rrd``."""
+    target = Path(target)
+    return target.with_name(target.name[: -len(".rrd")] + _INCOMPLETE)
+
+
+def _is_stream(obj) -> bool:
+    try:
+        import rerun as rr
+    except ImportError:  # rerun not installed: nothing can be a stream
+        return False
+    return isinstance(obj, rr.RecordingStream)
+
+
+@dataclass(frozen=True)
+class TraceOptions:
+    """What to trace and where.
+
+    Args:
+        target: a ``.rrd`` path (checked here, see the module docstring) or an open
+            ``rerun.RecordingStream`` (logged into; its owner closes it).
+        every: log the images and the C-arm every this many iterations (scalars every iteration).
+        cases: case indices to trace (default: the first :data:`DEFAULT_CASES`, or as many as
+            ``names``).
+        names: one tab name per traced case, in the order of ``cases`` (e.g. the start each case
+            registers from: "zero", "Proposed,1"); default "case c".
+        overwrite: replace an existing file at ``target`` (default: an existing file is an error).
+    """
+
+    target: object
+    every: int = 1
+    cases: Sequence[int] | None = None
+    names: Sequence[str] | None = None
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.every, int) or isinstance(self.every, bool) or self.every < 1:
+            raise ValueError(f"trace every must be a positive integer, got {self.every!r}")
+        if not isinstance(self.overwrite, bool):
+            raise TypeError(f"trace overwrite must be True or False, got {self.overwrite!r}")
+        if self.cases is not None:
+            cases = _sequence(self.cases, "cases")
+            if any(not isinstance(c, (int, np.integer)) or isinstance(c, bool) or c < 0 for c in cases):
+                raise ValueError(f"trace cases must be non-negative case indices, got {list(cases)}")
+            if len(set(cases)) != len(cases):
+                raise ValueError(f"trace cases must not repeat, got {list(cases)}")
+            object.__setattr__(self, "cases", tuple(int(c) for c in cases))
+        if self.names is not None:
+            names = _sequence(self.names, "names")
+            if any(not isinstance(n, str) or not n.strip() for n in names):
+                raise ValueError(f"trace names must be non-empty strings, got {list(names)}")
+            if len(set(names)) != len(names):
+                raise ValueError(f"trace names must differ (one tab each), got {list(names)}")
+            if self.cases is not None and len(names) != len(self.cases):
+                raise ValueError(f"{len(names)} trace names for {len(self.cases)} traced cases: give one name per case")
+            object.__setattr__(self, "names", tuple(names))
+        if isinstance(self.target, (str, os.PathLike)):
+            path = check_output(self.target, suffixes=(".rrd",), overwrite=self.overwrite, what="trace")
+            object.__setattr__(self, "target", path)
+        elif not _is_stream(self.target):
+            raise TypeError(
+                f"trace target must be a .rrd path or a rerun.RecordingStream, got {type(self.target).__name__}"
+            )
+
+    @classmethod
+    def of(cls, trace) -> "TraceOptions | None":
+        """``trace`` as TraceOptions: None stays None, a path or stream gets the defaults."""
+        if trace is None or isinstance(trace, TraceOptions):
+            return trace
+        return cls(trace)
+
+    @property
+    def path(self) -> Path | None:
+        """The file target, or None for a stream."""
+        return self.target if isinstance(self.target, Path) else None
+
+    def traced_cases(self, batch: int) -> list[int]:
+        """The case indices traced in a batch of ``batch`` (ValueError for indices outside it)."""
+        if self.cases is not None:
+            cases = list(self.cases)
+        elif self.names is not None:
+            cases = list(range(len(self.names)))
+        else:
+            cases = list(range(min(batch, DEFAULT_CASES)))
+        bad = [c for c in cases if c >= batch]
+        if bad:
+            raise ValueError(f"trace cases {bad} are outside the batch of {batch} cases")
+        return cases
+
+    def tab_names(self, cases: list[int]) -> list[str]:
+        return list(self.names) if self.names is not None else [f"case {c}" for c in cases]
+
+
+def _sequence(value, what: str) -> tuple:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence | np.ndarray | torch.Tensor | range):
+        raise TypeError(f"trace {what} must be a list, got {type(value).__name__}")
+    return tuple(value.tolist() if isinstance(value, (np.ndarray, torch.Tensor)) else value)
+
+
+class _LockedFile:
+    """The ``.incomplete.rrd`` file of a trace, held under an exclusive flock while it is written."""
+
+    def __init__(self, target: Path, overwrite: bool) -> None:
+        self.target = target
+        self.overwrite = overwrite
+        self.partial = incomplete_path(target)
+        for _ in range(3):
+            handle = open(self.partial, "ab")  # never truncates before the lock is ours
+            try:
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                handle.close()
+                if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                    raise ValueError(
+                        f"trace {str(target)!r} is being written by another registration "
+                        f"({self.partial.name} is locked); choose another trace file"
+                    ) from None
+                raise
+            # The previous holder may have renamed the file into place between our open and lock.
+            try:
+                same = os.stat(self.partial).st_ino == os.fstat(handle.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            handle.close()
+        else:
+            raise ValueError(f"trace {str(target)!r}: could not lock {self.partial.name} (it keeps being replaced)")
+        self.handle = handle
+        if target.exists() and not overwrite:
+            self.release(remove=os.fstat(handle.fileno()).st_size == 0)
+            raise ValueError(f"trace {str(target)!r} already exists (it appeared after it was checked)")
+        if os.fstat(handle.fileno()).st_size:
+            warnings.warn(
+                f"replacing {self.partial}, an incomplete trace left by an interrupted registration",
+                RuntimeWarning, stacklevel=5,
+            )
+        handle.truncate(0)
+        os.fchmod(handle.fileno(), FILE_MODE)
+
+    def finish(self) -> Path:
+        """Move the complete file into place (never over a file that appeared, unless overwrite)."""
+        if self.overwrite:
+            os.replace(self.partial, self.target)
+        else:
+            try:
+                os.link(self.partial, self.target)
+            except FileExistsError:
+                raise ValueError(f"trace {str(self.target)!r} appeared while it was being written") from None
+            self.partial.unlink()
+        self.release()
+        return self.target
+
+    def release(self, remove: bool = False) -> None:
+        if remove:
+            self.partial.unlink(missing_ok=True)
+        if self.handle is not None:
+            self.handle.close()  # closing the descriptor drops the lock
+            self.handle = None
+
+
+def _window(*images: torch.Tensor) -> tuple[float, float]:
+    lo = min(float(im.min()) for im in images)
+    hi = max(float(im.max()) for im in images)
+    return lo, hi
+
+
+def _to_u8(image: torch.Tensor, window: tuple[float, float]) -> np.ndarray:
+    """(H, W) values -> uint8 over ``window`` (values outside saturate; a flat window gives 0)."""
+    lo, hi = window
     scale = 255.0 / (hi - lo) if hi > lo else 0.0
-    return ((image - lo) * scale).astype(np.uint8)
-
-
-def _normalise01(image: torch.Tensor) -> torch.Tensor:
-    """Per-case min-max normalisation of (b, H, W) images to [0, 1] (constant images -> 0)."""
-    flat = image.reshape(image.shape[0], -1)
-    lo, hi = flat.min(-1).values, flat.max(-1).values
-    span = torch.where(hi > lo, hi - lo, torch.ones_like(hi))
-    return (image - lo[:, None, None]) / span[:, None, None]
+    return np.clip(np.rint((image.double().cpu().numpy() - lo) * scale), 0, 255).astype(np.uint8)
 
 
 _COLORMAP = None
@@ -68,12 +263,14 @@ def _colormap(diff: np.ndarray) -> np.ndarray:
     return _COLORMAP[index]
 
 
-def recording_blueprint(cases: list[int], with_truth: bool = False):
-    """The default layout: a tab per case with images, time series and the 3-D C-arm view."""
+def recording_blueprint(cases: list[int], with_truth: bool = False, names: list[str] | None = None):
+    """The default layout: a tab per case (named ``names[i]``, default "case c") with the target,
+    moving and difference images, time series and the 3-D C-arm view."""
     import rerun.blueprint as rrb
 
+    names = [f"case {c}" for c in cases] if names is None else list(names)
     tabs = []
-    for c in cases:
+    for c, name in zip(cases, names):
         plots = [
             rrb.TimeSeriesView(origin=f"case/{c}/loss", name="loss"),
             rrb.TimeSeriesView(origin=f"case/{c}/pose", name="pose (deg, mm)"),
@@ -82,7 +279,7 @@ def recording_blueprint(cases: list[int], with_truth: bool = False):
             plots.append(rrb.TimeSeriesView(origin=f"case/{c}/error", name="error (deg, mm)"))
         images = rrb.Vertical(
             rrb.Spatial2DView(origin=f"case/{c}/target", name="target"),
-            rrb.Spatial2DView(origin=f"case/{c}/moving", name="moving"),
+            rrb.Spatial2DView(origin=f"world/case_{c}/carm/moving", name="moving"),
             rrb.Spatial2DView(origin=f"case/{c}/difference", name="moving - target"),
         )
         world = rrb.Spatial3DView(
@@ -90,56 +287,78 @@ def recording_blueprint(cases: list[int], with_truth: bool = False):
             name="C-arm",
             contents=["world/volume", "world/bone", f"world/case_{c}/**"],
         )
-        tabs.append(rrb.Horizontal(images, rrb.Vertical(*plots), world, name=f"case {c}", column_shares=[1, 1, 2]))
+        tabs.append(rrb.Horizontal(images, rrb.Vertical(*plots), world, name=name, column_shares=[1, 1, 2]))
     return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
 
 
 class RegistrationTracer:
-    """Streams one registration to rerun. Use :meth:`open`; every method swallows and warns on errors
-    (after the first failure the tracer goes quiet), so a broken trace never stops a registration."""
+    """Streams one registration to rerun. Use :meth:`open`, then :meth:`close` when the registration
+    ends or :meth:`abort` when it is interrupted. Logging methods swallow and warn on errors (after the
+    first failure the tracer goes quiet), so a broken trace never stops a registration."""
 
-    def __init__(self, rec, path, volume, geometry, target, truth, cases, every, stage_names, method):
+    def __init__(self, rec, file, volume, geometry, target, truth, cases, names, every, stage_names):
         self.rec = rec
-        self.path = path
+        self.file = file
         self.geometry = geometry
-        self.cases = sorted(set(cases))
+        self.cases = list(cases)
+        self.names = list(names)
         self._case_set = set(self.cases)
         self.every = every
         self.truth = truth
         self.stage_names = stage_names
         self.failed = False
-        self._target01 = _normalise01(target.detach().float()).cpu() if self.cases else None
+        self._target = {c: target[c].detach().float().cpu() for c in self.cases}
+        self._window: dict[int, tuple[float, float]] = {}
         self._points = None
         if truth is not None:
             from .metrics import bone_points
 
             self._points = bone_points(volume, max_points=2048).to(truth.device)
-        self._guard(self._log_static, volume, target, method)
+        self._guard(self._log_static, volume)
 
     @classmethod
-    def open(cls, trace, *, volume: Volume, geometry: Geometry, target, truth, cases, every, stage_names, method):
-        """A tracer writing to ``trace`` (a path -> .rrd file, or an open ``rr.RecordingStream``), or
-        None with a warning when the recording cannot be set up."""
+    def open(cls, trace, *, volume: Volume, geometry: Geometry, target, truth=None, cases=None, every=None,
+             stage_names=(), method=""):
+        """A tracer for ``trace`` (a ``.rrd`` path, a ``rerun.RecordingStream`` or :class:`TraceOptions`).
+
+        ``cases`` / ``every`` apply to a plain path or stream (``register``'s ``trace_cases`` /
+        ``trace_every``); a TraceOptions carries its own. Raises ValueError / TypeError for bad
+        options, a bad target path, and a target another registration is writing (checked before
+        anything is written). Returns None with a warning when rerun itself cannot set the recording
+        up (a trace never stops a registration once the options are right).
+        """
+        if isinstance(trace, TraceOptions):
+            options = trace
+        else:
+            options = TraceOptions(trace, every=1 if every is None else every,
+                                   cases=None if cases is None else list(cases))
+        batch = target.shape[0]
+        traced = options.traced_cases(batch)
+        names = options.tab_names(traced)
+        if len(names) != len(traced):
+            raise ValueError(f"{len(names)} trace names for {len(traced)} traced cases: give one name per case")
+        blueprint_args = (traced, truth is not None, names)
+        file = None
+        if options.path is not None:
+            file = _LockedFile(options.path, options.overwrite)
         try:
             import rerun as rr
 
-            if isinstance(trace, rr.RecordingStream):
-                rec, path = trace, None
-                rec.send_blueprint(recording_blueprint(cases, truth is not None), make_active=False, make_default=True)
-            elif isinstance(trace, (str, Path)):
-                path = Path(trace)
-                if path.suffix != ".rrd":
-                    raise ValueError(f"trace file must end in .rrd, got {str(path)!r}")
-                if not path.parent.exists():
-                    raise FileNotFoundError(f"trace folder {str(path.parent)!r} does not exist")
-                rec = rr.RecordingStream("warpdrr", recording_id=str(uuid.uuid4()))
-                rec.save(str(path), default_blueprint=recording_blueprint(cases, truth is not None))
+            if file is None:
+                rec = options.target
+                rec.send_blueprint(recording_blueprint(*blueprint_args), make_active=False, make_default=True)
             else:
-                raise TypeError(f"trace must be a .rrd path or a rerun.RecordingStream, got {type(trace).__name__}")
-            return cls(rec, path, volume, geometry, target, truth, cases, every, stage_names, method)
+                rec = rr.RecordingStream("warpdrr", recording_id=str(uuid.uuid4()))
+                rec.save(str(file.partial), default_blueprint=recording_blueprint(*blueprint_args))
+            tracer = cls(rec, file, volume, geometry, target, truth, traced, names, options.every, list(stage_names))
         except Exception as exc:  # noqa: BLE001 - a trace must never break a registration
+            if file is not None:
+                file.release(remove=True)
             warnings.warn(f"registration trace disabled: {exc}", RuntimeWarning, stacklevel=3)
             return None
+        for c, name in zip(traced, names):
+            tracer._guard(tracer._text, c, 0, f"{name}: {method} registration" if method else name)
+        return tracer
 
     def _guard(self, fn, *args):
         if self.failed:
@@ -150,53 +369,81 @@ class RegistrationTracer:
             self.failed = True
             warnings.warn(f"registration trace stopped after an error: {exc}", RuntimeWarning, stacklevel=4)
 
-    # --- static content -------------------------------------------------------------------------
-    def _log_static(self, volume: Volume, target: torch.Tensor, method: str) -> None:
+    def _text(self, case: int, iteration: int, text: str) -> None:
         import rerun as rr
-        from .metrics import bone_points
+
+        self.rec.set_time("iteration", sequence=iteration)
+        self.rec.log(f"case/{case}/stage", rr.TextLog(text))
+
+    # --- static content -------------------------------------------------------------------------
+    def _log_static(self, volume: Volume) -> None:
+        import rerun as rr
+
+        from .mesh import bone_mesh, vertex_normals
 
         rec = self.rec
         rec.log("world", rr.ViewCoordinates.RDF, static=True)
         half = [e / 2 for e in volume.extent[::-1]]  # extent is in axis order (z, y, x)
         rec.log("world/volume", rr.Boxes3D(half_sizes=[half], colors=[[200, 200, 200]]), static=True)
         try:
-            pts = bone_points(volume, max_points=20000).numpy()
-            rec.log("world/bone", rr.Points3D(pts, radii=0.8, colors=[[230, 220, 190]]), static=True)
-        except ValueError:
-            pass  # an empty volume has no bone to show; the box is still there
+            vertices, triangles = bone_mesh(volume)
+        except ValueError:  # an empty volume has no bone to show; the box is still there
+            vertices = np.zeros((0, 3), np.float32)
+        if len(vertices):
+            rec.log(
+                "world/bone",
+                rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
+                          vertex_normals=vertex_normals(vertices, triangles), albedo_factor=[230, 220, 190]),
+                static=True,
+            )
         for c in self.cases:
-            rec.log(f"case/{c}/target", rr.Image(_normalise_u8(target[c].detach().float().cpu().numpy())), static=True)
             for name in _POSE_NAMES:
                 rec.log(f"case/{c}/pose/{name}", rr.SeriesLines(names=name), static=True)
+            rec.log(f"world/case_{c}/carm", self._pinhole(), static=True)
             if self.truth is not None:
-                self._log_camera(f"world/case_{c}/truth", self.truth[c : c + 1], static=True, color=[60, 200, 60])
+                entity = f"world/case_{c}/truth"
+                rec.log(entity, self._pinhole(color=[60, 200, 60]), static=True)
+                rec.log(entity, self._transform(self.truth[c : c + 1]), static=True)
 
-    def _log_camera(self, entity: str, pose: torch.Tensor, static: bool = False, color=None) -> None:
-        """Transform3D (camera -> volume frame) + Pinhole for a (1, 6) pose."""
+    def _pinhole(self, color=None):
+        """The detector as a pinhole: focal lengths sdd / pitch (pixels), principal point where the
+        perpendicular from the source meets the detector, image plane at sdd (the detector)."""
         import rerun as rr
 
         g = self.geometry
+        pitch_x = g.pixel_size
+        pitch_y = getattr(g, "pixel_size_y", None) or g.pixel_size  # row pitch: Geometry (issue 23.2)
+        x0, y0 = getattr(g, "x0", 0.0), getattr(g, "y0", 0.0)  # detector centre offset, mm
+        # Pixel j's centre is at x = x0 + (j - (W-1)/2) * pitch_x, i.e. at image coordinate j + 0.5.
+        principal = [g.width / 2 - x0 / pitch_x, g.height / 2 - y0 / pitch_y]
+        return rr.Pinhole(
+            focal_length=[g.sdd / pitch_x, g.sdd / pitch_y], principal_point=principal, width=g.width,
+            height=g.height, camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=g.sdd, color=color,
+        )
+
+    def _transform(self, pose: torch.Tensor):
+        """Transform3D (camera -> volume frame) for a (1, 6) pose; the pinhole's origin is the source."""
+        import rerun as rr
+
         R = euler_to_matrix(pose[:, :3].double())[0].cpu().numpy()
         t = pose[0, 3:].double().cpu().numpy()
-        source_cam = np.array([0.0, 0.0, -g.sid])
-        # p_vol = R^T (p_cam - t); the pinhole's origin is the source.
-        self.rec.log(entity, rr.Transform3D(translation=R.T @ (source_cam - t), mat3x3=R.T), static=static)
-        pinhole = rr.Pinhole(
-            focal_length=g.sdd / g.pixel_size, width=g.width, height=g.height,
-            camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=g.sdd, color=color,
-        )
-        self.rec.log(entity, pinhole, static=static)
+        source_cam = np.array([0.0, 0.0, -self.geometry.sid])
+        # p_vol = R^T (p_cam - t)
+        return rr.Transform3D(translation=R.T @ (source_cam - t), mat3x3=R.T)
+
+    def _log_target(self, c: int, window: tuple[float, float]) -> None:
+        import rerun as rr
+
+        self._window[c] = window
+        self.rec.log(f"case/{c}/target", rr.Image(_to_u8(self._target[c], window)), static=True)
 
     # --- per iteration --------------------------------------------------------------------------
     def stage(self, index: int, name: str, offsets: list[int]) -> None:
         self._guard(self._stage, index, name, offsets)
 
     def _stage(self, index, name, offsets):
-        import rerun as rr
-
         for c in self.cases:
-            self.rec.set_time("iteration", sequence=offsets[c])
-            self.rec.log(f"case/{c}/stage", rr.TextLog(f"stage {index}: {name}"))
+            self._text(c, offsets[c], f"stage {index}: {name}")
 
     def log_iteration(self, cases: list[int], iterations: list[int], pose, loss, moving) -> None:
         if self.failed or not self._case_set.intersection(cases):
@@ -216,8 +463,9 @@ class RegistrationTracer:
             ids = torch.tensor([cases[r] for r in rows], device=self.truth.device)
             errors = pose_errors(pose[rows_t].to(self.truth.device), self.truth[ids], self._points)
         images = None
+        # Multi-channel moving stacks (learned similarities) have no single image to show.
         if any(iterations[r] % self.every == 0 for r in rows) and moving.ndim == 3:
-            images = _normalise01(moving[rows_t].float()).cpu()
+            images = moving[rows_t].detach().float().cpu()
         rec = self.rec
         for j, r in enumerate(rows):
             c, it = cases[r], iterations[r]
@@ -231,36 +479,70 @@ class RegistrationTracer:
                 rec.log(f"case/{c}/error/mtre_mm", rr.Scalars(float(errors["mtre"][j])))
             if images is not None and it % self.every == 0:
                 m = images[j]
-                rec.log(f"case/{c}/moving", rr.Image((m.numpy() * 255).astype(np.uint8)))
-                diff = (m - self._target01[c]).numpy()
+                if c not in self._window:
+                    self._log_target(c, _window(self._target[c], m))
+                lo, hi = self._window[c]
+                rec.log(f"world/case_{c}/carm", self._transform(pose[rows_t[j : j + 1]]))
+                rec.log(f"world/case_{c}/carm/moving", rr.Image(_to_u8(m, (lo, hi))))
+                diff = ((m - self._target[c]) / (hi - lo if hi > lo else 1.0)).numpy()
                 rec.log(f"case/{c}/difference", rr.Image(_colormap(diff)))
-                self._log_camera(f"world/case_{c}/carm", pose[rows_t[j : j + 1]])
 
     def final(self, pose, loss, offsets) -> None:
         self._guard(self._final, pose, loss, offsets)
 
     def _final(self, pose, loss, offsets):
-        import rerun as rr
-
         for c in self.cases:
+            if c not in self._window:  # no moving image was logged: the target on its own range
+                self._log_target(c, _window(self._target[c]))
             self.rec.set_time("iteration", sequence=offsets[c])
-            self._log_camera(f"world/case_{c}/carm", pose[c : c + 1])
-            self.rec.log(f"case/{c}/stage", rr.TextLog(f"final loss {float(loss[c]):.6f}"))
+            self.rec.log(f"world/case_{c}/carm", self._transform(pose[c : c + 1]))
+            self._text(c, offsets[c], f"final loss {float(loss[c]):.6f}")
 
-    def close(self) -> str | None:
-        """Flush; for a file trace, close it and return its path (None after a failure)."""
-        if self.path is None:
-            self._guard(self.rec.flush)
-            return None
+    # --- ending -----------------------------------------------------------------------------------
+    def _disconnect(self) -> bool:
         try:
             self.rec.flush()
-            self.rec.disconnect()
+            if self.file is not None:
+                self.rec.disconnect()
+            return True
         except Exception as exc:  # noqa: BLE001
-            warnings.warn(f"registration trace could not be finalised: {exc}", RuntimeWarning, stacklevel=2)
+            warnings.warn(f"registration trace could not be finalised: {exc}", RuntimeWarning, stacklevel=3)
+            return False
+
+    def close(self) -> str | None:
+        """End the trace of a registration that ran to the end. For a file trace, flush it, rename it
+        into place and return its path; a trace that stopped after an error keeps its
+        ``.incomplete.rrd`` name (with a warning) and gives None. A stream is flushed, never closed."""
+        if self.file is None:
+            self._guard(self.rec.flush)
             return None
-        if self.failed or not self.path.exists():
+        if self.file.handle is None:
+            return None  # already closed or aborted
+        ok = self._disconnect()
+        if self.failed or not ok:
+            self.file.release()
+            warnings.warn(f"registration trace is incomplete; kept as {self.file.partial}", RuntimeWarning, stacklevel=2)
             return None
-        return str(self.path)
+        try:
+            return str(self.file.finish())
+        except (OSError, ValueError) as exc:
+            self.file.release()
+            warnings.warn(f"registration trace kept as {self.file.partial}: {exc}", RuntimeWarning, stacklevel=2)
+            return None
+
+    def abort(self, reason: str = "interrupted") -> str | None:
+        """End the trace of a registration that did not finish: log ``reason``, flush, and (a file
+        trace) release the lock, keeping the ``.incomplete.rrd`` name; returns that path."""
+        for c in self.cases:
+            self._guard(self._text, c, 0, f"registration stopped: {reason}")
+        if self.file is None:
+            self._guard(self.rec.flush)
+            return None
+        if self.file.handle is None:
+            return None
+        self._disconnect()
+        self.file.release()
+        return str(self.file.partial)
 
 
 def read_entities(path) -> dict[str, int]:
@@ -271,3 +553,26 @@ def read_entities(path) -> dict[str, int]:
     for chunk in RrdReader(str(path)).stream():
         counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
     return counts
+
+
+def read_tab_names(path) -> list[str]:
+    """The names of the tabs of an .rrd recording's blueprint, in order (empty without tabs)."""
+    from rerun.blueprint.components import ContainerKind
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    containers: dict[str, dict] = {}  # container entity -> its latest ContainerBlueprint fields
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            if chunk.entity_path.startswith("/container/"):
+                batch = chunk.to_record_batch()
+                fields = containers.setdefault(chunk.entity_path, {})
+                for column in batch.schema.names:
+                    if column.startswith("ContainerBlueprint:"):
+                        fields[column.split(":", 1)[1]] = batch.column(column).to_pylist()[-1]
+    names = []
+    for fields in containers.values():
+        if fields.get("container_kind") == [int(ContainerKind.Tabs.value)]:
+            for child in fields.get("contents") or []:
+                names += (containers.get("/" + child.lstrip("/")) or {}).get("display_name") or [None]
+    return names
