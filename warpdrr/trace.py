@@ -32,10 +32,10 @@ summed over stages):
   rotation error, translation distance and mTRE over the bone points.
 * ``world/volume`` (Boxes3D, the voxel grid's box), ``world/bone`` (Mesh3D, the bone surface of
   :func:`warpdrr.mesh.bone_mesh`): static, in the volume frame (mm). ``world/case_c/carm``:
-  Transform3D (camera -> volume frame, the source at the camera's origin) per logged image and a
-  static Pinhole with the detector's intrinsics (camera_xyz RDF = +x columns, +y rows, +z beam, the
-  convention of :mod:`warpdrr.geometry`; image plane at sdd, the detector); ``world/case_c/truth``
-  likewise at the true pose when given.
+  Transform3D (camera -> volume frame, the source at the camera's origin) every ``every``
+  iterations and a static Pinhole with the detector's intrinsics (camera_xyz RDF = +x columns, +y
+  rows, +z beam, the convention of :mod:`warpdrr.geometry`; image plane at sdd, the detector);
+  ``world/case_c/truth`` likewise at the true pose when given.
 * ``case/c/stage``: a text entry when the case starts (its name), enters a stage, and ends.
 
 The default blueprint has one tab per traced case, named by :attr:`TraceOptions.names` (e.g. the
@@ -46,7 +46,6 @@ start: "zero", "Proposed,1") or "case c": the three images, the loss / pose / er
 from __future__ import annotations
 
 import errno
-import fcntl
 import os
 import uuid
 import warnings
@@ -59,6 +58,11 @@ import torch
 
 from .geometry import Geometry, Volume, euler_to_matrix
 from .outputs import FILE_MODE, check_output
+
+try:
+    import fcntl
+except ImportError:  # Windows: no flock; an existing .incomplete.rrd then blocks the target (see _LockedFile)
+    fcntl = None
 
 __all__ = [
     "TraceOptions",
@@ -181,6 +185,15 @@ class _LockedFile:
         self.target = target
         self.overwrite = overwrite
         self.partial = incomplete_path(target)
+        if fcntl is None:
+            try:
+                self.handle = open(self.partial, "xb")
+            except FileExistsError:
+                raise ValueError(
+                    f"trace {str(target)!r}: {self.partial.name} exists (another registration is writing it, or "
+                    "one was interrupted: remove it)"
+                ) from None
+            return
         for _ in range(3):
             handle = open(self.partial, "ab")  # never truncates before the lock is ours
             try:
@@ -236,7 +249,7 @@ class _LockedFile:
             self.handle = None
 
 
-def _window(*images: torch.Tensor) -> tuple[float, float]:
+def _shared_window(*images: torch.Tensor) -> tuple[float, float]:
     lo = min(float(im.min()) for im in images)
     hi = max(float(im.max()) for im in images)
     return lo, hi
@@ -309,6 +322,7 @@ class RegistrationTracer:
         self.failed = False
         self._target = {c: target[c].detach().float().cpu() for c in self.cases}
         self._window: dict[int, tuple[float, float]] = {}
+        self._last = {c: 0 for c in self.cases}  # last iteration logged per case (for abort's note)
         self._points = None
         if truth is not None:
             from .metrics import bone_points
@@ -469,6 +483,7 @@ class RegistrationTracer:
         rec = self.rec
         for j, r in enumerate(rows):
             c, it = cases[r], iterations[r]
+            self._last[c] = it
             rec.set_time("iteration", sequence=it)
             rec.log(f"case/{c}/loss", rr.Scalars(float(loss[r])))
             for name, value in zip(_POSE_NAMES, pose_rows[j].tolist()):
@@ -477,12 +492,13 @@ class RegistrationTracer:
                 rec.log(f"case/{c}/error/rotation_deg", rr.Scalars(float(errors["geodesic_deg"][j])))
                 rec.log(f"case/{c}/error/translation_mm", rr.Scalars(float(errors["geodesic_mm"][j])))
                 rec.log(f"case/{c}/error/mtre_mm", rr.Scalars(float(errors["mtre"][j])))
+            if it % self.every == 0:
+                rec.log(f"world/case_{c}/carm", self._transform(pose[rows_t[j : j + 1]]))
             if images is not None and it % self.every == 0:
                 m = images[j]
                 if c not in self._window:
-                    self._log_target(c, _window(self._target[c], m))
+                    self._log_target(c, _shared_window(self._target[c], m))
                 lo, hi = self._window[c]
-                rec.log(f"world/case_{c}/carm", self._transform(pose[rows_t[j : j + 1]]))
                 rec.log(f"world/case_{c}/carm/moving", rr.Image(_to_u8(m, (lo, hi))))
                 diff = ((m - self._target[c]) / (hi - lo if hi > lo else 1.0)).numpy()
                 rec.log(f"case/{c}/difference", rr.Image(_colormap(diff)))
@@ -493,7 +509,7 @@ class RegistrationTracer:
     def _final(self, pose, loss, offsets):
         for c in self.cases:
             if c not in self._window:  # no moving image was logged: the target on its own range
-                self._log_target(c, _window(self._target[c]))
+                self._log_target(c, _shared_window(self._target[c]))
             self.rec.set_time("iteration", sequence=offsets[c])
             self.rec.log(f"world/case_{c}/carm", self._transform(pose[c : c + 1]))
             self._text(c, offsets[c], f"final loss {float(loss[c]):.6f}")
@@ -534,7 +550,7 @@ class RegistrationTracer:
         """End the trace of a registration that did not finish: log ``reason``, flush, and (a file
         trace) release the lock, keeping the ``.incomplete.rrd`` name; returns that path."""
         for c in self.cases:
-            self._guard(self._text, c, 0, f"registration stopped: {reason}")
+            self._guard(self._text, c, self._last[c], f"registration stopped: {reason}")
         if self.file is None:
             self._guard(self.rec.flush)
             return None
