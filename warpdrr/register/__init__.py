@@ -15,6 +15,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..geometry import Geometry, Volume, check_pose, nonfinite_rows
+from ..trace import RegistrationTracer, TraceOptions
 from .credibility import credible as assess_credibility
 from .methods import (
     DEFAULT_LEARNING_RATES,
@@ -191,26 +192,6 @@ def _check_structure(volume: Volume, target: torch.Tensor, mask: torch.Tensor | 
         raise ValueError(f"target case(s) {constant} are constant images (no structure to register against)")
 
 
-def _trace_settings(trace, B: int):
-    """(where to trace, every, cases, names) from ``trace``: None, a path, a RecordingStream, or a
-    :class:`warpdrr.trace.TraceOptions` (any object with its ``target``, ``every``, ``cases`` and
-    ``names`` attributes)."""
-    if trace is None:
-        return None
-    if hasattr(trace, "target") and hasattr(trace, "every"):
-        target, every = trace.target, trace.every
-        cases, names = getattr(trace, "cases", None), getattr(trace, "names", None)
-    else:
-        target, every, cases, names = trace, 1, None, None
-    if not isinstance(every, int) or isinstance(every, bool) or every < 1:
-        raise ValueError(f"trace: every must be a positive integer, got {every!r}")
-    cases = list(range(min(B, 8))) if cases is None else [int(c) for c in cases]
-    bad = [c for c in cases if not 0 <= c < B]
-    if bad:
-        raise ValueError(f"trace: cases {bad} are outside the batch of {B} cases")
-    return target, every, cases, names
-
-
 _SCHEDULE_KEYS = {f.name for f in fields(Schedule)}
 
 
@@ -313,7 +294,9 @@ def register(
             raise ValueError(f"truth has {truth.shape[0]} rows but there are {B} target images")
         truth = truth.detach().to(device=device, dtype=init_pose.dtype)
     mask = _as_mask(mask, target)
-    traced = _trace_settings(trace, B)
+    trace = TraceOptions.of(trace)  # a bad trace target is an error before any work
+    if trace is not None:
+        trace.traced_cases(B)
     _check_structure(volume, target, mask)
 
     options = RegistrationOptions(
@@ -331,14 +314,10 @@ def register(
         points = bone_points(volume)
 
     tracer = None
-    if traced is not None:
-        from ..trace import RegistrationTracer
-
-        where, every, cases, names = traced
-        extra = {} if names is None else {"names": names}
+    if trace is not None:
         tracer = RegistrationTracer.open(
-            where, volume=volume, geometry=geometry, target=target, truth=truth, cases=cases, every=every,
-            stage_names=[st.name for st in stages], method=estimator.name, **extra,
+            trace, volume=volume, geometry=geometry, target=target, truth=truth,
+            stage_names=[st.name for st in stages], method=estimator.name,
         )
 
     param = Parameterisation(rotation, init_pose)
