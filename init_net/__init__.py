@@ -17,10 +17,16 @@ from warpdrr import POSE_RANGES
 
 from .encoding import VARIANTS, absolute_coordinates, channel_count, normalize_drr, positional_encoding
 from .model import Initializer
+from .patient import PatientConfig, ct_record, fit, fit_or_load, volume_fingerprint
 
 __all__ = [
     "Initializer",
     "pretrained",
+    "fit",
+    "fit_or_load",
+    "PatientConfig",
+    "ct_record",
+    "volume_fingerprint",
     "checkpoint_path",
     "VARIANTS",
     "channel_count",

@@ -13,6 +13,8 @@ The pose is ``theta = (rx, ry, rz, tx, ty, tz)`` of :mod:`warpdrr.geometry`: the
 from __future__ import annotations
 
 import hashlib
+import json
+import warnings
 from pathlib import Path
 
 import torch
@@ -32,12 +34,13 @@ from .encoding import (
     positional_encoding,
 )
 
-__all__ = ["Initializer", "load_imagenet_state"]
+__all__ = ["Initializer", "load_imagenet_state", "file_sha256"]
 
 _IMAGENET_SKIP = ("conv1.weight", "fc.weight", "fc.bias")
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path) -> str:
+    """SHA-256 of a file's bytes (hex)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -167,7 +170,7 @@ class Initializer(nn.Module):
         conv1[:, : self.n_images] = rgb.sum(1, keepdim=True)
         own["conv1.weight"] = conv1
         self.net.load_state_dict(own)
-        return {"file": path.name, "sha256": _sha256(path)}
+        return {"file": path.name, "sha256": file_sha256(path)}
 
     # ----------------------------------------------------------------------------------------- inputs
     def check_images(self, images: torch.Tensor, name: str) -> torch.Tensor:
@@ -201,6 +204,33 @@ class Initializer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) encoded input -> (B, 6) pose (rx, ry, rz deg; tx, ty, tz mm)."""
         return self.net(x) * self.pose_scale.to(x.dtype if x.is_floating_point() else torch.float32)
+
+    # ------------------------------------------------------------------------------------- its CT
+    def check_volume(self, volume: Volume) -> bool:
+        """For a patient-specific checkpoint (``metadata["ct"]``, see :mod:`init_net.patient`): True
+        when ``volume`` is the CT it was trained for (same content hash), else a UserWarning naming
+        both and False. A cohort checkpoint has no CT: True. The hash is cached per volume tensor."""
+        record = self.metadata.get("ct") if isinstance(self.metadata, dict) else None
+        if not record:
+            return True
+        from .patient import volume_fingerprint
+
+        key = (id(volume.values), volume.values._version, volume.values.data_ptr(),
+               None if volume.hu is None else (id(volume.hu), volume.hu._version))
+        cache = self.__dict__.setdefault("_fingerprints", {})
+        if key not in cache:
+            cache.clear()
+            cache[key] = volume_fingerprint(volume)
+        if cache[key] == record.get("volume_sha256"):
+            return True
+        warnings.warn(
+            f"this initializer was trained for the CT {record.get('file') or '(made in Python)'} "
+            f"(shape {record.get('shape')}, volume hash {str(record.get('volume_sha256'))[:12]}); the volume given "
+            f"is another one (shape {list(volume.shape)}, hash {cache[key][:12]}): its poses are not meant for it",
+            UserWarning,
+            stacklevel=3,
+        )
+        return False
 
     # -------------------------------------------------------------------------------------- inference
     @torch.no_grad()
@@ -237,11 +267,16 @@ class Initializer(nn.Module):
                 batch or (B, H, W). Variant "1" takes none and raises if given one.
             volume: "2" variants: if ``moving`` is None it is rendered as
                 ``warpdrr.render(volume, zeros(1, 6), self.geometry)`` on the target's device.
-                Ignored by variant "1", so a caller may pass it for any variant.
+                Any variant: a patient-specific checkpoint warns when ``volume`` is not the CT it was
+                trained for (:meth:`check_volume`); so pass it whenever you have it.
 
         Runs in eval mode and float32 without gradients; the module must be on ``target.device``.
         """
         target = self.check_images(target, "target")
+        if volume is not None:
+            if not isinstance(volume, Volume):
+                raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
+            self.check_volume(volume)
         device = target.device
         param = next(self.parameters())
         if param.device != device:
@@ -274,10 +309,20 @@ class Initializer(nn.Module):
         )
 
     # ------------------------------------------------------------------------------------ checkpoints
-    def save(self, path, storage: str = "int8") -> Path:
-        """Write a checkpoint (safetensors + JSON metadata) with weights stored as ``storage``
-        ("int8", "fp16" or "fp32"; see :mod:`warpdrr.checkpoint`). Records the format in
-        ``metadata["storage"]``, keeping a measurement already there only if it is of this format."""
+    def save(self, path, storage: str = "int8", *, overwrite: bool = False) -> Path:
+        """Write a checkpoint (safetensors + JSON metadata in its header) and a ``.json`` copy of the
+        metadata beside it, with weights stored as ``storage`` ("int8", "fp16" or "fp32"; see
+        :mod:`warpdrr.checkpoint`). Records the format in ``metadata["storage"]``, keeping a
+        measurement already there only if it is of this format.
+
+        Both files are checked first (:func:`warpdrr.outputs.check_output`: an existing file is a
+        ValueError unless ``overwrite``; never inside the installed package) and written atomically
+        with mode 0644 (:func:`warpdrr.training.write_outputs`)."""
+        from warpdrr.outputs import check_output
+        from warpdrr.training import write_outputs
+
+        path = check_output(path, suffixes=(".safetensors",), overwrite=overwrite, what="checkpoint")
+        check_output(path.with_suffix(".json"), overwrite=overwrite, what="checkpoint metadata")
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
         tensors = ckpt.quantize_state(state, storage)
         info = dict(self.metadata.get("storage") or {})
@@ -285,7 +330,13 @@ class Initializer(nn.Module):
             info = {}
         info.update({"format": storage, "bytes": ckpt.stored_bytes(tensors)})
         self.metadata["storage"] = info
-        return ckpt.write_checkpoint(path, tensors, self.metadata)
+
+        def write(staged: Path) -> None:
+            ckpt.write_checkpoint(staged, tensors, self.metadata)
+            staged.with_suffix(".json").write_text(json.dumps(self.metadata, indent=1, sort_keys=True) + "\n")
+
+        write_outputs(path, write, overwrite=overwrite)
+        return path
 
     @classmethod
     def load(cls, path, device="cpu") -> "Initializer":

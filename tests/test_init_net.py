@@ -298,23 +298,23 @@ def test_tiny_training_run(trained, volumes):
     assert "post_training_int8_of_float_weights" in s
 
     # The file predicts what the trained model predicts (int8-aware weights store exactly).
-    loaded = Initializer.load(cfg.out_path)
+    loaded = Initializer.load(model.saved_path)
     target = render(volumes[2], sample_poses(5, "gao", torch.Generator().manual_seed(9)), GEO)
     diff = (loaded.predict(target, volume=volumes[2]) - model.predict(target, volume=volumes[2])).abs()
     assert diff[:, :3].max() < 0.1 and diff[:, 3:].max() < 0.1
-    assert loaded.metadata == json.loads(cfg.out_path.with_suffix(".json").read_text())
+    assert loaded.metadata == json.loads(model.saved_path.with_suffix(".json").read_text())
 
 
 def test_resume_continues_and_checks_settings(trained, volumes, capsys):
     cfg, model = trained
-    more = TrainConfig(**{**cfg.__dict__, "epochs": 5, "resume": True})
+    more = TrainConfig(**{**cfg.__dict__, "epochs": 5, "resume": True, "overwrite": True})
     resumed = train(more, volumes=volumes)
     assert [h[0] for h in resumed.metadata["history"]] == [1, 2, 3, 4, 5]
     assert resumed.metadata["history"][:4] == model.metadata["history"]
-    with pytest.raises(ValueError, match="--resume: .* samples=32"):
-        train(TrainConfig(**{**cfg.__dict__, "samples": 48, "resume": True}), volumes=volumes)
+    with pytest.raises(ValueError, match="resume: .* samples=32"):
+        train(TrainConfig(**{**cfg.__dict__, "samples": 48, "resume": True, "overwrite": True}), volumes=volumes)
 
-    assert cli_main(["info", str(cfg.out_path)]) == 0
+    assert cli_main(["info", str(resumed.saved_path)]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["epochs"] == 5 and "history" not in info
 
@@ -328,7 +328,7 @@ def test_cuda_training_bf16_channels_last(volumes, tmp_path):
     )
     model = train(cfg, volumes=volumes)
     assert model.metadata["amp_bf16"] and model.metadata["storage"]["bound_met"]
-    loaded = Initializer.load(cfg.out_path, device="cuda")
+    loaded = Initializer.load(model.saved_path, device="cuda")
     vol = volumes[2].to("cuda")
     target = render(vol, sample_poses(4, "gao").cuda(), GEO)
     out = loaded.predict(target, volume=vol)
@@ -345,10 +345,10 @@ def test_time_budget_stops_cleanly(volumes, tmp_path, monkeypatch):
     monkeypatch.setattr(train_module.time, "perf_counter", lambda: float(next(ticks)))
     cfg = TrainConfig(
         variant="1", train_subjects=[0], val_subjects=[2], geometry=GEO.to_dict(), samples=8, val_samples=4,
-        epochs=50, batch_size=8, device="cpu", out_dir=str(tmp_path), progress=False, time_budget=12.0,
+        epochs=50, batch_size=8, device="cpu", out_dir=str(tmp_path), progress=False, time_budget=40.0,
     )
     m = train(cfg, volumes=volumes).metadata
     assert m["stopped_by_time_budget"] and 1 <= m["epochs"] < 50 and m["epochs_requested"] == 50
     assert m["storage"]["quantization_aware_epochs"] >= 1 and m["storage"]["bound_met"]
-    with pytest.raises(RuntimeError, match="no epoch was trained"):
-        train(TrainConfig(**{**cfg.__dict__, "time_budget": 0.5}), volumes=volumes)
+    with pytest.raises(RuntimeError, match="no training step ran"):
+        train(TrainConfig(**{**cfg.__dict__, "time_budget": 0.5, "out_dir": str(tmp_path / "again")}), volumes=volumes)

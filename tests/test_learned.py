@@ -27,7 +27,8 @@ from warpdrr.learned import (
 )
 from warpdrr.learned import checkpoint as lckpt
 from warpdrr.learned.cli import main as cli_main
-from warpdrr.learned.train import LearnConfig, _generator, make_cases, training_loss
+from warpdrr.learned.train import LearnConfig, make_cases, training_loss
+from warpdrr.training import seeded_generator
 from warpdrr.register import METHODS, Parameterisation, register
 from warpdrr.register.learned_methods import clear_cache
 
@@ -152,7 +153,7 @@ def test_second_derivative_through_projector_matches_finite_differences():
 def test_learned_gradient_is_the_same_with_both_renderers(volume):
     # Training takes dL/dx through the torch renderer, registration through Warp: they must agree.
     torch.manual_seed(0)
-    cases = make_cases({0: volume}, [0], 3, "gao", "gao", GEOM, PROJ, _generator(0, 1))
+    cases = make_cases({0: volume}, [0], 3, "gao", "gao", GEOM, PROJ, seeded_generator(0, 1))
     for method in ("miccai", "tmi"):
         model = build_model(method, TINY[method]).eval()
         with torch.no_grad():
@@ -181,7 +182,7 @@ def test_projection_has_one_channel_per_feature_volume(volume):
 @pytest.mark.parametrize("method", ["miccai", "tmi"])
 def test_training_loss_decreases_on_a_tiny_problem(volume, method):
     torch.manual_seed(0)
-    cases = make_cases({0: volume}, [0], 4, "gao", "gao", GEOM, PROJ, _generator(0, 1))
+    cases = make_cases({0: volume}, [0], 4, "gao", "gao", GEOM, PROJ, seeded_generator(0, 1))
     model = build_model(method, TINY[method])
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
@@ -250,7 +251,7 @@ def test_save_load_round_trip(tmp_path, volume, method):
     torch.manual_seed(1)
     model = build_model(method, TINY[method]).eval()
     meta = {"projection_geometry": PROJ.to_dict(), "note": "round trip"}
-    cases = make_cases({0: volume}, [0], 2, "gao", "gao", GEOM, PROJ, _generator(0, 5))
+    cases = make_cases({0: volume}, [0], 2, "gao", "gao", GEOM, PROJ, seeded_generator(0, 5))
 
     def outputs(m):
         with torch.no_grad():

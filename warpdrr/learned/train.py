@@ -25,7 +25,6 @@ import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
@@ -34,11 +33,21 @@ from ..geometry import POSE_RANGES, Geometry, Volume, sample_poses
 from ..phantom import cohort
 from ..register.optimize import Parameterisation
 from ..render import render
-from .checkpoint import default_checkpoint, save_model
+from ..training import (
+    Distributed,
+    LoopSettings,
+    TrainingLoop,
+    check_time_budget,
+    distributed,
+    output_folder,
+    seeded_generator,
+    write_outputs,
+)
+from .checkpoint import save_model
 from .geodesic import direction_loss, geodesic_direction
 from .models import LearnedSimilarity, build_model, project, resample_images
 
-__all__ = ["LearnConfig", "train", "pose_gradient", "evaluate", "make_cases", "augment", "training_loss", "Cases", "projection_geometry"]
+__all__ = ["LearnConfig", "LearnTask", "train", "pose_gradient", "evaluate", "make_cases", "augment", "training_loss", "Cases", "projection_geometry"]
 
 
 def projection_geometry(geometry: Geometry, detector: int, step: float) -> Geometry:
@@ -77,6 +86,10 @@ class LearnConfig:
     seed: int = 0
     time_budget: float | None = None
     out: str | None = None
+    overwrite: bool = False
+    state_path: str | None = None
+    resume: bool = False
+    save_every: int = 0
     storage: str = "fp16"
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
     git_commit: str | None = None
@@ -105,8 +118,9 @@ class LearnConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if self.time_budget is not None and not self.time_budget > 0:
-            raise ValueError(f"time_budget must be a positive number of seconds, got {self.time_budget}")
+        check_time_budget(self.time_budget)
+        if not isinstance(self.save_every, int) or isinstance(self.save_every, bool) or self.save_every < 0:
+            raise ValueError(f"save_every must be a non-negative integer (0: at every validation), got {self.save_every!r}")
         from ..checkpoint import STORAGE_FORMATS
 
         if self.storage not in STORAGE_FORMATS:
@@ -118,16 +132,9 @@ class LearnConfig:
         return self.method == "tmi" if self.augment is None else bool(self.augment)
 
     @property
-    def out_path(self) -> Path:
-        """``<out>/<method>.safetensors`` (``out`` a folder; default the shipped-checkpoint folder)."""
-        return Path(self.out) / default_checkpoint(self.method).name if self.out else default_checkpoint(self.method)
-
-
-def _generator(seed: int, *salt: int) -> torch.Generator:
-    value = seed
-    for s in salt:
-        value = value * 1_000_003 + s
-    return torch.Generator().manual_seed(value & 0x7FFF_FFFF_FFFF_FFFF)
+    def output_name(self) -> str:
+        """The checkpoint's file name in ``out``: ``<method>.safetensors``."""
+        return f"{self.method}.safetensors"
 
 
 def augment(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -236,144 +243,175 @@ def evaluate(model: LearnedSimilarity, volumes: dict[int, Volume], cases: Cases,
     }
 
 
-def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[LearnedSimilarity, dict]:
-    """Train one learned similarity as ``cfg`` says, save the best-validation weights to
-    ``cfg.out_path`` (safetensors + a ``.json`` copy of the metadata) and return (model, metadata).
+class LearnTask:
+    """The learned similarity's side of :class:`warpdrr.training.TrainingLoop`: one Adam step on the
+    direction loss of ``batch_size`` fresh cases per :meth:`train_step`, drawn from a generator seeded
+    by (seed, step, rank); :meth:`validate` scores the fixed validation cases with the Warp renderer."""
 
-    ``volumes`` (subject id -> Volume) replaces the built-in phantoms (tests, other cohorts).
-    """
-    t_start = time.perf_counter()
-    cfg.check()
-    device = torch.device(cfg.device)
-    geometry = Geometry.from_dict(cfg.geometry)
-    proj = projection_geometry(geometry, cfg.detector, cfg.projection_step)
-    offset_range = cfg.offset_range or cfg.pose_range
-    subjects = list(cfg.train_subjects) + list(cfg.val_subjects)
-    volumes = cohort(subjects, cfg.phantom_shape, device, volumes)
+    def __init__(self, cfg: LearnConfig, model: LearnedSimilarity, volumes: dict, val: Cases, geometry: Geometry,
+                 proj: Geometry, dist: Distributed) -> None:
+        self.cfg, self.model, self.volumes, self.val = cfg, model, volumes, val
+        self.geometry, self.proj, self.dist = geometry, proj, dist
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.offset_range = cfg.offset_range or cfg.pose_range
+        self.skipped = 0
 
-    torch.manual_seed(cfg.seed)
-    config = dict(cfg.model_config)
-    if cfg.method == "tmi":
-        config.setdefault("image_size", [proj.height, proj.width])
-    model = build_model(cfg.method, config).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    val = make_cases(volumes, list(cfg.val_subjects), cfg.val_samples, cfg.pose_range, offset_range, geometry, proj,
-                     _generator(cfg.seed, 2))
-    data_gen, aug_gen = _generator(cfg.seed, 1), _generator(cfg.seed, 3)
-
-    history, best, best_step, best_state = [], math.inf, 0, copy.deepcopy(model.state_dict())
-    first = evaluate(model, volumes, val, proj)
-    history.append([0, None, round(first["loss"], 4)])
-    best = first["loss"]
-    bar = tqdm(total=cfg.steps, desc=f"learn {cfg.method}", unit="step", disable=not cfg.progress, mininterval=2.0)
-    step, skipped, step_seconds, stopped_by_budget, running = 0, 0, 0.0, False, None
-    per_subject = cfg.batch_size // cfg.subjects_per_step
-
-    def validate():
-        """Score the current weights; keep them if they are the best so far."""
-        nonlocal best, best_step, best_state
-        model.eval()
-        v = evaluate(model, volumes, val, proj)
-        history.append([step, round(running, 4), round(v["loss"], 4)])
-        if v["loss"] < best:
-            best, best_step = v["loss"], step
-            best_state = copy.deepcopy(model.state_dict())
-
-    while step < cfg.steps:
-        elapsed = time.perf_counter() - t_start
-        if cfg.time_budget is not None and elapsed + 1.5 * step_seconds > cfg.time_budget:
-            stopped_by_budget = True
-            break
-        t0 = time.perf_counter()
+    def train_step(self, step: int) -> float | None:
+        cfg, model = self.cfg, self.model
+        data_gen = seeded_generator(cfg.seed, 1, step, self.dist.rank)
+        aug_gen = seeded_generator(cfg.seed, 3, step, self.dist.rank) if cfg.use_augment else None
         model.train()
         pick = torch.randperm(len(cfg.train_subjects), generator=data_gen)[: cfg.subjects_per_step]
         chosen = [cfg.train_subjects[i] for i in pick.tolist()]
+        per_subject = cfg.batch_size // cfg.subjects_per_step
         extra = cfg.batch_size - per_subject * len(chosen)
-        optimizer.zero_grad(set_to_none=True)
-        total = 0.0
-        finite = True
+        self.optimizer.zero_grad(set_to_none=True)
+        total, finite = 0.0, True
         for k, s in enumerate(chosen):
             n = per_subject + (1 if k < extra else 0)
-            cases = make_cases(volumes, [s], n, cfg.pose_range, offset_range, geometry, proj, data_gen)
-            rot, trans = training_loss(model, volumes[s], cases, proj, aug_gen if cfg.use_augment else None)
+            cases = make_cases(self.volumes, [s], n, cfg.pose_range, self.offset_range, self.geometry, self.proj, data_gen)
+            rot, trans = training_loss(model, self.volumes[s], cases, self.proj, aug_gen)
             loss = (rot + trans).sum() / cfg.batch_size
             if not bool(torch.isfinite(loss)):
                 finite = False
                 break
             loss.backward()  # per subject: frees that subject's double-backward graph at once
             total += float(loss.detach())
+        # Every process must take part in the gradient average, finite or not, and skip together.
+        finite = self.dist.agree(finite)
         if finite:
+            self.dist.average_gradients(model)
             norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            finite = bool(torch.isfinite(norm))
+            finite = self.dist.agree(bool(torch.isfinite(norm)))
         if finite:
-            optimizer.step()
-            skipped = 0
+            self.optimizer.step()
+            self.skipped = 0
         else:
-            skipped += 1
+            self.skipped += 1
             warnings.warn(f"learn {cfg.method}: non-finite loss or gradient at step {step + 1}; step skipped")
-            if skipped >= 10:
+            if self.skipped >= 10:
                 raise FloatingPointError(f"10 steps in a row were not finite (at step {step + 1}): lower --lr")
-        step += 1
-        running = total if running is None else 0.95 * running + 0.05 * total
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            validate()
-        # Seconds per step, validation included (for the time budget): the first step, then a running mean.
-        dt = time.perf_counter() - t0
-        step_seconds = dt if step == 1 else 0.9 * step_seconds + 0.1 * dt
-        bar.update(1)
-        bar.set_postfix(loss=f"{running:.3f}", val=f"{history[-1][2]:.3f}", best=f"{best:.3f}@{best_step}", refresh=False)
-    bar.close()
-    if step == 0:
-        raise RuntimeError("no training step ran (time budget too small?)")
-    if history[-1][0] != step:
-        # Stopped by the time budget between validations: score the last weights too, or a run shorter
-        # than val_every steps would keep the untrained ones.
-        validate()
+            return None  # a skipped step has no loss to average
+        return total
 
-    model.load_state_dict(best_state)
-    model.eval()
-    final = evaluate(model, volumes, val, proj)
-    from .. import checkpoint as ckpt
+    def validate(self) -> dict:
+        self.model.eval()
+        v = evaluate(self.model, self.volumes, self.val, self.proj)
+        return {**v, "summary": f"{v['loss']:.3f} (cos rot {v['cos_rot']:.2f}, trans {v['cos_trans']:.2f})"}
 
-    stored = copy.deepcopy(model)
-    stored.load_state_dict(ckpt.dequantize_state(ckpt.quantize_state(
-        {k: v.detach().cpu() for k, v in model.state_dict().items()}, cfg.storage)))
-    stored_eval = evaluate(stored.to(device), volumes, val, proj)
-    seconds = time.perf_counter() - t_start
-    from ..checkpoint import git_commit
+    def extra_state(self) -> dict:
+        return {"skipped": self.skipped}
 
-    metadata = {
-        "method": cfg.method,
-        "pose_range": cfg.pose_range,
-        "offset_range": offset_range,
-        "train_subjects": list(cfg.train_subjects),
-        "val_subjects": list(cfg.val_subjects),
-        "phantom_shape": cfg.phantom_shape,
-        "target_geometry": geometry.to_dict(),
-        "projection_geometry": proj.to_dict(),
-        "augment": cfg.use_augment,
-        "steps": step,
-        "steps_requested": cfg.steps,
-        "samples_seen": step * cfg.batch_size,
-        "stopped_by_time_budget": stopped_by_budget,
-        "best_step": best_step,
-        "batch_size": cfg.batch_size,
-        "subjects_per_step": cfg.subjects_per_step,
-        "lr": cfg.lr,
-        "grad_clip": cfg.grad_clip,
-        "optimizer": "Adam",
-        "loss": "|unit(dL/dw) + unit(w*)|^2 + |unit(dL/dt) + unit(t* - t)|^2 (increment coordinates at the start)",
-        "untrained_val": first,
-        "val": final,
-        "gradient_scale": {"rot_per_rad": final["grad_rot_median"], "trans_per_mm": final["grad_trans_median"]},
-        "storage": {"val_loss_fp32": final["loss"], "val_loss_stored": stored_eval["loss"]},
-        "seed": cfg.seed,
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-        "train_seconds": round(seconds, 1),
-        "git_commit": cfg.git_commit or git_commit(),
-        "command": cfg.command,
-        "history": history,
-        "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress",)},
-    }
-    save_model(model, cfg.out_path, metadata, cfg.storage)
-    return model, model.metadata
+    def load_extra_state(self, state: dict) -> None:
+        self.skipped = int(state.get("skipped", 0))
+
+
+# Fields that must match for resume to continue a run rather than start a different one.
+_RESUME_KEYS = ("method", "pose_range", "offset_range", "train_subjects", "val_subjects", "phantom_shape", "geometry",
+                "detector", "projection_step", "model_config", "batch_size", "subjects_per_step", "lr", "grad_clip",
+                "augment", "val_samples", "seed", "storage")
+
+
+def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[LearnedSimilarity, dict]:
+    """Train one learned similarity as ``cfg`` says, save the best-validation weights into
+    ``cfg.out`` (``<method>.safetensors`` + a ``.json`` copy of the metadata; default a new run
+    folder under ``runs/``, never the package) and return (model, metadata); ``model.saved_path``
+    says where the file went.
+
+    ``volumes`` (subject id -> Volume) replaces the built-in phantoms (tests, other cohorts). The
+    output folder and the resumable state are checked before any work (see
+    :class:`warpdrr.training.TrainingLoop`).
+    """
+    t_start = time.perf_counter()
+    cfg.check()
+    dist = distributed(cfg.device)
+    try:
+        out_path = None
+        if dist.main:
+            out = output_folder(cfg.out, f"warpdrr-learn-{cfg.method}", [cfg.output_name, cfg.output_name.replace(".safetensors", ".json")],
+                                overwrite=cfg.overwrite)
+            out_path = out / cfg.output_name
+        state_path = cfg.state_path or (None if out_path is None else out_path.with_suffix(".state.pt"))
+        loop = TrainingLoop(
+            LoopSettings(
+                steps=cfg.steps, val_every=cfg.val_every, time_budget=cfg.time_budget, validate_first=True,
+                state_path=state_path, resume=cfg.resume, save_every=cfg.save_every,
+                settings={k: asdict(cfg)[k] for k in _RESUME_KEYS} | {"world_size": dist.world},
+                progress=cfg.progress, desc=f"learn {cfg.method}",
+            ),
+            dist,
+        )
+        device = dist.device
+        geometry = Geometry.from_dict(cfg.geometry)
+        proj = projection_geometry(geometry, cfg.detector, cfg.projection_step)
+        offset_range = cfg.offset_range or cfg.pose_range
+        subjects = list(cfg.train_subjects) + list(cfg.val_subjects)
+        volumes = cohort(subjects, cfg.phantom_shape, device, volumes)
+
+        torch.manual_seed(cfg.seed)
+        config = dict(cfg.model_config)
+        if cfg.method == "tmi":
+            config.setdefault("image_size", [proj.height, proj.width])
+        model = build_model(cfg.method, config).to(device)
+        val = make_cases(volumes, list(cfg.val_subjects), cfg.val_samples, cfg.pose_range, offset_range, geometry, proj,
+                         seeded_generator(cfg.seed, 2))
+        task = LearnTask(cfg, model, volumes, val, geometry, proj, dist)
+        result = loop.run(task, started=t_start)
+
+        model.load_state_dict(result.best_state)
+        model.eval()
+        final = evaluate(model, volumes, val, proj)
+        from .. import checkpoint as ckpt
+
+        stored = copy.deepcopy(model)
+        stored.load_state_dict(ckpt.dequantize_state(ckpt.quantize_state(
+            {k: v.detach().cpu() for k, v in model.state_dict().items()}, cfg.storage)))
+        stored_eval = evaluate(stored.to(device), volumes, val, proj)
+        from ..checkpoint import git_commit
+
+        first = result.history[0]
+        metadata = {
+            "method": cfg.method,
+            "pose_range": cfg.pose_range,
+            "offset_range": offset_range,
+            "train_subjects": list(cfg.train_subjects),
+            "val_subjects": list(cfg.val_subjects),
+            "phantom_shape": cfg.phantom_shape,
+            "target_geometry": geometry.to_dict(),
+            "projection_geometry": proj.to_dict(),
+            "augment": cfg.use_augment,
+            "steps": result.steps,
+            "steps_requested": cfg.steps,
+            "samples_seen": result.steps * cfg.batch_size * dist.world,
+            "stopped_by_time_budget": result.stopped_by_time_budget,
+            "best_step": result.best_step,
+            "batch_size": cfg.batch_size,
+            "subjects_per_step": cfg.subjects_per_step,
+            "world_size": dist.world,
+            "lr": cfg.lr,
+            "grad_clip": cfg.grad_clip,
+            "optimizer": "Adam",
+            "loss": "|unit(dL/dw) + unit(w*)|^2 + |unit(dL/dt) + unit(t* - t)|^2 (increment coordinates at the start)",
+            "untrained_val": {k: v for k, v in first.items() if k not in ("step", "train", "summary")},
+            "val": final,
+            "gradient_scale": {"rot_per_rad": final["grad_rot_median"], "trans_per_mm": final["grad_trans_median"]},
+            "storage": {"val_loss_fp32": final["loss"], "val_loss_stored": stored_eval["loss"]},
+            "seed": cfg.seed,
+            "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+            "train_seconds": round(result.seconds, 1),
+            "git_commit": cfg.git_commit or git_commit(),
+            "command": cfg.command,
+            "history": [[h["step"], None if h["train"] is None else round(h["train"], 4), round(h["loss"], 4)]
+                        for h in result.history],
+            "config": {k: v for k, v in asdict(cfg).items() if k not in ("progress",)},
+        }
+        if out_path is not None:
+            write_outputs(out_path, lambda staged: save_model(model, staged, metadata, cfg.storage),
+                          overwrite=cfg.overwrite)
+        else:
+            model.metadata = metadata
+        model.saved_path = out_path
+        dist.barrier()
+        return model, model.metadata
+    finally:
+        dist.close()
