@@ -4,9 +4,16 @@
     >>> net = init_net.pretrained("1", "gao")                     # shipped checkpoint, CPU, eval mode
     >>> theta0 = net.predict(warpdrr.render(volume, pose, net.geometry))   # (B, 6) deg, mm
 
+A patient-specific one, trained in minutes on the patient's own CT through the radiograph
+simulator (:mod:`init_net.patient`), for X-ray-like images of that patient:
+
+    >>> net = init_net.fit(volume, pose_range="gao", time_budget=300, out_dir="runs/patient")
+    >>> theta0 = net.predict(xray, volume=volume)
+
 Variants: ``"1"`` (target only), ``"2pe"`` (target + zero-pose DRR + positional encoding),
 ``"2peac"`` (plus absolute pixel coordinates); see :mod:`init_net.encoding`. Training:
-``init-net train`` (:mod:`init_net.train`). Checkpoint format: :mod:`warpdrr.checkpoint`.
+``init-net train`` (cohort: :mod:`init_net.train`; ``--ct``: :mod:`init_net.patient`), both through
+:class:`warpdrr.training.TrainingLoop`. Checkpoint format: :mod:`warpdrr.checkpoint`.
 """
 
 from __future__ import annotations
@@ -60,9 +67,10 @@ def pretrained(variant: str = "1", pose_range: str = "gao", device="cpu") -> Ini
         raise FileNotFoundError(
             f"no shipped initializer checkpoint {path.name} in {CHECKPOINT_DIR} (weights that do not fit the "
             f"repository's size budget are not shipped). Make it on a GPU with:\n"
-            f"  init-net train --variant {variant} --range {pose_range} --time-budget 170 --out {CHECKPOINT_DIR}\n"
+            f"  init-net train --variant {variant} --range {pose_range} --time-budget 170 --out runs/{variant}-{pose_range}\n"
             f"(paper settings by default: 8,800 DRRs of subjects 0-17, Adam 1e-4, up to 1000 epochs; "
             f"--time-budget stops it cleanly after that many seconds)\n"
-            f"then load it with init_net.Initializer.load(path) or init_net.pretrained()"
+            f"then load it with init_net.Initializer.load(path) (training never writes into the package: a "
+            f"maintainer copies a checkpoint into {CHECKPOINT_DIR} to ship it)"
         )
     return Initializer.load(path, device=device)
