@@ -77,16 +77,17 @@ def test_graphed_loss_row_gives_the_pose_gradient_of_the_timed_loss():
     d sum(w * I) / d pose, here against autograd through render()."""
     import warpdrr as wd
     from bench.drr_speed import backward_step, make_renderer
-    from test_render import GEOMETRY, blob_volume, random_poses
 
-    volume = blob_volume()
-    row = make_renderer("warpdrr-graphed-loss", volume, GEOMETRY, 32, torch.device("cpu"))
-    pose = random_poses(2, seed=60, dtype=torch.float32)
-    weights = torch.rand((2, GEOMETRY.height, GEOMETRY.width), generator=torch.Generator().manual_seed(9))
+    volume = wd.pelvis_phantom(20, shape=24)  # 10.7 mm voxels: a coarse pelvis, quick on one CPU core
+    geometry = wd.Geometry.paper(step=4.0).with_detector(12, 10)
+    row = make_renderer("warpdrr-graphed-loss", volume, geometry, 32, torch.device("cpu"))
+    pose = wd.sample_poses(2, "gao", generator=torch.Generator().manual_seed(60))
+    weights = torch.rand((2, geometry.height, geometry.width), generator=torch.Generator().manual_seed(9))
     leaf = pose.clone().requires_grad_(True)
-    (wd.render(volume, leaf, GEOMETRY) * weights).sum().backward()
+    (wd.render(volume, leaf, geometry) * weights).sum().backward()
+    assert leaf.grad.abs().min() > 0  # every pose parameter moves the image
     torch.testing.assert_close(row.gradient(pose, weights), leaf.grad, rtol=1e-5, atol=1e-7)
-    assert torch.equal(row(pose), wd.render(volume, pose, GEOMETRY))
+    assert torch.equal(row(pose), wd.render(volume, pose, geometry))
     backward_step(row, pose, weights)()  # the timed step runs the same gradient
 
 
