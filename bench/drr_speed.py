@@ -16,8 +16,8 @@ What it measures, per renderer, detector size (square, pixels) and batch of pose
   buffers they hold and their graphs' temporaries (:func:`call_needs_mb`), all in allocated bytes, so
   that every row is counted alike; warpdrr's rows are divided by the lower of nanodrr's rows.
 
-The scene is the same for every renderer: a 128^3 float32 bone-masked pelvis volume (``warpdrr.pelvis_phantom``
-when the package has it, else the procedural stand-in :func:`synthetic_pelvis`), the paper's C-arm
+The scene is the same for every renderer: the 128^3 float32 bone-only pelvis ``warpdrr.pelvis_phantom(20)``
+(2 mm voxels; about 12 % of its 8^3-voxel cells hold bone, as in a bone-masked pelvis CT), the paper's C-arm
 (sdd 1020 mm, sid 800 mm, 128 x 128 pixels of 2.176 mm; 200 x 200 covers the same field of view),
 the same random poses (``sample_poses(B, "gao")``, seeded), and matched samples per ray: nanodrr takes
 ``--samples`` samples on each ray's chord through the volume's support, DiffDRR's trilinear renderer gets
@@ -57,7 +57,10 @@ only for file loaders and annotations: nanodrr's ``Subject`` is built here from 
 ``mask``), which :func:`diffdrr_subject` provides.
 
     python -m bench.drr_speed --device cpu --sizes 128 --batches 1 4 --out bench/results/drr_speed.md
-    python -m bench.drr_speed --device cuda --sizes 128 200 --batches 1 16 256 --out drr_speed_gpu.md
+    python -m bench.drr_speed --device cuda --sizes 128 200 --batches 1 16 256 --out bench/results/drr_speed.md
+
+``--out`` replaces the section of the same configuration (:func:`configuration`) in the results file
+and keeps the others (``bench.report``).
 """
 
 from __future__ import annotations
@@ -68,22 +71,21 @@ import datetime
 import functools
 import gc
 import json
-import math
 import os
 import shutil
 import statistics
-import sys
 import time
 import types
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 
-import warpdrr
+from bench import report
 from bench.environment import machine_description, versions
-from warpdrr import Geometry, GraphedRenderer, Volume, pose_to_rt, ray_directions, render, sample_poses
+from warpdrr import (Geometry, GraphedRenderer, Volume, pelvis_phantom, pose_to_rt, ray_directions, render,
+                     sample_poses)
+from warpdrr.outputs import atomic_write_text, check_output
 
 ALL_RENDERERS = (
     "warpdrr",
@@ -99,6 +101,30 @@ ALL_RENDERERS = (
     "diffdrr-trilinear",
 )
 DEFAULT_RENDERERS = ("warpdrr", "warpdrr-noskip", "nanodrr", "diffdrr-siddon", "diffdrr-trilinear")
+
+TITLE = "DRR throughput: warpdrr against nanodrr and DiffDRR"
+HOW_MEASURED = """\
+Made by `python -m bench.drr_speed` (its module docstring says what is measured and how); one section
+per configuration, the newest run of it, each with its machine, versions, commit, date and command.
+A section is the script's output, and a "Read by hand" part where one was added; git has every run.
+
+- What: DRRs per second, forward (`torch.no_grad`) and forward+backward (the pose gradient of
+  `sum(w * I)`, `w` a fixed random image), the median per call after warm-up; on CUDA the peak of
+  allocated memory above what the scene holds, and what a call needs (graph rows: the buffers and
+  graphs they keep between calls included).
+- Scene: `warpdrr.pelvis_phantom(20)` (128^3, 2 mm voxels, bone only), the paper's C-arm (sdd 1020 mm,
+  sid 800 mm, 128 x 128 pixels of 2.176 mm; 200 x 200 covers the same field of view), poses
+  `sample_poses(B, "gao")`, and the same number of samples per ray for every renderer: nanodrr and
+  DiffDRR's trilinear renderer take `--samples` samples on each ray's chord through the volume,
+  warpdrr's step is chosen to give that many on average. DiffDRR's Siddon renderer visits every voxel
+  plane.
+- Before timing, every renderer's images and pose gradient are compared with warpdrr's dense march.
+- Peers run unmodified through their public APIs: nanodrr's `DRR` on its Triton backend (CUDA) or
+  torch backend (CPU), also in its fastest mode (bfloat16 volume + `torch.compile`); DiffDRR's `DRR`
+  given the four attributes of a subject it reads. Where torchio is missing (the GPU machine),
+  `python -m bench.drr_speed --make-peers .peers` copies the peers and a torchio stand-in into `.peers/`
+  for `PYTHONPATH`.
+"""
 
 # Packages copied by --make-peers (pure Python; their site-packages folder names).
 PEER_VERSIONS = ("nanodrr", "diffdrr", "triton")
@@ -129,71 +155,6 @@ class Subject(_Missing):
 
 
 # ----------------------------------------------------------------------------------------------- scene
-
-
-def synthetic_pelvis(size: int = 128, spacing: float = 2.0) -> Volume:
-    """A fixed procedural stand-in for a bone-masked pelvis CT: attenuation (1/mm) on bone, 0 in air.
-
-    Iliac wings, sacrum, femoral heads and pubic rami as ellipsoids with a dense cortical rim
-    (0.045 /mm) around cancellous bone (0.022 /mm) with a smooth deterministic texture, everything else
-    exactly 0 (as after the paper's bone segmentation), so most of the grid is empty space: 4.3 % of the
-    voxels and 10 % of the 8^3-voxel occupancy cells are non-zero, close to the bone mask (hips, sacrum,
-    L5, femurs) of the real CT in ``../shared/data/pelvis-ct`` cropped into a 128^3 grid (4.5 %, 12 %),
-    so empty-space skipping gains here what it would gain on a real pelvis.
-    Stored as :class:`warpdrr.Volume` documents: axis 0 anterior -> posterior, axis 1 superior -> inferior,
-    axis 2 patient's right -> left. Used only when ``warpdrr.pelvis_phantom`` is not available.
-    """
-    c = (np.arange(size, dtype=np.float32) - (size - 1) / 2) * spacing
-    z, y, x = np.meshgrid(c, c, c, indexing="ij")  # z: axis 0 (AP), y: axis 1 (SI), x: axis 2 (RL)
-    mu = np.zeros((size, size, size), np.float32)
-
-    def ellipsoid(cx, cy, cz, rx, ry, rz, tilt=0.0):
-        # tilt rotates the x-z plane: iliac wings flare outwards and backwards.
-        ct, st = math.cos(tilt), math.sin(tilt)
-        dx, dy, dz = x - cx, y - cy, z - cz
-        u, w = ct * dx + st * dz, -st * dx + ct * dz
-        r = np.sqrt((u / rx) ** 2 + (dy / ry) ** 2 + (w / rz) ** 2)
-        inside = r <= 1.0
-        rim = inside & (r > 1.0 - 4.0 / min(rx, ry, rz))
-        return inside, rim
-
-    parts = [
-        (-62, -45, 5, 46, 52, 14, 0.5),  # right iliac wing (patient's right = low axis-2 index)
-        (62, -45, 5, 46, 52, 14, -0.5),  # left iliac wing
-        (0, -35, 45, 30, 52, 22, 0.0),  # sacrum
-        (-80, 30, -5, 25, 25, 25, 0.0),  # right femoral head
-        (80, 30, -5, 25, 25, 25, 0.0),  # left femoral head
-        (-82, 85, -5, 15, 40, 15, 0.0),  # right proximal femur
-        (82, 85, -5, 15, 40, 15, 0.0),  # left proximal femur
-        (-32, 58, -40, 32, 12, 12, -0.35),  # right pubic ramus
-        (32, 58, -40, 32, 12, 12, 0.35),  # left pubic ramus
-        (-50, 62, -10, 15, 22, 25, 0.0),  # right ischium
-        (50, 62, -10, 15, 22, 25, 0.0),  # left ischium
-    ]
-    texture = 1.0 + 0.25 * np.sin(x / 7.0) * np.sin(y / 9.0) * np.sin(z / 5.0)
-    for part in parts:
-        inside, rim = ellipsoid(*part)
-        mu = np.where(inside, np.maximum(mu, 0.022 * texture), mu)
-        mu = np.where(rim, 0.045, mu)
-    return Volume(mu.astype(np.float32), (spacing, spacing, spacing))
-
-
-def benchmark_volume() -> tuple[Volume, str]:
-    """The scene's volume and a sentence saying which it is."""
-    phantom = getattr(warpdrr, "pelvis_phantom", None)
-    if phantom is not None:
-        made = phantom(20)
-        volume = made if isinstance(made, Volume) else getattr(made, "volume", None)
-        if isinstance(volume, Volume):
-            if volume.shape != (128, 128, 128):
-                raise ValueError(f"warpdrr.pelvis_phantom(20) has shape {volume.shape}, the benchmark expects 128^3")
-            return volume, f"warpdrr.pelvis_phantom(20), spacing {volume.spacing} mm"
-        raise TypeError(f"warpdrr.pelvis_phantom(20) returned {type(made).__name__}, not a warpdrr.Volume")
-    volume = synthetic_pelvis()
-    return volume, (
-        f"procedural bone-masked pelvis stand-in (bench.drr_speed.synthetic_pelvis; warpdrr.pelvis_phantom "
-        f"was not available), spacing {volume.spacing} mm"
-    )
 
 
 def support_chords(volume: Volume, pose: torch.Tensor, geometry: Geometry) -> tuple[torch.Tensor, torch.Tensor]:
@@ -346,7 +307,6 @@ class Renderer:
     name: str
     note: str
     fn: object  # pose (B, 6) -> image (B, H, W)
-    samples_per_ray: str
     # Rows that keep CUDA graphs (and buffers) between calls, made in their warm-ups: what the
     # warm-ups leave held is measured and reported in the row's note (held_memory).
     keeps_graphs: bool = False
@@ -367,21 +327,16 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
         skip = not name.endswith("-noskip")
         options = {"skip_empty": skip}
         if "-texture" in name:
-            import inspect
-
-            if "sampler" not in inspect.signature(render).parameters:
-                raise Unavailable("this warpdrr.render has no sampler argument")
             # Forward through a wp.Texture3D (hardware trilinear filter on CUDA); backward stays exact.
             options["sampler"] = "texture"
         described = ", ".join(f"{k}={v!r}" for k, v in options.items())
         if name.endswith("-graphed-loss"):
-            return graphed_loss_renderer(name, volume, geometry, samples, device, options, described)
+            return graphed_loss_renderer(name, volume, geometry, device, options, described)
         if not name.endswith("-graphed"):
             return Renderer(
                 name,
                 f"warpdrr.render(backend='warp', {described}), step {geometry.step:.4f} mm",
                 lambda pose: render(volume, pose, geometry, **options),
-                f"{samples} mean (fixed step)",
             )
         held_note = (
             ". The buffers and graphs it holds between calls are made in the warm-up, so they are not in "
@@ -394,7 +349,6 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             f"warpdrr.GraphedRenderer(volume, geometry, B, {described}) (CUDA graphs of the same kernels, built "
             f"per batch size in the warm-up), step {geometry.step:.4f} mm" + held_note,
             None,
-            f"{samples} mean (fixed step)",
             keeps_graphs=True,
         )
         of_batch = graphed_renderers(volume, geometry, options)
@@ -456,7 +410,7 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
                 ". Its CUDA graphs are recorded in the warm-up, so they are not in its peaks below; what the "
                 "warm-ups leave held (tensors, and the growth of torch's CUDA graph memory pool) is"
             )
-        return Renderer(name, note, nano, f"{samples} per ray (on its chord)", keeps_graphs=half and fast)
+        return Renderer(name, note, nano, keeps_graphs=half and fast)
     if name.startswith("diffdrr"):
         try:
             from diffdrr.drr import DRR
@@ -478,12 +432,10 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             renderer=kind,
         ).to(device)
         if kind == "siddon":
-            lookups = 3 * (volume.shape[0] + 1) - 1  # cubic volume: all voxel planes, midpoints between
             return Renderer(
                 name,
                 "diffdrr.DRR(renderer='siddon') (exact voxel intersections, nearest lookup)",
                 lambda pose: drr(RigidTransform(camera_to_volume(pose, geometry.sid, flip_xy=True)))[:, 0],
-                f"{lookups} lookups (all voxel planes)",
             )
 
         def trilinear(pose):
@@ -504,7 +456,6 @@ def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, d
             name,
             f"diffdrr.DRR(renderer='trilinear'), n_points={samples} on each ray's chord (alphamin/alphamax)",
             trilinear,
-            f"{samples} per ray (on its chord)",
         )
     raise ValueError(f"unknown renderer {name!r}: choose from {', '.join(ALL_RENDERERS)}")
 
@@ -596,7 +547,7 @@ def graphed_renderers(volume, geometry, options):
     return of_batch
 
 
-def graphed_loss_renderer(name, volume, geometry, samples, device, options, described) -> Renderer:
+def graphed_loss_renderer(name, volume, geometry, device, options, described) -> Renderer:
     """The ``-graphed-loss`` row: the benchmark's whole forward+backward step, ``sum(w * I)`` and its
     pose gradient, as one replay of ``GraphedRenderer.graph_loss`` (built per batch size, and per
     ``w``, in the warm-up)."""
@@ -610,7 +561,6 @@ def graphed_loss_renderer(name, volume, geometry, samples, device, options, desc
         + (". Built per batch size in the warm-up; its renderer's tensors and the private memory pools of its graphs and of the loss graph hold"
            if device.type == "cuda" else ""),
         None,
-        f"{samples} mean (fixed step)",
         keeps_graphs=True,
     )
 
@@ -728,9 +678,6 @@ def backward_step(renderer: Renderer, pose: torch.Tensor, weights: torch.Tensor)
 # --------------------------------------------------------------------------------------------- report
 
 
-_LOAD_AT_START = None
-
-
 def rate(m: Measurement, batch: int) -> float | None:
     return batch / m.seconds if m.seconds else None
 
@@ -749,16 +696,18 @@ def fmt_mb(m: Measurement | None) -> str:
     return f"{m.peak_mb:,.0f}"
 
 
-def write_report(args, results, notes, agreement, scene, stats, unavailable, elapsed, device) -> str:
+def heading(args) -> str:
+    """The report section's heading: device, detectors and batches of the run."""
+    sizes = " and ".join(f"{s} x {s}" for s in args.sizes)
+    timing = f", {args.back_to_back} calls back to back" if args.back_to_back > 1 else ""
+    return (f"{'GPU' if args.device == 'cuda' else 'CPU'}, {sizes}, batches {', '.join(map(str, args.batches))}"
+            f"{timing}: {', '.join(args.renderers)}")
+
+
+def report_lines(args, results, notes, agreement, scene, stats, unavailable, device) -> list[str]:
+    """The run's section below its header: scene, renderers, agreement, the DRR/s, ratio and memory
+    tables."""
     lines = [
-        f"## {'GPU' if device.type == 'cuda' else 'CPU'}, {', '.join(f'{s} x {s}' for s in args.sizes)}: "
-        f"{datetime.date.today().isoformat()}",
-        "",
-        f"- Machine: {machine_description(device, _LOAD_AT_START)}."
-        + (" Warp CPU kernels run on one thread; torch (nanodrr, DiffDRR) uses the intra-op threads above."
-           if device.type == "cpu" else ""),
-        f"- Versions: {versions(*PEER_VERSIONS)}.",
-        f"- Command: `{' '.join(['python -m bench.drr_speed'] + sys.argv[1:])}` ({elapsed:.0f} s).",
         "- Timing: "
         + ("each call timed alone, synchronised after it (host and GPU time add up)." if args.back_to_back == 1
            else f"groups of {args.back_to_back} calls queued back to back, one synchronisation per group "
@@ -796,54 +745,50 @@ def write_report(args, results, notes, agreement, scene, stats, unavailable, ela
     for name, text in agreement.items():
         lines.append(f"- `{name}`: {text}")
     names = [n for n in args.renderers if n in notes]
+    configs = [(size, batch) for size in args.sizes for batch in args.batches]
+    columns = [f"{s}x{s} B={b}" for s, b in configs]
     for mode, label in (("fwd", "forward"), ("bwd", "forward+backward (pose gradient)")):
-        lines += ["", f"### {label}: DRRs per second (peak extra memory, MB)", ""]
-        header = "| renderer | " + " | ".join(f"{s}x{s} B={b}" for s in args.sizes for b in args.batches) + " |"
-        lines += [header, "|" + " --- |" * (1 + len(args.sizes) * len(args.batches))]
+        rows = []
         for name in names:
             cells = []
-            for size in args.sizes:
-                for batch in args.batches:
-                    m = results.get((name, size, batch, mode))
-                    cell = fmt_rate(m, batch)
-                    if m is not None and not m.error and device.type == "cuda":
-                        cell += f" ({fmt_mb(m)})"
-                    cells.append(cell)
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            for size, batch in configs:
+                m = results.get((name, size, batch, mode))
+                cell = fmt_rate(m, batch)
+                if m is not None and not m.error and device.type == "cuda":
+                    cell += f" ({fmt_mb(m)})"
+                cells.append(cell)
+            rows.append([name, *cells])
+        lines += ["", f"### {label}: DRRs per second (peak extra memory, MB)", "",
+                  *report.table(["renderer", *columns], rows)]
     peers = [n for n in names if not n.startswith("warpdrr")]
     if "warpdrr" in names and peers:
-        lines += ["", "### Ratios: warpdrr's DRR/s divided by each peer's (same config; rows without a tag are "
-                  "`warpdrr`, skip_empty=True)", ""]
-        header = "| peer | mode | " + " | ".join(f"{s}x{s} B={b}" for s in args.sizes for b in args.batches) + " |"
-        lines += [header, "|" + " --- |" * (2 + len(args.sizes) * len(args.batches))]
         nano = [n for n in peers if n.startswith("nanodrr")]
-        rows = [(p, [p]) for p in peers] + ([("nanodrr best", nano)] if len(nano) > 1 else [])
+        groups = [(p, [p]) for p in peers] + ([("nanodrr best", nano)] if len(nano) > 1 else [])
+        rows = []
         for ours in [n for n in names if n.startswith("warpdrr")]:
-            for label, group in rows:
+            for label, group in groups:
                 for mode in ("fwd", "bwd"):
                     cells = []
-                    for size in args.sizes:
-                        for batch in args.batches:
-                            mine = results.get((ours, size, batch, mode))
-                            theirs = [results.get((p, size, batch, mode)) for p in group]
-                            theirs = [rate(t, batch) for t in theirs if t is not None and not t.error]
-                            if mine is None or mine.error or not theirs:
-                                cells.append("-")
-                            else:
-                                cells.append(f"{rate(mine, batch) / max(theirs):.1f}x")
+                    for size, batch in configs:
+                        mine = results.get((ours, size, batch, mode))
+                        theirs = [results.get((p, size, batch, mode)) for p in group]
+                        theirs = [rate(t, batch) for t in theirs if t is not None and not t.error]
+                        cells.append("-" if mine is None or mine.error or not theirs
+                                     else f"{rate(mine, batch) / max(theirs):.1f}x")
                     tag = "" if ours == "warpdrr" else f" ({ours})"
-                    lines.append(f"| {label}{tag} | {mode} | " + " | ".join(cells) + " |")
+                    rows.append([f"{label}{tag}", mode, *cells])
+        lines += ["", "### Ratios: warpdrr's DRR/s divided by each peer's (same config; rows without a tag are "
+                  "`warpdrr`, skip_empty=True)", "", *report.table(["peer", "mode", *columns], rows)]
     if device.type == "cuda":
         lines += memory_section(args, results, names)
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def memory_section(args, results, names) -> list[str]:
     """The report's table of what a call needs (:func:`call_needs_mb`), and warpdrr's rows against the
     lower of nanodrr's rows."""
     configs = [(size, batch) for size in args.sizes for batch in args.batches]
-    header = "| {} | " + " | ".join(f"{s}x{s} B={b}" for s, b in configs) + " |"
-    rule = "|" + " --- |" * (1 + len(configs))
+    columns = ["renderer"] + [f"{s}x{s} B={b}" for s, b in configs]
 
     def needs(name, size, batch, mode):
         m = results.get((name, size, batch, mode))
@@ -859,11 +804,9 @@ def memory_section(args, results, names) -> list[str]:
         "bytes, as torch counts them, for every row: the allocator's rounding of its segments (2 MB, or "
         "20 MB for tensors of 1-10 MB) is in none of them. What the graph pools reserve, rounding "
         "included, is in the renderer notes.", "",
-        header.format("renderer"), rule,
+        *report.table(columns, ([name] + [" / ".join(mb(needs(name, s, b, mode)) for mode in ("fwd", "bwd"))
+                                          for s, b in configs] for name in names)),
     ]
-    for name in names:
-        cells = [" / ".join(mb(needs(name, s, b, mode)) for mode in ("fwd", "bwd")) for s, b in configs]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     nano = [n for n in names if n.startswith("nanodrr")]
     ours = [n for n in names if n.startswith("warpdrr")]
     if not (nano and ours):
@@ -871,19 +814,16 @@ def memory_section(args, results, names) -> list[str]:
     lines += [
         "", "warpdrr's memory divided by the lower of nanodrr's rows' (same config, forward / "
         "forward+backward; at most 1: no more than nanodrr):", "",
-        header.format("renderer"), rule,
     ]
-    for name in ours:
-        cells = []
-        for size, batch in configs:
-            pair = []
-            for mode in ("fwd", "bwd"):
-                mine = needs(name, size, batch, mode)
-                theirs = [v for v in (needs(n, size, batch, mode) for n in nano) if v is not None and v > 0]
-                pair.append("-" if mine is None or not theirs else f"{mine / min(theirs):.2f}")
-            cells.append(" / ".join(pair))
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return lines
+
+    def against_nanodrr(name, size, batch, mode):
+        mine = needs(name, size, batch, mode)
+        theirs = [v for v in (needs(n, size, batch, mode) for n in nano) if v is not None and v > 0]
+        return "-" if mine is None or not theirs else f"{mine / min(theirs):.2f}"
+
+    rows = [[name] + [" / ".join(against_nanodrr(name, s, b, mode) for mode in ("fwd", "bwd")) for s, b in configs]
+            for name in ours]
+    return lines + report.table(columns, rows)
 
 
 # Reference limits of a GH100 chip (H100 SXM and H200 alike): its texture units filter about 500 G
@@ -912,9 +852,9 @@ def limits_summary(data: dict, texture_peak: float = TEXTURE_PEAK_SAMPLES, l1_ba
     neighbouring rays share cache lines, so memory (HBM) is not the limit, and 32 B per sample is an
     upper bound on the traffic.
     """
-    lines = ["| renderer | config | mode | DRR/s | dense-equiv. G samples/s | evaluated G samples/s (marches) | "
-             "texture samples, % of peak | exact samples: TB/s at 32 B | % of L1 bandwidth |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    columns = ["renderer", "config", "mode", "DRR/s", "dense-equiv. G samples/s", "evaluated G samples/s (marches)",
+               "texture samples, % of peak", "exact samples: TB/s at 32 B", "% of L1 bandwidth"]
+    rows = []
     for row in data["results"]:
         if not row["renderer"].startswith("warpdrr") or row.get("error") or not row.get("drr_per_s"):
             continue
@@ -927,26 +867,25 @@ def limits_summary(data: dict, texture_peak: float = TEXTURE_PEAK_SAMPLES, l1_ba
         texture_samples = per_march if "-texture" in row["renderer"] else 0.0
         exact_samples = per_march * marches - texture_samples
         texture_text = f"{100 * texture_samples / texture_peak:.0f} %" if texture_samples else "-"
-        lines.append(
-            f"| {row['renderer']} | {row['size']}x{row['size']} B={row['batch']} | {row['mode']} | "
-            f"{row['drr_per_s']:,.0f} | {dense / 1e9:,.1f} | {per_march * marches / 1e9:,.1f} ({marches}) | "
-            f"{texture_text} | {exact_samples * 32 / 1e12:.2f} | {100 * exact_samples * 32 / l1_bandwidth:.0f} % |"
-        )
-    return "\n".join(lines)
+        rows.append([
+            row["renderer"], f"{row['size']}x{row['size']} B={row['batch']}", row["mode"], f"{row['drr_per_s']:,.0f}",
+            f"{dense / 1e9:,.1f}", f"{per_march * marches / 1e9:,.1f} ({marches})", texture_text,
+            f"{exact_samples * 32 / 1e12:.2f}", f"{100 * exact_samples * 32 / l1_bandwidth:.0f} %",
+        ])
+    return "\n".join(report.table(columns, rows))
 
 
-def limits_section(data: dict, device_name: str) -> str:
-    """The markdown "How close to the limit" section of a CUDA run."""
+def limits_section(data: dict, device_name: str) -> list[str]:
+    """The "How close to the limit" part of a CUDA run's section."""
     bandwidth, memory = memory_bandwidth(device_name)
-    return (
-        "\n### How close to the limit (warpdrr rows)\n\n" + limits_summary(data) + "\n\n"
+    return ["", "### How close to the limit (warpdrr rows)", "", limits_summary(data), "", (
         f"Reference limits: about {TEXTURE_PEAK_SAMPLES / 1e9:.0f} G trilinear texture samples/s (the texture "
         f"units of a GH100 chip, H100 or H200) and about {L1_BANDWIDTH / 1e12:.0f} TB/s of L1 bandwidth (132 SMs "
         "x 128 B per clock at 1.98 GHz). Forward+backward counts two marches per ray, the forward and the "
         "(exact) pose adjoint. The 8 MB volume stays in the 50 MB L2, so the card's "
         f"{bandwidth / 1e12:.2f} TB/s {memory} is not what bounds a march; 32 B per exact sample (8 float32 "
-        "corner loads) is an upper bound on its cache traffic, since a warp's neighbouring rays share lines.\n"
-    )
+        "corner loads) is an upper bound on its cache traffic, since a warp's neighbouring rays share lines."
+    )]
 
 
 def marker_volume(volume: Volume) -> Volume:
@@ -990,7 +929,7 @@ def agreement_check(volume, geometry, names, samples, poses) -> dict:
         (renderer(leaf).float() * weights).sum().backward()
         return leaf.grad[0]
 
-    dense = Renderer("dense", "", lambda p: render(volume, p, geometry, skip_empty=False), "")
+    dense = Renderer("dense", "", lambda p: render(volume, p, geometry, skip_empty=False))
     grad_reference = pose_gradient(dense)
     for name in names:
         try:
@@ -1051,6 +990,15 @@ def make_peers(target: Path) -> None:
     print(f"wrote {target} ({size / 2**20:.1f} MiB): {', '.join(PEER_PACKAGES)} and a torchio stand-in")
 
 
+def configuration(args) -> str:
+    """What a results section is filed under: the options that change what is measured (device,
+    detectors, batches, renderers, modes, samples, scene, back-to-back timing), not the timing knobs
+    or where the output goes."""
+    return report.configuration("drr_speed", args, ignore=(
+        "out", "json", "make_peers", "warmup", "repeats", "max_repeats", "min_time", "max_config_time",
+        "time_budget", "no_check"))
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
@@ -1073,9 +1021,10 @@ def parse_args(argv=None):
     p.add_argument("--sdd", type=float, default=1020.0)
     p.add_argument("--sid", type=float, default=800.0)
     p.add_argument("--no-check", action="store_true", help="skip the image agreement check")
-    p.add_argument("--out", type=Path, default=None, help="write the markdown section here")
-    p.add_argument("--append", action="store_true", help="append to --out instead of overwriting it")
-    p.add_argument("--json", type=Path, default=None, help="also write raw numbers (for limits_summary)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="results file to write this run's section into (it replaces the section of the same "
+                        "configuration; bench/results/drr_speed.md)")
+    p.add_argument("--json", type=Path, default=None, help="also write raw numbers (for limits_summary) to this new file")
     p.add_argument("--make-peers", type=Path, default=None, metavar="DIR", help="only build the peers folder")
     args = p.parse_args(argv)
     args.renderers = [r.strip() for r in args.renderers.split(",") if r.strip()]
@@ -1103,10 +1052,13 @@ def main(argv=None) -> None:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda but torch sees no CUDA device")
+    out = None if args.out is None else report.check_output(args.out, TITLE)
+    if args.json is not None:
+        check_output(args.json, suffixes=(".json",), what="--json")
     started = time.perf_counter()
-    global _LOAD_AT_START
-    _LOAD_AT_START = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    volume_cpu, scene = benchmark_volume()
+    load_at_start = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    volume_cpu = pelvis_phantom(20)
+    scene = f"warpdrr.pelvis_phantom(20), spacing {volume_cpu.spacing} mm"
     volume = volume_cpu.to(device)
     print(f"scene: {scene}", flush=True)
 
@@ -1180,11 +1132,15 @@ def main(argv=None) -> None:
     for name, held in held_notes.items():
         notes[name] += " " + "; ".join(held)
     elapsed = time.perf_counter() - started
-    report = write_report(args, results, notes, agreement, scene, stats, unavailable, elapsed, device)
+    header = report.run_header(device, report.command("bench.drr_speed", argv), extra_versions=PEER_VERSIONS,
+                               seconds=elapsed, load_at_start=load_at_start)
+    if device.type == "cpu":
+        header[0] += " Warp CPU kernels run on one thread; torch (nanodrr, DiffDRR) uses the intra-op threads above."
+    lines = header + report_lines(args, results, notes, agreement, scene, stats, unavailable, device)
     if budget_hit:
-        report += f"\nSome configs were skipped: the --time-budget of {args.time_budget:g} s ran out.\n"
+        lines += ["", f"Some configs were skipped: the --time-budget of {args.time_budget:g} s ran out."]
     data = {
-        "device": machine_description(device, _LOAD_AT_START),
+        "device": machine_description(device, load_at_start),
         "versions": versions(*PEER_VERSIONS),
         "date": datetime.date.today().isoformat(),
         "samples": args.samples,
@@ -1196,15 +1152,13 @@ def main(argv=None) -> None:
         ],
     }
     if device.type == "cuda":
-        report += limits_section(data, torch.cuda.get_device_name(device))
-    print(report)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with open(args.out, "a" if args.append else "w") as f:
-            f.write(report)
+        lines += limits_section(data, torch.cuda.get_device_name(device))
+    print("\n".join([f"## {heading(args)}", "", *lines]))
+    if out is not None:
+        report.write_section(out, TITLE, HOW_MEASURED, heading(args), configuration(args), lines)
+        print(f"wrote {out}")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(data, indent=1))
+        atomic_write_text(args.json, json.dumps(data, indent=1))
 
 
 if __name__ == "__main__":

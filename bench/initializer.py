@@ -18,12 +18,13 @@ Timing, batch 1, on ``--device``, median of ``--repeats`` after warm-up (CUDA sy
 
     python -m bench.initializer --device cuda                           # writes bench/results/initializer.md
     python -m bench.initializer --device cpu --cases 4 --repeats 3 --checkpoint PATH --out /tmp/x.md
+
+The run's section replaces the section of the same configuration in ``--out`` (``bench.report``).
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import statistics
 import sys
 import time
@@ -32,32 +33,30 @@ from pathlib import Path
 import torch
 
 import init_net
+from bench import report
+from bench.table1 import PAPER
 from init_net import Initializer
 from warpdrr import TEST_SUBJECTS, Geometry, pelvis_phantom, render, sample_poses
 from warpdrr.metrics import pose_errors, summarize
 from warpdrr.similarity import grad_ncc
 
-from bench.environment import machine_description
+TITLE = "Initializer-only errors on the test subjects"
+HOW_MEASURED = """\
+Made by `python -m bench.initializer` (its module docstring says what is measured); one section per
+configuration, the newest run of it. Test cases: DRRs of the test phantoms `warpdrr.pelvis_phantom`
+20-24 (procedural phantoms, not the paper's NMDID CTs) at poses uniform in each checkpoint's range,
+rendered at its geometry; theta0 = `Initializer.predict`. Each error cell: ours (the paper's Table 1).
+Degrees and mm; RMSE is the mean over cases of the per-case RMSE of the three axes (per-axis Euler
+errors, `warpdrr.metrics`). "Original" is the zero pose (no initializer) on the same cases. Timing:
+batch 1, medians after warm-up, CUDA synchronised.
+"""
 
 COLUMNS = [("rot_rmse", "Rot. RMSE"), ("trans_rmse", "Trans. RMSE"), ("rot_mae", "Rot. MAE"),
            ("xy_mae", "xy-Trans. MAE"), ("z_mae", "z-Trans. MAE")]
 LABELS = {"original": "Initializer (Original)", "1": "Initializer (Proposed,1)",
           "2pe": "Initializer (Proposed,2,PE)", "2peac": "Initializer (Proposed,2,PE,AC)"}
-# Paper, Table 1 ("Initializer" rows): rot RMSE deg, trans RMSE mm, rot MAE deg, xy MAE mm, z MAE mm.
-PAPER = {
-    "gao": {
-        "original": (11.95, 17.18, 10.71, 15.45, 15.38),
-        "1": (6.12, 15.93, 5.26, 9.70, 20.92),
-        "2pe": (8.38, 20.00, 7.24, 14.52, 23.86),
-        "2peac": (7.29, 20.33, 6.26, 11.30, 28.95),
-    },
-    "extended": {
-        "original": (24.20, 28.61, 21.96, 26.08, 25.71),
-        "1": (8.45, 23.88, 7.35, 17.46, 27.26),
-        "2pe": (11.19, 25.42, 9.60, 19.66, 27.45),
-        "2peac": (9.65, 24.25, 8.35, 15.95, 31.02),
-    },
-}
+# The paper's Table 1 names these starts so (bench.table1's transcription).
+PAPER_START = {"original": "original", "1": "proposed1", "2pe": "proposed2pe", "2peac": "proposed2peac"}
 _RANGE_SEED = {"gao": 2024, "extended": 2025}
 
 
@@ -124,15 +123,17 @@ def timings(model: Initializer, target: torch.Tensor, volume, device, repeats: i
     return init_ms, iter_ms
 
 
-def _row(label: str, values: dict, paper: tuple | None) -> str:
-    cells = []
-    for i, (key, _) in enumerate(COLUMNS):
-        ours = f"{values[key]:.2f}"
-        cells.append(f"{ours} ({paper[i]:.2f})" if paper else ours)
-    return f"| {label} | " + " | ".join(cells) + " |"
+def paper_row(pose_range: str, variant: str) -> dict:
+    """The paper's initializer row for ``variant`` ("original", "1", ...): column key -> value."""
+    _, *values = PAPER[pose_range]["initializer"][PAPER_START[variant]]
+    return dict(zip([key for key, _ in COLUMNS], values))
 
 
-def main(argv=None) -> int:
+def _row(label: str, values: dict, paper: dict) -> list[str]:
+    return [label] + [f"{values[key]:.2f} ({paper[key]:.2f})" for key, _ in COLUMNS]
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", action="append", default=[], help="extra checkpoint file (repeatable)")
     ap.add_argument("--no-shipped", action="store_true", help="skip init_net/checkpoints/*.safetensors")
@@ -140,8 +141,22 @@ def main(argv=None) -> int:
     ap.add_argument("--shape", type=int, default=None, help="phantom size (default: the checkpoint's)")
     ap.add_argument("--repeats", type=int, default=50, help="timing repeats")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "initializer.md"))
-    a = ap.parse_args(argv)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "initializer.md"),
+                    help="results file to write the run's section into")
+    return ap.parse_args(argv)
+
+
+def configuration(a) -> str:
+    """What a results section is filed under: the options, the checkpoints by file name (not where
+    they were read from), not the timing repeats or the output."""
+    filed = argparse.Namespace(**{**vars(a), "checkpoint": [Path(p).name for p in a.checkpoint]})
+    return report.configuration("initializer", filed, ignore=("out", "repeats"))
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    out = report.check_output(a.out, TITLE)
+    started = time.perf_counter()
     device = torch.device(a.device)
     paths = [] if a.no_shipped else sorted(init_net.CHECKPOINT_DIR.glob("*.safetensors"))
     paths += [Path(p) for p in a.checkpoint]
@@ -162,40 +177,27 @@ def main(argv=None) -> int:
 
     # The paper's row order (1, 2,PE, 2,PE,AC) rather than file-name order.
     results.sort(key=lambda r: (r["meta"]["pose_range"], list(LABELS).index(r["meta"]["variant"])))
-    dev_name = machine_description(device)
-    lines = [
-        "# Initializer-only errors on the test subjects",
-        "",
-        f"Generated by `python -m bench.initializer {' '.join(sys.argv[1:] if argv is None else argv)}` on {dev_name}, "
-        f"{datetime.date.today().isoformat()}. Test cases: {a.cases} per test subject x {len(TEST_SUBJECTS)} subjects "
-        f"({list(TEST_SUBJECTS)}) of `warpdrr.pelvis_phantom` (procedural phantoms, not the paper's NMDID CTs), "
-        "poses uniform in the checkpoint's range, rendered at its geometry. Each cell: ours (paper, Table 1). "
-        "Degrees and mm; RMSE is the mean over cases of the per-case RMSE of the three axes (per-axis Euler errors, "
-        "`warpdrr.metrics`). \"Original\" is the zero pose (no initializer) on the same cases.",
-        "",
-    ]
+    lines = report.run_header(device, report.command("bench.initializer", argv), seconds=time.perf_counter() - started)
+    lines.append(f"- Cases: {a.cases} per test subject x {len(TEST_SUBJECTS)} subjects ({list(TEST_SUBJECTS)}).")
     for pose_range in ("gao", "extended"):
         rows = [r for r in results if r["meta"]["pose_range"] == pose_range]
         if not rows:
             continue
         title = "Gao et al. pose range (+-20 deg, +-30 mm)" if pose_range == "gao" else "Extended pose range (+-45 deg, +-50 mm)"
-        lines += [f"## {title}", "", "| Method | " + " | ".join(c for _, c in COLUMNS) + " |",
-                  "|---" * (len(COLUMNS) + 1) + "|"]
-        lines.append(_row(LABELS["original"], rows[0]["zero"], PAPER[pose_range]["original"]))
-        for r in rows:
-            v = r["meta"]["variant"]
-            lines.append(_row(f"{LABELS[v]} `{r['path'].name}`", r["ours"], PAPER[pose_range][v]))
-        lines.append("")
-    lines += ["## Inference time against one registration iteration (batch 1)", "",
-              "| Checkpoint | initializer predict (ms) | one iteration: render fwd+bwd + grad_ncc (ms) | ratio |",
-              "|---|---|---|---|"]
-    for r in results:
-        lines.append(f"| `{r['path'].name}` | {r['init_ms']:.2f} | {r['iter_ms']:.2f} | {r['init_ms'] / r['iter_ms']:.2f} |")
-    lines += ["", f"Medians of {a.repeats} calls on {dev_name} after 3 warm-up calls"
+        table = [_row(LABELS["original"], rows[0]["zero"], paper_row(pose_range, "original"))]
+        table += [_row(f"{LABELS[r['meta']['variant']]} `{r['path'].name}`", r["ours"],
+                       paper_row(pose_range, r["meta"]["variant"])) for r in rows]
+        lines += ["", f"### {title}", "", *report.table(["Method", *(c for _, c in COLUMNS)], table)]
+    lines += ["", "### Inference time against one registration iteration (batch 1)", "",
+              *report.table(["Checkpoint", "initializer predict (ms)", "one iteration: render fwd+bwd + grad_ncc (ms)",
+                             "ratio"],
+                            ([f"`{r['path'].name}`", f"{r['init_ms']:.2f}", f"{r['iter_ms']:.2f}",
+                              f"{r['init_ms'] / r['iter_ms']:.2f}"] for r in results)),
+              "", f"Medians of {a.repeats} calls after 3 warm-up calls"
               + (", CUDA synchronised" if device.type == "cuda" else "") + ". The initializer's time includes "
               "normalising the target (and, for the \"2\" variants, the moving image rendered once beforehand); "
               "the iteration's excludes the optimizer step.", "",
-              "## Training records (from each checkpoint's metadata)", ""]
+              "### Training records (from each checkpoint's metadata)", ""]
     for r in results:
         m, s = r["meta"], r["meta"]["storage"]
         ptq = s.get("post_training_int8_of_float_weights")
@@ -213,9 +215,8 @@ def main(argv=None) -> int:
             + (f"; plain int8 rounding of the float-trained weights would have changed them by "
                f"{ptq['max_delta_deg']:.3f} deg / {ptq['max_delta_mm']:.3f} mm." if ptq else "."),
         ]
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
+    heading = f"{'GPU' if device.type == 'cuda' else 'CPU'}, {a.cases} cases per test subject"
+    report.write_section(out, TITLE, HOW_MEASURED, heading, configuration(a), lines)
     print(f"wrote {out}")
     return 0
 

@@ -11,23 +11,33 @@ the paper), the authors' summed-component "MAE", geodesic rotation error, mTRE o
 the phantom and the success rate (mTRE < 10 mm). All cases of a subject run as one batch.
 
     python -m bench.intensity --device cuda --cases 40                      # 200 cases per start
-    python -m bench.intensity --device cpu --cases 2 --detector 48 --shape 64  # a CPU-sized check
+    python -m bench.intensity --device cpu --cases 2 --detector 48 --shape 64 --out /tmp/intensity.md
+
+The run's section replaces the section of the same configuration in ``--out`` (``bench.report``).
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import shlex
 import sys
 import time
-from pathlib import Path
 
 import torch
 
 import warpdrr
-from bench.environment import machine_description
+from bench import report
 from warpdrr.metrics import bone_points, pose_errors, summarize
+
+TITLE = "Intensity registration on the test phantoms"
+HOW_MEASURED = """\
+Made by `python -m bench.intensity` (its module docstring says what is measured); one section per
+configuration, the newest run of it. Targets are DRRs of the test phantoms at poses drawn uniformly
+in the range; starts: the zero pose ("identity", the paper's Original) and the truth plus a uniform
+offset within +-5 deg / +-10 mm per parameter ("near"). Registration: `warpdrr.register` defaults
+(the authors' `grad_ncc`, SGD with momentum 0.9, the stopping rule std(last 10) < 1e-4 from iteration
+10). Errors are per-axis Euler errors (as the paper), RMSE averaged per case; mTRE over the
+phantom's bone voxels; success: mTRE < 10 mm.
+"""
 
 STARTS = ("identity", "near")
 NEAR_ROT_DEG, NEAR_TRANS_MM = 5.0, 10.0
@@ -90,13 +100,10 @@ COLUMNS = [
 ]
 
 
-def markdown_table(rows: list[tuple[str, dict]], first: str) -> str:
-    head = "| " + " | ".join([first] + [c[1] for c in COLUMNS]) + " |"
-    sep = "| " + " | ".join(["---"] * (len(COLUMNS) + 1)) + " |"
-    lines = [head, sep]
-    for name, r in rows:
-        lines.append("| " + " | ".join([name] + [fmt.format(r[key]) for key, _, fmt in COLUMNS]) + " |")
-    return "\n".join(lines)
+def markdown_table(rows: list[tuple[str, dict]], first: str) -> list[str]:
+    """The errors table: one row per (label, :func:`row` result), ``first`` naming the label column."""
+    return report.table([first] + [c[1] for c in COLUMNS],
+                        ([name] + [fmt.format(r[key]) for key, _, fmt in COLUMNS] for name, r in rows))
 
 
 def parse_args(argv=None):
@@ -111,17 +118,25 @@ def parse_args(argv=None):
     p.add_argument("--range", default="gao", choices=sorted(warpdrr.POSE_RANGES))
     p.add_argument("--max-iters", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="bench/results/intensity.md")
-    p.add_argument("--note", default="", help="a line added under the title (e.g. 'CPU-sized run')")
+    p.add_argument("--out", default="bench/results/intensity.md", help="results file to write the run's section into")
+    p.add_argument("--note", default="", help="a line under the section's header (e.g. 'CPU-sized run')")
     return p.parse_args(argv)
+
+
+def heading(args, device: torch.device) -> str:
+    """A section's heading: the device and the problem's size."""
+    return (f"{'GPU' if device.type == 'cuda' else 'CPU'}, {args.range} range, detector {args.detector}^2, "
+            f"phantom {args.shape}^3, step {args.step:g} mm")
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.cases < 1:
         sys.exit("error: --cases must be at least 1")
+    out = report.check_output(args.out, TITLE)
     device = torch.device(args.device)
     geometry = warpdrr.Geometry.paper(step=args.step).with_detector(args.detector)
+    started = time.perf_counter()
     rows = []
     for start in args.starts:
         cases = make_cases(args.subjects, args.cases, start, args.seed, args.range)
@@ -131,30 +146,20 @@ def main(argv=None) -> None:
         rows.append((start, r))
         print(f"{start}: {r['cases']} cases, {r['iterations']:.1f} iters, success {r['success_rate']:.0%}, "
               f"{wall:.1f} s", flush=True)
-    command = "python -m bench.intensity " + shlex.join(argv if argv is not None else sys.argv[1:])
-    text = [
-        "# Intensity registration on the test phantoms",
+    lines = report.run_header(device, report.command("bench.intensity", argv), seconds=time.perf_counter() - started)
+    lines += [
+        f"- Cases: subjects {args.subjects}, pose range {args.range!r}, {args.cases} per subject and start, "
+        f"detector {args.detector}^2 (field of view of Geometry.paper()), phantom {args.shape}^3, step {args.step} mm, "
+        f"at most {args.max_iters} iterations.",
+        *(["", args.note] if args.note else []),
         "",
-        args.note,
-        "",
-        f"- date: {datetime.date.today().isoformat()}; machine: {machine_description(device)}; device: {device}",
-        f"- command: `{command.strip()}`",
-        f"- subjects {args.subjects}, pose range {args.range!r}, {args.cases} cases per subject and start, "
-        f"detector {args.detector}^2 (field of view of Geometry.paper()), phantom {args.shape}^3, step {args.step} mm",
-        "- estimator: warpdrr.register defaults (authors' grad_ncc, SGD momentum 0.9, default learning rates, "
-        f"'increment' rotation parameterisation, max {args.max_iters} iterations, std(last 10) < 1e-4 from iteration 10)",
-        "- near start: truth + uniform offset within +-5 deg / +-10 mm per parameter; errors are per-axis Euler "
-        "(paper), RMSE averaged per case; mTRE over bone voxels of the phantom",
-        "",
-        markdown_table(rows, "start"),
+        *markdown_table(rows, "start"),
         "",
         "Registration wall time (all subjects, batched per subject): "
         + ", ".join(f"{name} {r['wall']:.1f} s" for name, r in rows),
-        "",
     ]
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(text))
+    report.write_section(out, TITLE, HOW_MEASURED, heading(args, device),
+                         report.configuration("intensity", args, ignore=("out", "note")), lines)
     print(f"wrote {out}")
 
 

@@ -15,29 +15,40 @@ variant once for ``--min-time`` seconds; the median over rounds is reported, wit
 drifting clock or a busy neighbour shows. Registers, local (spilled) bytes and resident blocks of 256
 threads per SM come from the CUDA driver for each compiled kernel.
 
-    python -m bench.kernel_variants --sizes 128 200 --batch 256 --out kernel_variants.md
+    python -m bench.kernel_variants --sizes 128 200 --batch 256 --out bench/results/kernel_variants.md
+
+``--out`` replaces the section of the same configuration in the results file (``bench.report``).
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
-import datetime
+import dataclasses
 import glob
 import os
 import re
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 
 import warpdrr
+from bench import report
+from bench.drr_speed import cuda_call_seconds
 from warpdrr.kernels import raymarch
 
-from .drr_speed import cuda_call_seconds
-from .environment import machine_description, versions
+TITLE = "Kernel code-generation variants"
+HOW_MEASURED = """\
+Made by `python -m bench.kernel_variants` (its module docstring says what is measured); one section per
+configuration, the newest run of it. Each variant is the shipped ray-march kernel's source compiled
+with other Warp kernel options (a register cap, Warp's grid-stride loop), timed interleaved with the
+shipped kernels in one process: forward DRR/s of each forward variant (both samplers), and
+forward+backward DRR/s of each pose-adjoint variant (texture forward, so they differ in the adjoint
+only). Registers, spilled bytes and resident blocks of 256 threads per SM come from the CUDA driver.
+The last column compares each variant's image or pose gradient with the shipped kernel's.
+"""
 
 # label -> Warp kernel options merged over the shipped ones (None removes a cap).
 FORWARD_VARIANTS = {
@@ -58,10 +69,7 @@ ADJOINT_VARIANTS = {
 
 def geometry(size: int) -> warpdrr.Geometry:
     """The paper's C-arm at ``size`` x ``size`` pixels over the same field of view, ~256 samples per ray."""
-    paper = warpdrr.Geometry.paper()
-    return warpdrr.Geometry(
-        sdd=paper.sdd, sid=paper.sid, height=size, width=size, pixel_size=paper.pixel_size * 128 / size, step=1.0018
-    )
+    return dataclasses.replace(warpdrr.Geometry.paper().with_detector(size), step=1.0018)
 
 
 def timed(step, min_time: float) -> float:
@@ -112,16 +120,21 @@ def slug(label: str) -> str:
     return "_" + re.sub(r"[^a-z0-9]+", "_", label.lower()).strip("_")
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[128, 200], help="square detector sizes, pixels")
     p.add_argument("--batch", type=int, default=256, help="poses per call")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--min-time", type=float, default=0.12, help="seconds per variant per round")
-    p.add_argument("--out", type=Path, default=None, help="write the markdown section here")
-    args = p.parse_args(argv)
+    p.add_argument("--out", type=Path, default=None, help="results file to write the run's section into (default: print)")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     if not torch.cuda.is_available():
         raise SystemExit("bench.kernel_variants measures CUDA code generation: it needs a CUDA GPU")
+    out = None if args.out is None else report.check_output(args.out, TITLE)
     started = time.perf_counter()
     device = torch.device("cuda")
     volume = warpdrr.pelvis_phantom(20).to(device)
@@ -192,42 +205,34 @@ def main(argv=None) -> None:
         use()
         names = {key: (forward[(key[1], key[2])] if key[0] == "forward" else adjoint[key[2]]).key for key in results}
         resources = kernel_resources(sorted(set(names.values())))
-        lines += [
-            f"### {size} x {size}, batch {args.batch}",
-            "",
-            "| mode | kernel | variant | DRR/s | vs shipped | spread over rounds | registers | local bytes | blocks/SM "
-            "| result vs shipped |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-        ]
+        rows = []
         for key, times in results.items():
             median = statistics.median(times)
             base = statistics.median(results[(key[0], key[1], "shipped")])
             regs, local, blocks = resources.get(names[key], ("?", "?", "?"))
-            lines.append(
-                f"| {key[0]} | {key[1]} | {key[2]} | {args.batch / median:,.0f} | {base / median:.2f}x | "
-                f"{min(times) / median:.2f}-{max(times) / median:.2f} | {regs} | {local} | {blocks} | {agreement[key]} |"
-            )
-        lines.append("")
+            rows.append([*key, f"{args.batch / median:,.0f}", f"{base / median:.2f}x",
+                         f"{min(times) / median:.2f}-{max(times) / median:.2f}", regs, local, blocks, agreement[key]])
+        lines += ["", f"### {size} x {size}, batch {args.batch}", "",
+                  *report.table(["mode", "kernel", "variant", "DRR/s", "vs shipped", "spread over rounds", "registers",
+                                 "local bytes", "blocks/SM", "result vs shipped"], rows)]
 
-    header = [
-        f"## Kernel variants: {datetime.date.today().isoformat()}",
-        "",
-        f"- Machine: {machine_description(device)}.",
-        f"- Versions: {versions()}.",
-        f"- Command: `python -m bench.kernel_variants {' '.join(argv if argv is not None else sys.argv[1:])}` "
-        f"({time.perf_counter() - started:.0f} s).",
+    header = report.run_header(device, report.command("bench.kernel_variants", argv),
+                               seconds=time.perf_counter() - started)
+    header += [
         "- Scene: warpdrr.pelvis_phantom(20), the paper's C-arm at each size over the same field of view, step "
         "1.0018 mm (about 256 samples per ray), poses `sample_poses(B, 'gao')` (seed 0), empty-space skipping on.",
         f"- Shipped options: forward {raymarch.FORWARD_OPTIONS}, pose adjoint {raymarch.POSE_ADJOINT_OPTIONS}. "
         "Forward+backward rows use the texture forward, so they differ in the adjoint only. The last column "
         "compares each variant's image (forward) or pose gradient (forward+backward) with the shipped kernel's: "
         "identical, or the relative L2 difference.",
-        "",
     ]
-    text = "\n".join(header + lines)
-    print(text)
-    if args.out:
-        args.out.write_text(text)
+    heading = f"GPU, {' and '.join(f'{s} x {s}' for s in args.sizes)}, batch {args.batch}"
+    print("\n".join([f"## {heading}", "", *header, *lines]))
+    if out is not None:
+        report.write_section(out, TITLE, HOW_MEASURED, heading,
+                             report.configuration("kernel_variants", args, ignore=("out", "rounds", "min_time")),
+                             header + lines)
+        print(f"wrote {out}")
 
 
 if __name__ == "__main__":

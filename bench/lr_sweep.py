@@ -7,21 +7,31 @@ and success rate. The defaults of ``warpdrr.register`` (DEFAULT_LEARNING_RATES, 
 
     python -m bench.lr_sweep --device cuda --cases 10                  # 20 subjects x 10 cases
     python -m bench.lr_sweep --device cpu --subjects 0 5 10 15 --cases 2 --detector 64 --shape 64 --step 2
+
+The run's section replaces the section of the same configuration in ``--out`` (``bench.report``).
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import shlex
 import sys
-from pathlib import Path
+import time
 
 import torch
 
 import warpdrr
-from bench.environment import machine_description
+from bench import report
 from bench.intensity import STARTS, make_cases, markdown_table, row, run_cases
+
+TITLE = "Learning rates and pose parameterisation (training phantoms)"
+HOW_MEASURED = """\
+Made by `python -m bench.lr_sweep`; one section per configuration, the newest run of it. Each setting
+(optimizer, rotation parameterisation, learning rates) registers the same cases: DRR targets of the
+TRAINING phantoms at Gao-range poses, from the zero start and/or near starts (as `bench.intensity`).
+The stopping rule is the authors' (std(last 10) < 1e-4 from iteration 10) with the authors' `grad_ncc`.
+Learning-rate units: rotation parameters in radians, translation in mm (the authors' SGD lr 0.002
+on t / 149.25 mm equals lr_trans 44.6 here). Success: mTRE < 10 mm.
+"""
 
 # (label, register kwargs). The authors' SGD lr 0.002 on (angle-axis rad, t / 149.25 mm) is
 # lr_rot 0.002, lr_trans 0.002 * 149.25**2 = 44.6 in our (rad, mm) units.
@@ -56,8 +66,8 @@ def parse_args(argv=None):
     p.add_argument("--configs", nargs="+", type=int, default=None, help="indices into CONFIGS (default all)")
     p.add_argument("--max-iters", type=int, default=300)
     p.add_argument("--seed", type=int, default=1, help="differs from bench.intensity's seed 0")
-    p.add_argument("--out", default="bench/results/learning_rates.md")
-    p.add_argument("--note", default="")
+    p.add_argument("--out", default="bench/results/learning_rates.md", help="results file to write the run's section into")
+    p.add_argument("--note", default="", help="a line under the section's header")
     return p.parse_args(argv)
 
 
@@ -68,10 +78,12 @@ def main(argv=None) -> None:
         sys.exit(f"error: subjects {sorted(test)} are test subjects; tune on training subjects only")
     if args.cases < 1:
         sys.exit("error: --cases must be at least 1")
+    out = report.check_output(args.out, TITLE)
     configs = CONFIGS if args.configs is None else [CONFIGS[i] for i in args.configs]
     device = torch.device(args.device)
     geometry = warpdrr.Geometry.paper(step=args.step).with_detector(args.detector)
-    sections = []
+    started = time.perf_counter()
+    tables = []
     for start in args.starts:
         cases = make_cases(args.subjects, args.cases, start, args.seed)
         rows = []
@@ -81,26 +93,20 @@ def main(argv=None) -> None:
             rows.append((label, r))
             print(f"[{start}] {label}: iters {r['iterations']:.0f}, rot RMSE {r['rot_rmse']:.2f}, "
                   f"trans RMSE {r['trans_rmse']:.2f}, success {r['success_rate']:.0%} ({wall:.0f} s)", flush=True)
-        sections += [f"## start: {start}", "", markdown_table(rows, "optimizer, rotation, lr_rot (rad) / lr_trans (mm)"), ""]
-    command = "python -m bench.lr_sweep " + shlex.join(argv if argv is not None else sys.argv[1:])
-    text = [
-        "# Learning rates and pose parameterisation (training phantoms)",
-        "",
-        args.note,
-        "",
-        f"- date: {datetime.date.today().isoformat()}; machine: {machine_description(device)}; device: {device}",
-        f"- command: `{command.strip()}`",
-        f"- training subjects {args.subjects}, {args.cases} cases each, Gao range, detector {args.detector}^2 "
-        f"(Geometry.paper() field of view), phantom {args.shape}^3, step {args.step} mm, max {args.max_iters} "
-        "iterations, std(last 10) < 1e-4 from iteration 10, authors' grad_ncc",
-        "- lr units: rotation parameters in radians, translation in mm (SGD lr 0.002 on the authors' "
-        "t / 149.25 mm equals lr_trans 44.6 here)",
-        "",
-        *sections,
+        tables += ["", f"### start: {start}", "",
+                   *markdown_table(rows, "optimizer, rotation, lr_rot (rad) / lr_trans (mm)")]
+    lines = report.run_header(device, report.command("bench.lr_sweep", argv), seconds=time.perf_counter() - started)
+    lines += [
+        f"- Cases: training subjects {args.subjects}, {args.cases} each, Gao range, detector {args.detector}^2 "
+        f"(Geometry.paper() field of view), phantom {args.shape}^3, step {args.step} mm, at most {args.max_iters} "
+        "iterations.",
+        *(["", args.note] if args.note else []),
+        *tables,
     ]
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(text))
+    heading = (f"{'GPU' if device.type == 'cuda' else 'CPU'}, detector {args.detector}^2, phantom {args.shape}^3, "
+               f"step {args.step:g} mm, {args.cases} cases per subject and start")
+    report.write_section(out, TITLE, HOW_MEASURED, heading,
+                         report.configuration("lr_sweep", args, ignore=("out", "note")), lines)
     print(f"wrote {out}")
 
 

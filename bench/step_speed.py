@@ -16,24 +16,34 @@ one's median time per call. It first checks that ``graph_loss``'s grad_ncc value
 
     python -m bench.step_speed --out bench/results/step_speed.md
     python -m bench.step_speed --sizes 128 --batches 1 --rounds 3 --calls 50     # quick look
+
+``--out`` replaces the section of the same configuration in the results file (``bench.report``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import shlex
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
 import warpdrr as wd
-from bench.environment import machine_description, versions
+from bench import report
 from warpdrr.similarity import grad_ncc
+
+TITLE = "One optimisation step: render(), GraphedRenderer and graph_loss"
+HOW_MEASURED = """\
+Made by `python -m bench.step_speed` (its module docstring says what is timed); one section per
+configuration, the newest run of it. One registration-like step, the moving image, a loss against the
+target and the loss's pose gradient, timed three ways in one process: `render()` and autograd,
+`GraphedRenderer` and autograd, and `GraphedRenderer.graph_loss` (the whole step as one CUDA graph).
+Two losses: `sum(w * I)` synchronised after each call, and the authors' `grad_ncc` with its value and
+gradient copied to the host after each call, as the registration loop does. The variants alternate
+over rounds; medians per call. The section's reading is written by hand.
+"""
 
 
 def seconds_per_call(step, calls: int, synchronise_each: bool) -> float:
@@ -83,22 +93,33 @@ def variants(volume, geometry, pose, target, weights):
     }, ncc_step
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[128, 200], help="square detector sizes, pixels")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16], help="poses per call")
     parser.add_argument("--rounds", type=int, default=7, help="alternated rounds per variant")
     parser.add_argument("--calls", type=int, default=200, help="timed calls per round")
-    parser.add_argument("--out", default=None, help="markdown report to write")
-    args = parser.parse_args(argv)
+    parser.add_argument("--out", default=None, help="results file to write the run's section into (default: print)")
+    return parser.parse_args(argv)
+
+
+def configuration(args) -> str:
+    """What a results section is filed under: detectors and batches (not the rounds and calls)."""
+    return report.configuration("step_speed", args, ignore=("out", "rounds", "calls"))
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     if not torch.cuda.is_available():
         sys.exit("bench.step_speed times CUDA graphs: it needs a CUDA GPU")
     if args.rounds < 1 or args.calls < 1:
         sys.exit("--rounds and --calls must be positive")
+    out = None if args.out is None else report.check_output(args.out, TITLE)
+    started = time.perf_counter()
     device = torch.device("cuda")
     volume = wd.pelvis_phantom(20).to(device)
     paper = wd.Geometry.paper()
-    lines = []
+    rows = []
     checks = []
     for size in args.sizes:
         for batch in args.batches:
@@ -126,35 +147,28 @@ def main(argv=None) -> None:
                         times.setdefault((name, loss_name), []).append(seconds_per_call(step, args.calls, synchronise_each))
             for loss_name in steps["render()"]:
                 ms = {name: 1e3 * statistics.median(times[(name, loss_name)]) for name in steps}
-                lines.append(
-                    f"| {size} x {size} | {batch} | {loss_name} | {ms['render()']:.3f} | {ms['GraphedRenderer']:.3f} | "
-                    f"{ms['graph_loss']:.3f} | {ms['render()'] / ms['graph_loss']:.2f}x | "
-                    f"{ms['GraphedRenderer'] / ms['graph_loss']:.2f}x |"
-                )
-                print(lines[-1], flush=True)
-    report = "\n".join([
-        f"## One optimisation step, three ways: {datetime.date.today().isoformat()}",
-        "",
-        f"- Machine: {machine_description(device)}",
-        f"- Versions: {versions()}",
-        f"- Command: `python -m bench.step_speed {shlex.join(sys.argv[1:] if argv is None else argv)}`",
+                rows.append([
+                    f"{size} x {size}", batch, loss_name, f"{ms['render()']:.3f}", f"{ms['GraphedRenderer']:.3f}",
+                    f"{ms['graph_loss']:.3f}", f"{ms['render()'] / ms['graph_loss']:.2f}x",
+                    f"{ms['GraphedRenderer'] / ms['graph_loss']:.2f}x",
+                ])
+                print(" | ".join(map(str, rows[-1])), flush=True)
+    lines = report.run_header(device, report.command("bench.step_speed", argv), seconds=time.perf_counter() - started)
+    lines += [
         f"- Scene: warpdrr.pelvis_phantom(20); poses `sample_poses(B, 'gao')` (seed 0), target rendered at "
         f"seed 1's; step 1.0018 mm; {args.rounds} alternated rounds of {args.calls} calls, medians.",
         "- graph_loss against render() and autograd (grad_ncc):",
         *checks,
         "",
-        "| detector | B | loss | render() + autograd, ms | GraphedRenderer + autograd, ms | graph_loss, ms "
-        "| graph_loss vs render() | graph_loss vs GraphedRenderer |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-        *lines,
-        "",
-    ])
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(report)
-        print(f"wrote {args.out}")
-    else:
-        print(report)
+        *report.table(["detector", "B", "loss", "render() + autograd, ms", "GraphedRenderer + autograd, ms",
+                       "graph_loss, ms", "graph_loss vs render()", "graph_loss vs GraphedRenderer"], rows),
+    ]
+    heading = (f"GPU, {' and '.join(f'{s} x {s}' for s in args.sizes)}, "
+               f"batches {', '.join(map(str, args.batches))}")
+    print("\n".join([f"## {heading}", "", *lines]))
+    if out is not None:
+        report.write_section(out, TITLE, HOW_MEASURED, heading, configuration(args), lines)
+        print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -99,9 +99,9 @@ def test_held_memory_adds_a_batchs_parts_and_refuses_to_report_a_negative_size()
 
 
 def test_a_call_needs_its_peak_plus_what_a_graph_row_holds_or_built():
-    plain = Renderer("peer", "", None, "")
+    plain = Renderer("peer", "", None)
     assert call_needs_mb(plain, 1, "fwd", 3.0) == 3.0
-    graphed = Renderer("graphed", "", None, "", keeps_graphs=True)
+    graphed = Renderer("graphed", "", None, keeps_graphs=True)
     # (batch, warm-up's mode) -> (peak while built, left allocated)
     graphed.built_mb = {(1, "fwd"): (1.5, 0.5), (16, "fwd"): (2.0, 1.0)}
     assert call_needs_mb(graphed, 1, "fwd", 0.25) == 1.5  # the build's peak: the graphs' temporaries
