@@ -981,6 +981,13 @@ def make_peers(target: Path) -> None:
         # DiffDRR ships a 34 MB example CT under diffdrr/data; the benchmark never loads it.
         ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.nii.gz", "*.nii", "*.h5")
         shutil.copytree(source, destination, ignore=ignore)
+        # The package's metadata too: jaxtyping reads its own version from it on import, and the
+        # report's version line reads the peers' versions from it.
+        for info in source.parent.glob("*.dist-info"):
+            if info.name.split("-", 1)[0].lower() == package.lower():  # {name}-{version}.dist-info
+                if (target / info.name).exists():
+                    shutil.rmtree(target / info.name)
+                shutil.copytree(info, target / info.name)
     standin = target / "torchio"
     if standin.exists():
         shutil.rmtree(standin)
