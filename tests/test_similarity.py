@@ -143,3 +143,113 @@ def test_bad_inputs_are_named():
         S.grad_ncc(img, img, padding="reflect")
     with pytest.raises(ValueError, match="unknown similarity"):
         S.get_similarity("mutual_information")
+
+
+# ----------------------------------------------------------------------------------- masks
+def _box_mask(batch, size, top, bottom, left, right):
+    mask = torch.zeros(batch, size, size, dtype=torch.bool)
+    mask[:, top:bottom, left:right] = True
+    return mask
+
+
+@pytest.mark.parametrize("name", sorted(S.SIMILARITIES))
+def test_masked_out_pixels_do_not_change_the_loss(name):
+    fn = S.SIMILARITIES[name]
+    a, b = _blobs(2, seed=10), _blobs(2, seed=11)
+    mask = _box_mask(2, 32, 4, 26, 3, 30)
+    mask[1, 10:14, 10:14] = False  # a hole, as a cut face's band can leave
+    garbage = torch.rand(a.shape, generator=torch.Generator().manual_seed(0), dtype=a.dtype) * 50
+    b2 = torch.where(mask, b, garbage)
+    a2 = torch.where(mask, a, -garbage)
+    reference = fn(a, b, mask=mask)
+    torch.testing.assert_close(fn(a2, b2, mask=mask), reference, rtol=1e-12, atol=1e-12)
+    assert torch.all((fn(a2, b2) - reference).abs() > 1e-3)  # unmasked, the garbage counts
+
+
+def test_masked_ncc_is_ncc_of_the_masked_region():
+    a, b = _blobs(2, seed=12), _blobs(2, seed=13)
+    mask = _box_mask(2, 32, 5, 21, 2, 29)
+    torch.testing.assert_close(S.ncc(a, b, mask=mask), S.ncc(a[:, 5:21, 2:29], b[:, 5:21, 2:29]), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("fn", [S.grad_ncc, S.grad_ncc_standard])
+def test_masked_gradient_losses_read_gradients_inside_the_mask_only(fn):
+    # A gradient pixel counts where its 3 x 3 neighbourhood lies in the mask: for a box mask, the
+    # Sobel gradients of the box's interior, i.e. the unmasked loss's terms on the crop's interior.
+    a, b = _blobs(2, seed=14), _blobs(2, seed=15)
+    mask = _box_mask(2, 32, 4, 24, 6, 30)
+    ax, ay = S.sobel(a)
+    bx, by = S.sobel(b)
+    inner = (slice(None), slice(5, 23), slice(7, 29))
+
+    def corr(p, q):
+        p = p - p.mean(dim=(-2, -1), keepdim=True)
+        q = q - q.mean(dim=(-2, -1), keepdim=True)
+        if fn is S.grad_ncc:  # the authors' denominator, sum |p||q|
+            return (p * q).sum(dim=(-2, -1)) / torch.sqrt(p * p * q * q + 1e-10).sum(dim=(-2, -1))
+        return (p * q).sum(dim=(-2, -1)) / torch.sqrt((p * p).sum(dim=(-2, -1)) * (q * q).sum(dim=(-2, -1)) + 1e-10)
+
+    expected = 1 - 0.5 * corr(ax[inner], bx[inner]) - 0.5 * corr(ay[inner], by[inner])
+    torch.testing.assert_close(fn(a, b, mask=mask), expected, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["ncc", "multiscale_ncc"])
+def test_full_mask_is_the_unmasked_loss(name):
+    fn = S.SIMILARITIES[name]
+    a, b = _blobs(3, seed=16), _blobs(3, seed=17)
+    full = torch.ones(3, 32, 32, dtype=torch.bool)
+    torch.testing.assert_close(fn(a, b, mask=full), fn(a, b), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(fn(a, b, mask=full.double()), fn(a, b), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(S.SIMILARITIES))
+def test_masked_cases_are_independent_and_differentiable(name):
+    fn = S.SIMILARITIES[name]
+    a, b = _blobs(4, seed=18).float(), _blobs(4, seed=19).float()
+    mask = _box_mask(4, 32, 2, 30, 2, 30)
+    mask[2] = False  # nothing left: correlation 0, loss 1, finite gradients
+    a.requires_grad_(True)
+    batched = fn(a, b, mask=mask)
+    for i in range(4):
+        assert torch.equal(fn(a[i : i + 1], b[i : i + 1], mask=mask[i : i + 1]), batched[i : i + 1])
+    torch.testing.assert_close(batched[2], torch.tensor(1.0), rtol=0, atol=1e-6)
+    batched.sum().backward()
+    assert torch.isfinite(a.grad).all()
+    assert float(a.grad[2].abs().max()) == 0.0
+    assert float(a.grad[0].abs().sum()) > 0
+    # A shared (H, W) mask broadcasts over the batch.
+    torch.testing.assert_close(fn(a, b, mask=mask[0]), fn(a, b, mask=mask[0].expand(4, -1, -1)))
+
+
+def test_bad_masks_are_named():
+    img = _blobs(2)
+    with pytest.raises(ValueError, match="mask"):
+        S.ncc(img, img, mask=torch.ones(2, 16, 16, dtype=torch.bool))
+    with pytest.raises(ValueError, match="mask"):
+        S.ncc(img, img, mask=torch.ones(3, 32, 32, dtype=torch.bool))
+    with pytest.raises(TypeError, match="bool or floating point"):
+        S.grad_ncc(img, img, mask=torch.ones(2, 32, 32, dtype=torch.int64))
+    with pytest.raises(TypeError, match="mask must be a torch tensor"):
+        S.multiscale_ncc(img, img, mask=[[True]])
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("name", sorted(S.SIMILARITIES))
+def test_masked_losses_capture_in_a_cuda_graph(name):
+    fn = S.SIMILARITIES[name]
+    a, b = _blobs(4, seed=20).float().cuda(), _blobs(4, seed=21).float().cuda()
+    mask = _box_mask(4, 32, 3, 29, 1, 31).cuda()
+    expected = fn(a, b, mask=mask)
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        fn(a, b, mask=mask)  # warm up outside the capture
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out = fn(a, b, mask=mask)
+    mask.copy_(_box_mask(4, 32, 5, 27, 4, 28).cuda())  # refreshed in place, as a host hook would
+    graph.replay()
+    torch.cuda.synchronize()
+    torch.testing.assert_close(out, fn(a, b, mask=mask))
+    assert not torch.equal(out, expected)

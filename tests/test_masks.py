@@ -1,0 +1,130 @@
+"""Masks for registration against radiographs: cut faces of a CT, detector borders."""
+
+import pytest
+import torch
+
+import warpdrr
+from warpdrr.register.masks import FACES, border_mask, cut_faces
+
+SPACING = 4.0
+
+
+def _cylinder(n=24, cut=True):
+    """A water cylinder along volume axis 1 (superior-inferior) in air, mm grid of SPACING.
+
+    ``cut=True``: it runs through the whole grid (a CT's field of view cuts it at both ends);
+    ``False``: it stops 3 voxels short of each end with rounded (ball) caps, a natural boundary.
+    """
+    k, i, j = torch.meshgrid(*(torch.arange(n, dtype=torch.float32) - (n - 1) / 2,) * 3, indexing="ij")
+    radius = n / 4
+    inside = (k**2 + j**2) <= radius**2
+    if not cut:
+        half = n / 2 - 3 - radius  # straight part, then a ball cap of the cylinder's radius
+        beyond = (i.abs() - half).clamp_min(0)
+        inside = (k**2 + j**2 + beyond**2) <= radius**2
+    return warpdrr.Volume(inside.to(torch.float32) * 0.0192, (SPACING,) * 3)
+
+
+def test_cut_faces_found_where_the_grid_cuts_the_tissue():
+    assert cut_faces(_cylinder(cut=True)).faces == ("superior", "inferior")
+    assert cut_faces(_cylinder(cut=False)).faces == ()
+    assert cut_faces(_cylinder(cut=False), min_ratio=0.0).faces == ("superior", "inferior")
+    # Faces asked for by name, without the ratio test, count wherever they hold tissue.
+    assert cut_faces(_cylinder(cut=True), faces=tuple(FACES), min_ratio=0.0).faces == tuple(FACES)
+
+
+def test_one_sided_cut():
+    volume = _cylinder(cut=True)
+    values = volume.values.clone()
+    values[:, :8] = 0  # the grid's top rows are air: the superior end is now the flat top of the tissue
+    values[:, 8] *= 0.5
+    assert cut_faces(warpdrr.Volume(values, volume.spacing)).faces == ("superior", "inferior")
+    capped = _cylinder(cut=False).values.clone()
+    capped[:, 12:] = _cylinder(cut=True).values[:, 12:]  # a ball cap on top, cut at the bottom
+    assert cut_faces(warpdrr.Volume(capped, volume.spacing)).faces == ("inferior",)
+
+
+def _ap_geometry():
+    return warpdrr.Geometry(sdd=1020.0, sid=800.0, height=32, width=32, pixel_size=6.0, step=1.0)
+
+
+def test_mask_covers_rays_beyond_the_cut_faces_and_only_those():
+    volume = _cylinder(cut=True)
+    cuts = cut_faces(volume)
+    geometry = _ap_geometry()
+    pose = torch.zeros(1, 6)
+    mask = cuts.mask(pose, geometry)[0]
+    assert mask.shape == (32, 32) and mask.dtype == torch.bool
+    # AP view: the cylinder is a vertical band of columns; rows beyond the grid's top and bottom
+    # (the extruded cylinder) are masked inside that band, every row is kept outside it.
+    drr = warpdrr.render(volume, pose, geometry)[0]
+    band = drr[16] > 0.3 * drr[16].max()  # columns whose rays cross the cylinder well inside
+    half_rows = volume.extent[1] / 2 * geometry.magnification / geometry.pixel_size
+    rows = (torch.arange(32) - 15.5).abs()
+    beyond = rows > half_rows + 1
+    within = rows < half_rows - 1
+    assert not mask[beyond][:, band].any()
+    assert mask[within][:, band].all()
+    near_band = torch.nn.functional.max_pool1d(band[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+    assert mask[:, ~near_band].all()
+
+
+def test_mask_follows_the_pose():
+    volume = _cylinder(cut=True)
+    cuts = cut_faces(volume)
+    geometry = _ap_geometry()
+    still = cuts.mask(torch.zeros(1, 6), geometry)
+    moved = cuts.mask(torch.tensor([[0.0, 0.0, 0.0, 0.0, 30.0, 0.0]]), geometry)  # 30 mm inferior
+    # Moving the volume down (+y, towards the image's last rows) moves the masked regions with it:
+    # more masked rows above the centre, fewer below.
+    rows_still = (~still[0]).any(1)
+    rows_moved = (~moved[0]).any(1)
+    assert rows_moved[:16].sum() > rows_still[:16].sum()
+    assert rows_moved[16:].sum() < rows_still[16:].sum()
+    # The masks of a batch are those of each pose alone.
+    both = cuts.mask(torch.cat([torch.zeros(1, 6), torch.tensor([[0.0, 0.0, 0.0, 0.0, 30.0, 0.0]])]), geometry)
+    assert torch.equal(both[:1], still) and torch.equal(both[1:], moved)
+
+
+def test_mask_of_a_tilted_view_masks_rays_entering_through_a_face():
+    # Tilted 60 deg about x, rays cross the top face into the cylinder: the pixels over the face
+    # are masked even though their rays hold tissue of the CT.
+    volume = _cylinder(cut=True)
+    cuts = cut_faces(volume)
+    geometry = _ap_geometry()
+    pose = torch.tensor([[60.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    drr = warpdrr.render(volume, pose, geometry)[0]
+    mask = cuts.mask(pose, geometry)[0]
+    assert (~mask & (drr > 0)).any()
+    assert (mask & (drr > 0)).any()
+
+
+def test_no_cut_faces_masks_nothing():
+    cuts = cut_faces(_cylinder(cut=False))
+    assert cuts.extrusion is None
+    assert cuts.mask(torch.zeros(2, 6), _ap_geometry()).all()
+
+
+def test_cut_faces_bad_input():
+    volume = _cylinder()
+    with pytest.raises(ValueError, match="unknown faces"):
+        cut_faces(volume, faces=("top",))
+    with pytest.raises(TypeError, match="warpdrr.Volume"):
+        cut_faces(volume.values)
+    with pytest.raises(ValueError, match="tissue threshold"):
+        cut_faces(warpdrr.Volume(torch.zeros(4, 4, 4), (1.0,) * 3))
+    with pytest.raises(ValueError, match="extend_mm"):
+        cut_faces(volume, extend_mm=-1.0)
+    with pytest.raises(ValueError, match="depth"):
+        cut_faces(volume, depth=0)
+
+
+def test_border_mask():
+    geometry = _ap_geometry()
+    mask = border_mask(geometry, 3, batch=2)
+    assert mask.shape == (2, 32, 32)
+    assert int(mask[0].sum()) == 26 * 26
+    assert not mask[:, :3].any() and not mask[:, :, -3:].any()
+    assert border_mask(geometry, 0).all()
+    with pytest.raises(ValueError, match="leaves nothing"):
+        border_mask(geometry, 16)
