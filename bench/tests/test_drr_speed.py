@@ -77,16 +77,17 @@ def test_graphed_loss_row_gives_the_pose_gradient_of_the_timed_loss():
     d sum(w * I) / d pose, here against autograd through render()."""
     import warpdrr as wd
     from bench.drr_speed import backward_step, make_renderer
-    from test_render import GEOMETRY, blob_volume, random_poses
 
-    volume = blob_volume()
-    row = make_renderer("warpdrr-graphed-loss", volume, GEOMETRY, 32, torch.device("cpu"))
-    pose = random_poses(2, seed=60, dtype=torch.float32)
-    weights = torch.rand((2, GEOMETRY.height, GEOMETRY.width), generator=torch.Generator().manual_seed(9))
+    volume = wd.pelvis_phantom(20, shape=24)  # 10.7 mm voxels: a coarse pelvis, quick on one CPU core
+    geometry = wd.Geometry.paper(step=4.0).with_detector(12, 10)
+    row = make_renderer("warpdrr-graphed-loss", volume, geometry, 32, torch.device("cpu"))
+    pose = wd.sample_poses(2, "gao", generator=torch.Generator().manual_seed(60))
+    weights = torch.rand((2, geometry.height, geometry.width), generator=torch.Generator().manual_seed(9))
     leaf = pose.clone().requires_grad_(True)
-    (wd.render(volume, leaf, GEOMETRY) * weights).sum().backward()
+    (wd.render(volume, leaf, geometry) * weights).sum().backward()
+    assert leaf.grad.abs().min() > 0  # every pose parameter moves the image
     torch.testing.assert_close(row.gradient(pose, weights), leaf.grad, rtol=1e-5, atol=1e-7)
-    assert torch.equal(row(pose), wd.render(volume, pose, GEOMETRY))
+    assert torch.equal(row(pose), wd.render(volume, pose, geometry))
     backward_step(row, pose, weights)()  # the timed step runs the same gradient
 
 
@@ -98,9 +99,9 @@ def test_held_memory_adds_a_batchs_parts_and_refuses_to_report_a_negative_size()
 
 
 def test_a_call_needs_its_peak_plus_what_a_graph_row_holds_or_built():
-    plain = Renderer("peer", "", None, "")
+    plain = Renderer("peer", "", None)
     assert call_needs_mb(plain, 1, "fwd", 3.0) == 3.0
-    graphed = Renderer("graphed", "", None, "", keeps_graphs=True)
+    graphed = Renderer("graphed", "", None, keeps_graphs=True)
     # (batch, warm-up's mode) -> (peak while built, left allocated)
     graphed.built_mb = {(1, "fwd"): (1.5, 0.5), (16, "fwd"): (2.0, 1.0)}
     assert call_needs_mb(graphed, 1, "fwd", 0.25) == 1.5  # the build's peak: the graphs' temporaries
