@@ -3,6 +3,7 @@
 Small on purpose (one CPU core, < 90 s): synthetic 32^3 volumes, a 32 x 32 detector, a few epochs.
 """
 
+import hashlib
 import json
 import math
 
@@ -302,7 +303,9 @@ def test_tiny_training_run(trained, volumes):
     target = render(volumes[2], sample_poses(5, "gao", torch.Generator().manual_seed(9)), GEO)
     diff = (loaded.predict(target, volume=volumes[2]) - model.predict(target, volume=volumes[2])).abs()
     assert diff[:, :3].max() < 0.1 and diff[:, 3:].max() < 0.1
-    assert loaded.metadata == json.loads(model.saved_path.with_suffix(".json").read_text())
+    sidecar = json.loads(model.saved_path.with_suffix(".json").read_text())
+    assert sidecar.pop("sha256") == hashlib.sha256(model.saved_path.read_bytes()).hexdigest()
+    assert loaded.metadata == sidecar
 
 
 def test_resume_continues_and_checks_settings(trained, volumes, capsys):
