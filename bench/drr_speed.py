@@ -83,7 +83,7 @@ import torch
 
 from bench import report
 from bench.environment import machine_description, versions
-from warpdrr import (Geometry, GraphedRenderer, Volume, pelvis_phantom, pose_to_rt, ray_directions, render,
+from warpdrr import (Geometry, GraphedRenderer, Volume, bridge, pelvis_phantom, pose_to_rt, ray_directions, render,
                      sample_poses)
 from warpdrr.outputs import atomic_write_text, check_output
 
@@ -105,8 +105,8 @@ DEFAULT_RENDERERS = ("warpdrr", "warpdrr-noskip", "nanodrr", "diffdrr-siddon", "
 TITLE = "DRR throughput: warpdrr against nanodrr and DiffDRR"
 HOW_MEASURED = """\
 Made by `python -m bench.drr_speed` (its module docstring says what is measured and how); one section
-per configuration, the newest run of it, each with its machine, versions, commit, date and command.
-A section is the script's output, and a "Read by hand" part where one was added; git has every run.
+per configuration, the newest run of it, each with its machine, versions, date and command. A
+section is the script's output, and a "Read by hand" part where one was added.
 
 - What: DRRs per second, forward (`torch.no_grad`) and forward+backward (the pose gradient of
   `sum(w * I)`, `w` a fixed random image), the median per call after warm-up; on CUDA the peak of
@@ -197,7 +197,7 @@ def skip_statistics(volume: Volume, pose: torch.Tensor, geometry: Geometry, cell
     """What empty-space skipping saves on these rays, simulated in torch (float64) with the kernels'
     rules (``kernels.raymarch.cell_segment``): a probe at each cell a ray enters; an occupied cell's
     samples are evaluated, an empty cell's probe leaps to the exit of the cube of empty cells around
-    it that ``Volume.empty_space`` vouches for.
+    it that ``warpdrr.bridge.empty_space`` vouches for.
 
     Returns the mean dense samples per hit ray, the mean samples warpdrr evaluates in occupied cells,
     and the mean numbers of probes of empty and of occupied cells, per hit ray.
@@ -205,8 +205,8 @@ def skip_statistics(volume: Volume, pose: torch.Tensor, geometry: Geometry, cell
     dense = warp_samples_per_ray(volume, pose, geometry)
     near, far = support_chords(volume, pose, geometry)
     hit = far > near
-    occupancy = volume.occupancy(cell).cpu()
-    distance = volume.empty_space(cell).cpu().long().reshape(-1)
+    occupancy = bridge.occupied_cells(volume.values, cell).cpu()
+    distance = bridge.empty_space(volume.values, cell).cpu().long().reshape(-1)
     rotations, translations = pose_to_rt(pose.detach().cpu().to(torch.float64))
     grid = torch.tensor(volume.shape[::-1], dtype=torch.float64)
     spacing = torch.tensor(volume.spacing[::-1], dtype=torch.float64)
@@ -1083,14 +1083,12 @@ def main(argv=None) -> None:
     held_notes: dict = {}  # renderer -> what its graphed renderers hold, per size
     budget_hit = False
     base = Geometry(sdd=args.sdd, sid=args.sid, height=128, width=128, pixel_size=2.176)
-    from warpdrr.render import DEFAULT_CELL
-
     for size in args.sizes:
         geometry = base.with_detector(size, size)
         step = matched_step(volume_cpu, stats_poses, geometry, args.samples)
         geometry = Geometry(**{**geometry.to_dict(), "step": step})
-        st = skip_statistics(volume_cpu, stats_poses, geometry, DEFAULT_CELL)
-        stats[size] = {"step": step, "cell": DEFAULT_CELL, **st}
+        st = skip_statistics(volume_cpu, stats_poses, geometry, bridge.DEFAULT_CELL)
+        stats[size] = {"step": step, "cell": bridge.DEFAULT_CELL, **st}
         print(f"{size}x{size}: step {step:.4f} mm, {st}", flush=True)
         renderers = {}
         for name in args.renderers:

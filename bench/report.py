@@ -2,7 +2,7 @@
 
 A results file holds the current state of one benchmark: a title, a short "how measured" that the
 benchmark owns, then one section per configuration, the newest run of it. Every section starts with
-the same header (machine, versions, git commit, date, command). Writing a run replaces the section of
+the same header (machine, versions, date, command). Writing a run replaces the section of
 the same configuration and keeps the others, so a file never grows by appending; git keeps the
 history. A section is found again by the configuration line this module writes under its heading, an
 HTML comment (not shown when the markdown is rendered)::
@@ -27,7 +27,6 @@ import argparse
 import datetime
 import re
 import shlex
-import subprocess
 import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -38,7 +37,6 @@ from bench.environment import machine_description, versions
 from warpdrr.outputs import atomic_write_text
 from warpdrr.outputs import check_output as check_writable
 
-ROOT = Path(__file__).resolve().parents[1]
 MARKER = re.compile(r"^<!-- configuration: (.*) -->$")
 
 
@@ -48,22 +46,6 @@ def command(module: str, argv: Sequence[str] | None = None) -> str:
     return " ".join(["python", "-m", module, shlex.join(arguments)]).strip()
 
 
-def git_state(given: str | None = None) -> str:
-    """HEAD of this checkout, marked dirty when warpdrr/, init_net/ or bench/ differ from it; where the
-    tree is no git checkout (a copy on a GPU machine), ``given`` (a commit the caller was told)."""
-    fallback = f"{given} (given; no git checkout here)" if given else "unknown (not a git checkout)"
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "warpdrr", "init_net", "bench"], cwd=ROOT,
-                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return fallback
-    if given and not head.startswith(given):
-        head += f" (given: {given})"
-    return head + (" (dirty: uncommitted changes in warpdrr/, init_net/ or bench/)" if dirty else "")
-
-
 def run_header(
     device: torch.device | str,
     command_line: str,
@@ -71,17 +53,15 @@ def run_header(
     extra_versions: Iterable[str] = (),
     seconds: float | None = None,
     load_at_start: float | None = None,
-    commit: str | None = None,
 ) -> list[str]:
-    """The lines every section starts with: machine, versions, commit, date, command (and its run time
-    in seconds, if given). ``extra_versions`` names packages besides python, torch, warp and warpdrr;
-    ``load_at_start`` is the CPU load average when the run began (CPU timings on shared machines);
-    ``commit`` is recorded where the tree is not a git checkout."""
+    """The lines every section starts with: machine, versions, date, command (and its run time in
+    seconds, if given). ``extra_versions`` names packages besides python, torch, warp and warpdrr;
+    ``load_at_start`` is the CPU load average when the run began (CPU timings on shared machines).
+    Which code ran is the commit that wrote the section (git log of the results file)."""
     took = f" ({seconds:.0f} s)" if seconds is not None else ""
     return [
         f"- Machine: {machine_description(device, load_at_start)}.",
         f"- Versions: {versions(*extra_versions)}.",
-        f"- Commit: {git_state(commit)}.",
         f"- Date: {datetime.date.today().isoformat()}.",
         f"- Command: `{command_line}`{took}.",
     ]

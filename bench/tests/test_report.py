@@ -46,8 +46,8 @@ def test_table_rows_must_match_the_header():
         report.table(["a", "b"], [[1, 2, 3]])
 
 
-def test_the_header_names_machine_versions_commit_date_and_command():
+def test_the_header_names_machine_versions_date_and_command():
     lines = report.run_header("cpu", report.command("bench.speed", ["--sizes", "128"]), seconds=12.3)
-    assert [line.split(":")[0] for line in lines] == ["- Machine", "- Versions", "- Commit", "- Date", "- Command"]
+    assert [line.split(":")[0] for line in lines] == ["- Machine", "- Versions", "- Date", "- Command"]
     assert lines[-1] == "- Command: `python -m bench.speed --sizes 128` (12 s)."
     assert "warpdrr " in lines[1] and "torch " in lines[1]

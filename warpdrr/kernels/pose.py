@@ -5,7 +5,7 @@ dL/dR, dL/dt to dL/dpose (kernel ``pose_gradient``), and the NaN / infinity test
 
 Together they do what ``warpdrr.geometry.pose_to_rt`` and torch autograd would do in some thirty
 small torch operations per call, each a separate launch on a GPU, plus the autograd graph; at batch 1
-a render call is bound by such per-call work (bench/results/drr_speed.md). ``pose_to_rt`` stays the
+a render call is bound by such per-call work. ``pose_to_rt`` stays the
 reference (and the path of the twice-differentiable torch renderer); tests/test_render.py checks
 that both agree.
 
@@ -70,8 +70,8 @@ def pose_gradient(
     """One block per pose (launched tiled): sum the pose adjoint's per-block partials (dL/dR
     row-major, then dL/dt), thread ``lane`` taking blocks lane, lane + block_dim, ... in order and a
     block-wide tile sum adding the threads' sums, so the result is deterministic; then chain dL/dR
-    to the three angles (per degree). A single thread adding hundreds of blocks' partials took 24 us
-    at 200 x 200, batch 1 (bench/results/drr_speed.md)."""
+    to the three angles (per degree). A single thread adding hundreds of blocks' partials would take
+    about 24 us at 200 x 200, batch 1."""
     b, lane = wp.tid()
     own = vec12()
     block = lane

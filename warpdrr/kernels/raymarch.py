@@ -46,8 +46,8 @@ a thread per (ray, segment):
   a second launch and a buffer, so only CUDA-graph replays (``warpdrr.GraphedRenderer``), where
   those cost the host nothing, use it. Its pixels add the same samples as ``drr_forward`` in
   another order: equal to float rounding (about 1e-7 relative), not bit for bit. (Summing segment
-  by segment in ``drr_forward`` too would make them bit-identical, but cost that kernel 10-13 % at
-  batches 16 and 256: bench/results/drr_speed.md.)
+  by segment in ``drr_forward`` too would make them bit-identical, but costs that kernel 10-13 % at
+  batches 16 and 256.)
 * the pose adjoint: a block per (pixel block, segment) adds its samples' terms to the partials the
   pose-gradient kernel sums anyway (no second launch), so every small CUDA launch uses it. The terms
   are added in another order than by one thread per ray: the pose gradient depends on the split in
@@ -347,7 +347,7 @@ def tiled_pixel(p: int, height: int, width: int):
     """Pixel (row, column) of thread p of a pose: each warp of 32 threads covers an 8 x 4 block of
     pixels, whose rays stay closer together through the volume than 32 rays of one row, so a warp's
     loads and occupied cells coincide more. Measured on an H100 at batch 256: 1.07-1.21x faster
-    forward, 1.14x forward+backward (bench/results/drr_speed.md). Threads past the image's right or
+    forward, 1.14x forward+backward (``python -m bench.drr_speed``). Threads past the image's right or
     bottom edge get a column or row out of range, and return."""
     tile = p // (_TILE_W * _TILE_H)
     lane = p - tile * (_TILE_W * _TILE_H)
@@ -370,7 +370,7 @@ def pixel_threads(height: int, width: int) -> int:
 
 
 # CUDA code generation, measured on an H200 at batch 256 with interleaved runs
-# (bench/results/drr_speed.md): without Warp's default grid-stride loop the forward kernels need
+# (``python -m bench.kernel_variants``): without Warp's default grid-stride loop the forward kernels need
 # 53-64 registers instead of 71-78, so 4 blocks of 256 threads fit on an SM instead of 3: 1.06-1.18x
 # faster. The pose adjoint needs 128 registers (2 blocks per SM); capped at 64 it spills a little to
 # local memory but fits 4 blocks, and is 1.14x faster forward+backward (caps of 80 and 96: 1.09-1.10x, 0.99x).
