@@ -18,7 +18,7 @@ Starts (theta0):
 Estimators: names in ``warpdrr.register.METHODS`` (``intensity``, ``miccai``, ``tmi``); an unknown name is
 skipped with a note. Registration: :func:`warpdrr.register` with ``method=<estimator>,
 similarity="grad_ncc"`` (the paper's Intensity, and the learned methods' refinement) and the default
-schedule (see the results file), ``--batch`` cases of one CT per call.
+schedule (the report states it), ``--batch`` cases of one CT per call.
 
 Outputs in ``--out`` (at most 5 files): ``table1.md`` (tables beside the paper's numbers, paired
 one-tailed t-tests, a generated "Read it"), ``table1_cases.csv.gz`` (every case, rewritten after each

@@ -22,7 +22,7 @@ from .io import load_ct
 from .io.xray import read_xray
 from .labels import LabelMap, label_mask, project_labels
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
-from . import interchange, metrics, similarity, simulate
+from . import geometry, interchange, metrics, similarity, simulate
 from .simulate import simulate_xray
 from .register import register
 
@@ -37,8 +37,7 @@ __all__ = [
     "pelvis_phantom",
     "TRAIN_SUBJECTS",
     "TEST_SUBJECTS",
-    "Geometry",
-    "Volume",
+    *geometry.__all__,
     "render",
     "render_channels",
     "simulate_xray",
@@ -47,14 +46,6 @@ __all__ = [
     "GraphedRenderer",
     "render_reference",
     "ray_directions",
-    "euler_to_matrix",
-    "matrix_to_euler",
-    "axis_angle_to_matrix",
-    "matrix_to_axis_angle",
-    "pose_to_rt",
-    "check_pose",
-    "POSE_RANGES",
-    "sample_poses",
     "register",
     "similarity",
     "metrics",

@@ -211,14 +211,7 @@ class Volume:
     """
 
     def __init__(self, values, spacing, hu=None) -> None:
-        if isinstance(values, np.ndarray):
-            if values.dtype != np.float32:
-                raise TypeError(f"Volume values must be float32, got numpy {values.dtype}; cast explicitly")
-            values = torch.from_numpy(np.ascontiguousarray(values))
-        if not isinstance(values, torch.Tensor):
-            raise TypeError(f"Volume values must be a torch tensor or numpy array, got {type(values).__name__}")
-        if values.dtype != torch.float32:
-            raise TypeError(f"Volume values must be float32, got {values.dtype}; cast explicitly")
+        values = _float32_tensor(values, "Volume values")
         if values.ndim != 3:
             raise ValueError(f"Volume values must have shape (D, H, W), got {tuple(values.shape)}")
         if values.numel() == 0:
@@ -267,16 +260,23 @@ def check_spacing(spacing, name: str = "spacing") -> tuple[float, float, float]:
     return values
 
 
+def _float32_tensor(x, name: str) -> torch.Tensor:
+    """``x``, a float32 torch tensor or numpy array, as a tensor (sharing a numpy array's memory where
+    it is contiguous), or TypeError naming ``name``: no silent casts."""
+    if isinstance(x, np.ndarray):
+        if x.dtype != np.float32:
+            raise TypeError(f"{name} must be float32, got numpy {x.dtype}; cast explicitly")
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch tensor or numpy array, got {type(x).__name__}")
+    if x.dtype != torch.float32:
+        raise TypeError(f"{name} must be float32, got {x.dtype}; cast explicitly")
+    return x
+
+
 def _check_hu(hu, values: torch.Tensor) -> torch.Tensor:
     """``hu`` as a float32 tensor on ``values``' device and grid, or TypeError / ValueError."""
-    if isinstance(hu, np.ndarray):
-        if hu.dtype != np.float32:
-            raise TypeError(f"Volume hu must be float32, got numpy {hu.dtype}; cast explicitly")
-        hu = torch.from_numpy(np.ascontiguousarray(hu))
-    if not isinstance(hu, torch.Tensor):
-        raise TypeError(f"Volume hu must be a torch tensor or numpy array, got {type(hu).__name__}")
-    if hu.dtype != torch.float32:
-        raise TypeError(f"Volume hu must be float32, got {hu.dtype}; cast explicitly")
+    hu = _float32_tensor(hu, "Volume hu")
     if tuple(hu.shape) != tuple(values.shape):
         raise ValueError(f"Volume hu has shape {tuple(hu.shape)} but values have {tuple(values.shape)}")
     if hu.device != values.device:

@@ -1,26 +1,18 @@
 """The built-in procedural pelvis cohort: :func:`pelvis_phantom` (subjects 0-19 train, 20-24 test)."""
 
+from . import pelvis
 from .pelvis import (
     FIELD_MM,
     GRID_CENTRE,
     PARAMETER_RANGES,
     TEST_SUBJECTS,
     TRAIN_SUBJECTS,
+    hu_from_mu,
     pelvis_parameters,
     pelvis_phantom,
 )
 
-__all__ = [
-    "cohort",
-    "parse_subjects",
-    "pelvis_phantom",
-    "pelvis_parameters",
-    "PARAMETER_RANGES",
-    "TRAIN_SUBJECTS",
-    "TEST_SUBJECTS",
-    "FIELD_MM",
-    "GRID_CENTRE",
-]
+__all__ = ["cohort", "parse_subjects", *pelvis.__all__]
 
 
 def cohort(subjects, shape: int = 128, device="cpu", volumes: dict | None = None) -> dict:

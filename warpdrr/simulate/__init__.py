@@ -8,21 +8,18 @@ spekpy and xraydb), then scatter, quantum noise, detector blur, collimation, ton
 :data:`REALISM_LEVELS` names three settings; :func:`sample_realism` draws randomised ones for training.
 """
 
+from . import realism, xray
 from .materials import CHANNELS, density_from_hu, material_channels
 from .realism import REALISM_LEVELS, REALISM_RANGES, sample_realism
-from .xray import HEEL_SIDES, collimation_mask, expose, invert_image, project_materials, simulate_xray
+from .xray import (
+    DEFAULT_AL_MM,
+    DEFAULT_KVP,
+    HEEL_SIDES,
+    collimation_mask,
+    expose,
+    invert_image,
+    project_materials,
+    simulate_xray,
+)
 
-__all__ = [
-    "simulate_xray",
-    "project_materials",
-    "expose",
-    "collimation_mask",
-    "invert_image",
-    "REALISM_LEVELS",
-    "REALISM_RANGES",
-    "sample_realism",
-    "CHANNELS",
-    "HEEL_SIDES",
-    "density_from_hu",
-    "material_channels",
-]
+__all__ = [*xray.__all__, *realism.__all__, "CHANNELS", "density_from_hu", "material_channels"]
