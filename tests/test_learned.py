@@ -29,7 +29,7 @@ from warpdrr.learned import checkpoint as lckpt
 from warpdrr.learned.cli import main as cli_main
 from warpdrr.learned.train import LearnConfig, make_cases, training_loss
 from warpdrr.training import seeded_generator
-from warpdrr.register import METHODS, Parameterisation, register
+from warpdrr.register import METHODS, Parameterisation, Schedule, register
 from warpdrr.register.learned_methods import clear_cache
 
 GEOM = Geometry.paper(step=8.0).with_detector(32)
@@ -302,7 +302,7 @@ def test_methods_run_end_to_end_in_register(checkpoints, method):
     target = render(volume, truth, GEOM)
     init = torch.zeros(2, 6)
     result = register(volume, target, GEOM, init, method=method, checkpoint=checkpoints[method], truth=truth,
-                      max_iters=15)
+                      schedule=Schedule(max_iters=15))
     assert result.method == method
     assert result.stage_names == [f"{method}_similarity", "grad_ncc"]
     assert result.stage_iterations.shape == (2, 2) and bool((result.stage_iterations >= 10).all())
@@ -313,7 +313,7 @@ def test_methods_run_end_to_end_in_register(checkpoints, method):
     # Cases stay independent: case 0 alone follows the same path. (Compared over the first iterations:
     # batched and single convolutions round differently, ~5e-7, and 30 momentum steps of a barely
     # trained similarity amplify that.)
-    alone = register(volume, target[:1], GEOM, init[:1], method=method, checkpoint=checkpoints[method], max_iters=15)
+    alone = register(volume, target[:1], GEOM, init[:1], method=method, checkpoint=checkpoints[method], schedule=Schedule(max_iters=15))
     torch.testing.assert_close(alone.losses[0][:5], result.losses[0][:5], rtol=1e-5, atol=1e-5)
     # The learned stage alone, with explicit learning rates.
     only = register(volume, target, GEOM, init, method=method, checkpoint=str(checkpoints[method]), refine=False,
