@@ -123,6 +123,30 @@ def test_bone_is_a_mesh(volume, tmp_path):
     assert len(bone["Mesh3D:vertex_normals"][0]) == len(vertices)
 
 
+def test_the_recording_a_user_opens(volume, tmp_path):
+    """Issue 23.6 as the viewer sees the file: every image of the moving DRR sits under the C-arm's
+    pinhole (so the 3-D view draws it on the detector plane), the bone is a Mesh3D, and nothing in
+    the recording is a point cloud."""
+    path = tmp_path / "run.rrd"
+    target = render(volume, torch.zeros(2, 6), GEOMETRY)
+    register(volume, target, GEOMETRY, torch.zeros(2, 6) + 1.0, trace=TraceOptions(path, names=["zero", "Proposed,1"]),
+             schedule=Schedule(max_iters=11))
+    archetypes: dict[str, set[str]] = {}
+    for chunk in RrdReader(str(path)).stream():
+        names = chunk.to_record_batch().schema.names
+        archetypes.setdefault(chunk.entity_path, set()).update(n.split(":", 1)[0] for n in names if ":" in n)
+    assert not any("Points3D" in a or "Points2D" in a for a in archetypes.values())
+    assert "Mesh3D" in archetypes["/world/bone"]
+    images = [e for e, a in archetypes.items() if "Image" in a]
+    pinholes = {e for e, a in archetypes.items() if "Pinhole" in a}
+    assert pinholes == {"/world/case_0/carm", "/world/case_1/carm"}
+    moving = [e for e in images if e.startswith("/world/")]
+    assert sorted(moving) == ["/world/case_0/carm/moving", "/world/case_1/carm/moving"]
+    for entity in moving:  # the pinhole is the image's parent: the image lies on its image plane
+        assert entity.rsplit("/", 1)[0] in pinholes and "Transform3D" in archetypes[entity.rsplit("/", 1)[0]]
+    assert read_tab_names(path) == ["zero", "Proposed,1"]
+
+
 def test_tabs_are_named_by_the_start_and_images_share_one_scale(volume, tmp_path):
     """Case 0 starts at the truth but its target is half as bright: on a shared window the target is
     shown at half the moving's grey levels (per-image scaling would show them equal)."""
@@ -285,8 +309,11 @@ def test_trace_failure_while_logging_is_a_warning_not_an_error(volume, tmp_path,
     monkeypatch.setattr(warpdrr.trace.RegistrationTracer, "_log_iteration", broken)
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
     path = tmp_path / "x.rrd"
-    with pytest.warns(RuntimeWarning, match="trace stopped after an error: disk full"):
+    with pytest.warns(RuntimeWarning) as caught:
         result = register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=path, schedule=Schedule(max_iters=11))
+    messages = [str(w.message) for w in caught]
+    assert any("trace stopped after an error: disk full" in m for m in messages)
+    assert any("registration trace is incomplete; kept as" in m for m in messages)
     assert result.trace_path is None and result.pose.shape == (1, 6)
     assert incomplete_path(path).exists() and not path.exists()
 

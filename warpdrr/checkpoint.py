@@ -351,13 +351,36 @@ class MetadataFields:
             self.fail(key, f"is not a valid C-arm geometry: {exc}")
 
 
-def describe_checkpoint(path, history: bool = False) -> str:
+def describe_checkpoint(path, history: bool = False, load=None) -> str:
     """A checkpoint's metadata as indented JSON (the ``info`` commands), without the per-epoch
-    history unless ``history``."""
-    _, meta = read_checkpoint(path)
+    history unless ``history``.
+
+    The file is loaded first with ``load(path)`` (default: the loader of its kind,
+    :func:`warpdrr.learned.load_model` for a learned similarity, ``init_net.Initializer.load``
+    for an initializer, cohort or patient), so that ``info`` describes only a file that would
+    load: edited metadata (e.g. ``eight_bit`` as the string "false", an unknown pose range, a
+    0-pixel geometry) is the same ValueError here as at use.
+    """
+    _, meta = read_checkpoint(path)  # warns once about a user's file that changed
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        (_loader(meta) if load is None else load)(path)
     if not history:
         meta.pop("history", None)
     return json.dumps(meta, indent=1, sort_keys=True)
+
+
+def _loader(metadata: dict):
+    """The loader of a checkpoint's kind (see :func:`describe_checkpoint`)."""
+    from .learned.checkpoint import KIND, load_model
+
+    if metadata.get("kind") == KIND:
+        return load_model
+    try:  # the initializer's format lives in init_net, above warpdrr; only the info commands get here
+        from init_net import Initializer
+    except ImportError:
+        return read_checkpoint
+    return Initializer.load
 
 
 @contextmanager

@@ -5,8 +5,8 @@ or a :class:`TraceOptions` (target, image interval, which cases, a tab name per 
 with ``rerun run.rrd``.
 
 Files. The target path is checked when the options are made, before any work: it must end in
-``.rrd``, lie in an existing writable folder outside the installed package, and not exist unless
-``overwrite``. The recording is written to ``<stem>.incomplete.rrd`` beside the target, which is
+``.rrd``, lie in an existing writable folder outside the installed package, not exist unless
+``overwrite``, and not be being written by another registration. The recording is written to ``<stem>.incomplete.rrd`` beside the target, which is
 locked (``flock``) while written: a second registration tracing to the same target gets a ValueError
 at once instead of both writing one file. :meth:`RegistrationTracer.close` renames it into place; a
 trace that was interrupted (an exception, Ctrl-C, a killed process) or stopped after a logging error
@@ -45,6 +45,7 @@ start: "zero", "Proposed,1") or "case c": the three images, the loss / pose / er
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import os
 import uuid
@@ -137,6 +138,7 @@ class TraceOptions:
             object.__setattr__(self, "names", tuple(names))
         if isinstance(self.target, (str, os.PathLike)):
             path = check_output(self.target, suffixes=(".rrd",), overwrite=self.overwrite, what="trace")
+            _check_not_locked(path)
             object.__setattr__(self, "target", path)
         elif not _is_stream(self.target):
             raise TypeError(
@@ -144,11 +146,27 @@ class TraceOptions:
             )
 
     @classmethod
-    def of(cls, trace) -> "TraceOptions | None":
-        """``trace`` as TraceOptions: None stays None, a path or stream gets the defaults."""
-        if trace is None or isinstance(trace, TraceOptions):
+    def of(cls, trace, *, names: Sequence[str] | None = None, overwrite: bool = False) -> "TraceOptions | None":
+        """``trace`` as TraceOptions: None stays None, a path or stream gets the defaults.
+
+        ``names`` (one per case of the batch, e.g. the starts a command line registers from) name
+        the tabs of a trace that has no names of its own (a TraceOptions with ``cases`` takes the
+        names of those cases); ``overwrite`` applies to a path given as is. A TraceOptions keeps
+        its other settings. The CLIs' one call: ``TraceOptions.of(args.trace, names=start_names,
+        overwrite=args.overwrite)``.
+        """
+        if trace is None:
+            return None
+        if not isinstance(trace, TraceOptions):
+            return cls(trace, names=names, overwrite=overwrite)
+        if names is None or trace.names is not None:
             return trace
-        return cls(trace)
+        names = list(names)
+        if trace.cases is not None:
+            if any(c >= len(names) for c in trace.cases):
+                return trace  # cases outside the batch: register reports them
+            names = [names[c] for c in trace.cases]
+        return dataclasses.replace(trace, names=names)
 
     @property
     def path(self) -> Path | None:
@@ -178,6 +196,31 @@ def _sequence(value, what: str) -> tuple:
     return tuple(value.tolist() if isinstance(value, (np.ndarray, torch.Tensor)) else value)
 
 
+def _check_not_locked(target: Path) -> None:
+    """ValueError if another registration holds the lock on ``target``'s ``.incomplete.rrd`` now
+    (checked when the options are made, so a command line reports it before any work; the lock
+    itself is taken when the trace opens)."""
+    partial = incomplete_path(target)
+    if fcntl is None or not partial.is_file():
+        return
+    try:
+        handle = open(partial, "rb")
+    except OSError:
+        return  # unreadable: opening the trace reports it
+    try:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise ValueError(_busy_message(target, partial)) from None
+    finally:
+        handle.close()
+
+
+def _busy_message(target: Path, partial: Path) -> str:
+    return (f"trace {str(target)!r} is being written by another registration ({partial.name} is locked); "
+            "choose another trace file")
+
+
 class _LockedFile:
     """The ``.incomplete.rrd`` file of a trace, held under an exclusive flock while it is written."""
 
@@ -201,10 +244,7 @@ class _LockedFile:
             except OSError as exc:
                 handle.close()
                 if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
-                    raise ValueError(
-                        f"trace {str(target)!r} is being written by another registration "
-                        f"({self.partial.name} is locked); choose another trace file"
-                    ) from None
+                    raise ValueError(_busy_message(target, self.partial)) from None
                 raise
             # The previous holder may have renamed the file into place between our open and lock.
             try:
