@@ -19,6 +19,7 @@ from ..trace import RegistrationTracer, TraceOptions
 from .credibility import credible as assess_credibility
 from .methods import (
     DEFAULT_LEARNING_RATES,
+    DEFAULT_METHOD,
     METHODS,
     OPTIMIZERS,
     ROTATIONS,
@@ -56,9 +57,6 @@ __all__ = [
     "run_stages",
     "STATUSES",
 ]
-
-# The estimator register() uses when none is named.
-DEFAULT_METHOD = "intensity"
 
 # A case's status: the stopping rule fired in every stage / some stage hit its cap / not credible
 # (see warpdrr.register.credibility) / stopped on a NaN or infinity.

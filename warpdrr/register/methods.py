@@ -357,3 +357,8 @@ def get_method(method) -> Method:
 
 
 register_method(IntensityMethod())
+
+from . import xray_method  # noqa: E402,F401  registers "xray" (it builds on the names above)
+
+# The estimator warpdrr.register uses when none is named (chosen by bench.estimator_choice; docs/estimator.md).
+DEFAULT_METHOD = "xray"

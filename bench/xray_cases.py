@@ -1,0 +1,111 @@
+"""Shared by ``bench.realism`` and ``bench.estimator_choice``: the real CT as a bone-only and a whole
+volume on one grid, simulated radiograph targets at a realism level, starts, and one estimator run.
+
+* :func:`load_real_ct`: ``warpdrr.load_ct`` of the CT with its pelvis segmentation (bone only: the
+  paper's moving volume), and the whole CT's HU resampled (trilinear, -1000 HU beyond the scan) onto
+  the same grid, so a pose means the same in both.
+* :func:`targets`: ``warpdrr.simulate_xray`` of the whole CT at the truth poses with
+  ``warpdrr.simulate.REALISM_LEVELS[level]`` (seeded).
+* :func:`near_starts`: truth + uniform [-10, 10] deg per rotation axis and [-15, 15] mm per translation.
+* :func:`run_estimator`: ``warpdrr.register`` in batches; returns per-case pose errors, iterations, time.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import warpdrr
+from warpdrr.io import TOTALSEGMENTATOR_PELVIS, hu_to_mu, read_image
+from warpdrr.metrics import bone_points, pose_errors
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "pelvis-ct"
+DEFAULT_CT = DATA / "example_ct.nii.gz"
+DEFAULT_LABELS = DATA / "example_seg_fast_force_split.nii.gz"
+NEAR_ROT_DEG, NEAR_TRANS_MM = 10.0, 15.0
+
+
+def load_real_ct(shape: int, ct=DEFAULT_CT, labels=DEFAULT_LABELS) -> tuple[warpdrr.Volume, warpdrr.Volume]:
+    """(bone-only volume, whole-CT volume with ``hu``) on one ``shape``^3 grid (CPU)."""
+    from scipy import ndimage
+
+    bone, world = warpdrr.load_ct(ct, labels=labels, keep=TOTALSEGMENTATOR_PELVIS, shape=shape, return_affine=True)
+    hu, affine = read_image(ct)
+    d, h, w = bone.shape
+    s0, s1, s2 = bone.spacing
+    k, i, j = np.meshgrid(np.arange(d), np.arange(h), np.arange(w), indexing="ij")
+    xyz = np.stack([(j - (w - 1) / 2) * s2, (i - (h - 1) / 2) * s1, (k - (d - 1) / 2) * s0, np.ones_like(k, float)])
+    index = np.linalg.inv(affine) @ np.asarray(world) @ xyz.reshape(4, -1)
+    values = ndimage.map_coordinates(np.asarray(hu, np.float32), index[:3], order=1, mode="constant", cval=-1000.0)
+    values = values.reshape(d, h, w).astype(np.float32)
+    mu = torch.from_numpy(np.asarray(hu_to_mu(values), np.float32))
+    whole = warpdrr.Volume(mu, bone.spacing, hu=torch.from_numpy(values))
+    return bone, whole
+
+
+def targets(whole: warpdrr.Volume, truth: torch.Tensor, geometry: warpdrr.Geometry, level: str, seed: int,
+            batch: int = 256) -> torch.Tensor:
+    """(B, H, W) simulated radiographs of ``whole`` at ``truth`` at realism ``level`` (seeded per batch)."""
+    options = warpdrr.simulate.REALISM_LEVELS[level]
+    out = [warpdrr.simulate_xray(whole, truth[i:i + batch], geometry, seed=seed + i, **options)
+           for i in range(0, truth.shape[0], batch)]
+    return torch.cat(out)
+
+
+def near_starts(truth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """truth + uniform offsets within +-10 deg per rotation axis and +-15 mm per translation axis."""
+    u = 2 * torch.rand(truth.shape, generator=generator, dtype=truth.dtype) - 1
+    scale = torch.tensor([NEAR_ROT_DEG] * 3 + [NEAR_TRANS_MM] * 3, dtype=truth.dtype)
+    return truth + u.to(truth.device) * scale.to(truth.device)
+
+
+def run_estimator(volume: warpdrr.Volume, target: torch.Tensor, geometry: warpdrr.Geometry, start: torch.Tensor,
+                  truth: torch.Tensor, points: torch.Tensor, batch: int, **register_kwargs) -> dict:
+    """``warpdrr.register`` over the cases in batches of ``batch``; per-case CPU tensors
+    (``pose_errors`` keys, ``iterations``) and ``seconds`` (wall time of all batches)."""
+    device = volume.device
+    rows, seconds = [], 0.0
+    for i in range(0, target.shape[0], batch):
+        t0 = time.perf_counter()
+        result = warpdrr.register(volume, target[i:i + batch].to(device), geometry, start[i:i + batch].to(device),
+                                  **register_kwargs)
+        seconds += time.perf_counter() - t0
+        rows.append((result.pose.cpu(), result.iterations.cpu()))
+    pose = torch.cat([r[0] for r in rows])
+    errors = pose_errors(pose.to(truth.dtype), truth.cpu(), points.cpu())
+    errors = {k: v.cpu() for k, v in errors.items()}
+    errors["iterations"] = torch.cat([r[1] for r in rows])
+    errors["seconds"] = seconds
+    return errors
+
+
+def initializer_errors(start: torch.Tensor, truth: torch.Tensor, points: torch.Tensor) -> dict:
+    """Per-case pose errors of the starts themselves (the initializer-only rows)."""
+    errors = {k: v.cpu() for k, v in pose_errors(start.cpu().to(truth.dtype), truth.cpu(), points.cpu()).items()}
+    errors["iterations"] = torch.zeros(truth.shape[0], dtype=torch.int64)
+    errors["seconds"] = 0.0
+    return errors
+
+
+def summary(errors: dict, threshold_mm: float = 10.0) -> dict:
+    """success (fraction mTRE < threshold), rot / trans RMSE (mean of per-case RMSE), median mTRE,
+    median iterations, seconds per case."""
+    n = errors["mtre"].numel()
+    return {
+        "cases": n,
+        "success": float((errors["mtre"] < threshold_mm).float().mean()),
+        "rot_rmse": float(errors["rot_rmse"].mean()),
+        "trans_rmse": float(errors["trans_rmse"].mean()),
+        "mtre_median": float(errors["mtre"].median()),
+        "iters_median": float(errors["iterations"].float().median()),
+        "seconds_per_case": errors["seconds"] / max(n, 1),
+    }
+
+
+def points_of(volume: warpdrr.Volume) -> torch.Tensor:
+    """The bone points mTRE is measured on (seeded)."""
+    return bone_points(volume, generator=torch.Generator().manual_seed(0))
