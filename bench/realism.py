@@ -14,8 +14,9 @@ Starts:
   RANGE=PATH``; its rows are left out (and said so) when none is given.
 
 Estimators: ``paper`` (``method="intensity", similarity="grad_ncc"`` on the bone-only volume, the
-paper's Intensity) and ``default`` (``warpdrr.register``'s ``DEFAULT_METHOD`` with its defaults on
-the whole CT, see docs/estimator.md). Each start also gets an initializer-only row. Reported per
+paper's Intensity), ``default`` (``warpdrr.register``'s ``DEFAULT_METHOD`` with its defaults on
+the whole CT, see docs/estimator.md) and, at the "clean" level only (bone-only targets),
+``default-bone``: the default on the bone-only volume. Each start also gets an initializer-only row. Reported per
 range, level, start and estimator: success (mTRE < 10 mm on bone points, ``warpdrr.metrics``),
 rotation and translation RMSE (mean of per-case RMSE), median mTRE, median iterations, registration
 seconds per case (batches of ``--batch`` cases together, so a case's share of the batch's wall time).
@@ -51,14 +52,18 @@ Made by `python -m bench.realism` (its module docstring says what is measured); 
 configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the whole real CT at the
 realism levels of `warpdrr.simulate.REALISM_LEVELS`. "paper": `method="intensity",
 similarity="grad_ncc"` on the bone-only volume; "default": `warpdrr.register.DEFAULT_METHOD` on the
-whole CT (docs/estimator.md). "start only" rows score the start itself. Success: mTRE < 10 mm on
+whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume. "start only" rows score the start itself. Success: mTRE < 10 mm on
 bone points; RMSE: mean over cases of the per-case RMSE of three axes (degrees, mm).
 """
 
 STARTS = ("zero", "cohort", "near", "patient")
+# name -> (moving volume, register keyword arguments, the levels it runs at: None for all). The
+# "clean" level's targets show bone only (a bone-segmented CT), so the default there also runs on the
+# bone-only volume, the one that matches what the target shows (docs/estimator.md).
 ESTIMATORS = {
-    "paper": ("bone", dict(method="intensity", similarity="grad_ncc")),
-    "default": ("whole", dict()),
+    "paper": ("bone", dict(method="intensity", similarity="grad_ncc"), None),
+    "default": ("whole", dict(), None),
+    "default-bone": ("bone", dict(), ("clean",)),
 }
 _RANGE_SEED = {"gao": 2124, "extended": 2125}
 
@@ -190,7 +195,9 @@ def main(argv=None) -> int:
                     continue
                 results = {"start only": initializer_errors(init, truth, points)}
                 for name in a.estimators:
-                    moving, kwargs = ESTIMATORS[name]
+                    moving, kwargs, levels = ESTIMATORS[name]
+                    if levels is not None and level not in levels:
+                        continue
                     results[name] = run_estimator(volumes[moving], target, geometry, init, truth, points, a.batch,
                                                   **kwargs)
                 for name, errors in results.items():

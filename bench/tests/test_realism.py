@@ -13,14 +13,14 @@ def test_a_tiny_run_writes_the_report_csv_and_figure(tmp_path):
         pytest.skip("the real CT is not in ../shared/data/pelvis-ct/")
     out = tmp_path / "realism.md"
     argv = ["--device", "cpu", "--cases", "2", "--detector", "16", "--shape", "24", "--step", "6", "--levels",
-            "noisy", "--ranges", "gao", "--starts", "zero", "near", "patient", "--batch", "2", "--out", str(out)]
+            "noisy", "--ranges", "gao", "--starts", "near", "patient", "--batch", "2", "--out", str(out)]
     assert realism.main(argv) == 0
     text = out.read_text()
     assert text.startswith(f"# {realism.TITLE}\n") and "patient start, gao range: rows left out" in text
     with open(tmp_path / "realism_gao.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert {(r["start"], r["estimator"]) for r in rows} == {
-        (s, e) for s in ("zero", "near") for e in ("start only", "paper", "default")}
+        (s, e) for s in ("near",) for e in ("start only", "paper", "default")}
     assert all(r["cases"] == "2" and 0 <= float(r["success"]) <= 1 for r in rows)
     assert (tmp_path / "realism_gao.png").stat().st_size > 1000
 

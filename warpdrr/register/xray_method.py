@@ -10,6 +10,13 @@ whose rays see anatomy beyond the CT's cut faces (:mod:`warpdrr.register.masks`,
 the current pose by a stage hook every ``hook_every`` iterations). Its defaults
 (:data:`DEFAULT_LEVELS`) were chosen by measurement: ``docs/estimator.md`` says how and why.
 
+Pass the whole CT (attenuation in 1/mm with its soft tissue, in the :class:`warpdrr.Volume` frame) as
+the moving volume when the target is a radiograph, the bone-only volume when the target shows bone
+only. Poses are (rx, ry, rz deg; tx, ty, tz mm) as everywhere in warpdrr; the optimiser moves a
+rotation increment in radians about the camera axes and the translation in mm
+(:mod:`warpdrr.register.optimize`). Masks are (B, H, W) bool on each level's detector, True where a
+pixel is compared.
+
 Options (``warpdrr.register(..., method="xray", **options)``):
 
 * ``levels``: a sequence of :class:`Level` or of integer factors (coarse to fine; an integer takes
@@ -46,7 +53,8 @@ class Level:
 
     Attributes:
         factor: detector downsampling factor (1: the target's own detector).
-        similarity: a name in :data:`warpdrr.similarity.SIMILARITIES` or a callable taking ``mask=``.
+        similarity: a name in :data:`warpdrr.similarity.SIMILARITIES` or a callable
+            ``(moving (b, h, w), target (b, h, w), mask=None | (b, h, w) bool) -> (b,)`` loss.
         optimizer: "adam" or "sgd".
         lr_rot: learning rate of the rotation parameters, radians (Adam: about the step per iteration).
         lr_trans: learning rate of the translation, mm.
