@@ -27,7 +27,7 @@ seconds per case (batches of ``--batch`` cases together, so a case's share of th
 
 The run's section replaces the section of the same configuration in ``--out`` (``bench.report``); the
 CSV (one row per range, level, start, estimator) and the figure are written beside it, named after
-``--out`` and the ranges.
+``--out``, the ranges and (when not all of them) the starts, e.g. ``realism_gao.csv``.
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def _figure(rows, path: Path) -> None:
 def main(argv=None) -> int:
     a = parse_args(argv)
     out = report.check_output(a.out, TITLE)
-    tag = "_".join(a.ranges)
+    tag = "_".join(a.ranges) + ("" if list(a.starts) == list(STARTS) else "_" + "_".join(a.starts))
     csv_path = check_output(out.with_name(f"{out.stem}_{tag}.csv"), suffixes=(".csv",), overwrite=True, what="CSV")
     png_path = check_output(out.with_name(f"{out.stem}_{tag}.png"), suffixes=(".png",), overwrite=True, what="figure")
     device = torch.device(a.device)

@@ -17,12 +17,12 @@ def test_a_tiny_run_writes_the_report_csv_and_figure(tmp_path):
     assert realism.main(argv) == 0
     text = out.read_text()
     assert text.startswith(f"# {realism.TITLE}\n") and "patient start, gao range: rows left out" in text
-    with open(tmp_path / "realism_gao.csv", newline="") as f:
+    with open(tmp_path / "realism_gao_near_patient.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert {(r["start"], r["estimator"]) for r in rows} == {
         (s, e) for s in ("near",) for e in ("start only", "paper", "default")}
     assert all(r["cases"] == "2" and 0 <= float(r["success"]) <= 1 for r in rows)
-    assert (tmp_path / "realism_gao.png").stat().st_size > 1000
+    assert (tmp_path / "realism_gao_near_patient.png").stat().st_size > 1000
 
 
 def test_a_bad_patient_checkpoint_is_refused(tmp_path, capsys):
