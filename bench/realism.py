@@ -43,7 +43,7 @@ import torch
 
 import warpdrr
 from bench import report
-from bench.xray_cases import initializer_errors, load_real_ct, near_starts, points_of, run_estimator, summary, targets
+from bench.xray_cases import DEFAULT_CT, DEFAULT_LABELS, initializer_errors, load_real_ct, near_starts, points_of, run_estimator, summary, targets
 from warpdrr.outputs import atomic_write, atomic_write_text, check_output
 
 TITLE = "Registration against simulated radiographs of the real CT"
@@ -95,10 +95,15 @@ def parse_args(argv=None):
     p.add_argument("--step", type=float, default=1.0, help="ray-march step, mm")
     p.add_argument("--batch", type=int, default=512, help="cases registered together")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ct", default=str(DEFAULT_CT), help="the CT (NIfTI); default ../shared/data/pelvis-ct/")
+    p.add_argument("--ct-labels", default=str(DEFAULT_LABELS), help="its TotalSegmentator label map")
     p.add_argument("--out", default=str(report.ROOT / "bench" / "results" / "realism.md"))
     a = p.parse_args(argv)
     if a.cases < 1 or a.batch < 1:
         p.error("--cases and --batch must be positive")
+    for name in ("ct", "ct_labels"):
+        if not Path(getattr(a, name)).is_file():
+            p.error(f"--{name.replace('_', '-')}: no file {getattr(a, name)!r}")
     return a
 
 
@@ -162,7 +167,7 @@ def main(argv=None) -> int:
     png_path = check_output(out.with_name(f"{out.stem}_{tag}.png"), suffixes=(".png",), overwrite=True, what="figure")
     device = torch.device(a.device)
     t_start = time.perf_counter()
-    bone, whole = load_real_ct(a.shape)
+    bone, whole = load_real_ct(a.shape, a.ct, a.ct_labels)
     points = points_of(bone)
     volumes = {"bone": bone.to(device), "whole": whole.to(device)}
     whole_dev = volumes["whole"]
@@ -228,7 +233,7 @@ def main(argv=None) -> int:
     lines += report.table(columns, cells)
     heading = f"{device.type.upper()}, {', '.join(a.ranges)}, {a.detector} x {a.detector}, {a.cases} cases"
     report.write_section(out, TITLE, HOW_MEASURED, heading,
-                         report.configuration("realism", a, ignore=("out", "batch", "device")), lines)
+                         report.configuration("realism", a, ignore=("out", "batch", "device", "ct", "ct_labels")), lines)
     print(f"wrote {out}, {csv_path.name}, {png_path.name} ({elapsed:.0f} s)")
     return 0
 
