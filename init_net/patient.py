@@ -10,10 +10,11 @@ more than they differ from each other. Before surgery the patient's CT is always
 network can learn that one anatomy (as xvr does): :func:`fit` trains on DRRs of that CT rendered
 through the radiograph simulator (:func:`warpdrr.simulate_xray`) at poses drawn uniformly in the
 pose range, with the realism of every group of ``group`` images drawn at random
-(:func:`warpdrr.simulate.random_realism`: photon count, detector blur, scatter, spectrum, tone curve,
-inversion, collimation, soft tissue on or off), and, on this side, a random crop of the CT's field
-of view along the body axis (``crop_probability``; real X-rays show anatomy above and below the
-CT's cut faces, and the network should not rely on where the CT ends). Nothing is stored on disk:
+(:func:`warpdrr.simulate.sample_realism`, per image: tube potential and filtration, photon count,
+detector blur, scatter, tone curve, inversion, collimation, soft tissue on or off; per group: heel
+effect and anatomy added beyond, or cut off at, the CT's superior and inferior faces), and, on this
+side, a further random crop of the CT along the body axis (``crop_probability``; real X-rays show
+anatomy above and below the CT's cut faces, and the network should not rely on where the CT ends). Nothing is stored on disk:
 every step renders a fresh batch on the training device, drawn from a generator seeded by
 (seed, step, rank), so a resumed run sees the same data as an uninterrupted one.
 
@@ -132,9 +133,9 @@ def patient_checkpoint_name(variant: str, pose_range: str, fingerprint: str) -> 
 
 
 def _simulator():
-    from warpdrr.simulate import REALISM_LEVELS, random_realism, simulate_xray
+    from warpdrr.simulate import REALISM_LEVELS, sample_realism, simulate_xray
 
-    return simulate_xray, REALISM_LEVELS, random_realism
+    return simulate_xray, REALISM_LEVELS, sample_realism
 
 
 def _crop_ct(volume: Volume, generator: torch.Generator, max_fraction: float) -> Volume:
@@ -158,13 +159,14 @@ def simulate_examples(volume: Volume, poses: torch.Tensor, geometry: Geometry, g
     :func:`warpdrr.simulate_xray`, on the volume's device.
 
     ``realism``: ``"random"`` draws the options of every ``group`` consecutive images with
-    :func:`warpdrr.simulate.random_realism` (``generator``); a level name of
+    :func:`warpdrr.simulate.sample_realism` (``generator``; per image, except the heel and the
+    extension beyond the CT's faces, which a group shares); a level name of
     :data:`warpdrr.simulate.REALISM_LEVELS` or a dict of ``simulate_xray`` options uses those for all.
     With probability ``crop_probability`` a group's CT is cut off along the body axis first
     (:func:`_crop_ct`, up to ``crop_fraction`` at each end). The noise seed of each group is drawn
     from ``generator`` too, so the images are a function of the generator's state.
     """
-    simulate_xray, levels, random_realism = _simulator()
+    simulate_xray, levels, sample_realism = _simulator()
     if isinstance(realism, str) and realism != "random":
         if realism not in levels:
             raise ValueError(f"unknown realism level {realism!r}: choose 'random' or one of {sorted(levels)}")
@@ -179,7 +181,8 @@ def simulate_examples(volume: Volume, poses: torch.Tensor, geometry: Geometry, g
     with torch.no_grad():
         for start in range(0, poses.shape[0], group):
             sl = slice(start, start + group)
-            options = random_realism(generator) if fixed is None else fixed
+            n = min(group, poses.shape[0] - start)
+            options = sample_realism(n, generator) if fixed is None else fixed
             seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
             vol = volume
             if crop_probability > 0 and float(torch.rand((), generator=generator)) < crop_probability:
