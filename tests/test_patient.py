@@ -150,3 +150,18 @@ def test_bad_python_input_is_refused_before_training(volume, tmp_path, no_traini
         init_net.fit(type(volume)(volume.values, volume.spacing), time_budget=5, out_dir=str(tmp_path), **small)
     with pytest.raises(ValueError, match="does not describe this volume"):
         init_net.fit(volume, ct={"volume_sha256": "0" * 64}, time_budget=5, out_dir=str(tmp_path), **small)
+
+
+def test_demo_patient_trains_then_registers_an_xray_like_image(tmp_path, capsys):
+    from warpdrr.cli import main as warpdrr_main
+
+    args = ["demo", "--patient", "--shape", "32", "--detector", "32", "--step", "4", "--train-budget", "4",
+            "--seed", "3", "--max-iters", "3", "--trace", "none", "--device", "cpu"]
+    assert warpdrr_main([*args, "--patient-out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "target: realism 'full'" in out and "trained " in out and "patient start ->" in out and "zero start ->" in out
+    assert len(list(tmp_path.glob("initializer-1-gao-ct*.safetensors"))) == 1
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    assert warpdrr_main([*args, "--patient-out", str(a_file)]) == 2
+    assert "--patient-out" in capsys.readouterr().err

@@ -5,6 +5,7 @@
         --xray image.dcm --initializer cohort --detector 128 --json result.json
     warpdrr register --phantom 20 --xray drr.png --init 0 0 0 0 0 0 --trace run.rrd
     warpdrr demo                      # register a random Gao-range target from the zero start
+    warpdrr demo --patient --ct ct.nii.gz --train-budget 300   # train on the CT, register an X-ray-like image
 
 Poses are six numbers: rx ry rz in degrees, tx ty tz in mm (see :mod:`warpdrr.geometry`); the JSON
 that ``register --json`` writes also holds the 4x4 matrices of the result in the CT file's world
@@ -229,10 +230,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--geometry", choices=("paper", "prost"), default="paper", help="C-arm preset (default paper)")
     p.add_argument("--device", type=_device, default=_default_device(), help=f"cpu, cuda or cuda:N (default {_default_device()})")
     p.add_argument("--trace", default="demo.rrd", metavar="RRD", help="rerun recording to write (default demo.rrd); 'none' to skip")
-    p.add_argument("--overwrite", action="store_true", help="allow replacing an existing trace")
+    p.add_argument("--overwrite", action="store_true", help="allow replacing an existing trace (and --patient-out checkpoint)")
     p.add_argument("--debug", action="store_true", help="print full tracebacks of failures")
+    pt = p.add_argument_group("patient-specific path (--patient)")
+    pt.add_argument("--patient", action="store_true",
+                    help="train a patient-specific initializer on the CT first (init_net.fit), then register an "
+                         "X-ray-like image of it (warpdrr.simulate_xray) from the zero, cohort and patient starts")
+    pt.add_argument("--ct", default=None, metavar="CT",
+                    help="--patient: the patient's CT (NIfTI or DICOM folder), loaded whole; default the test "
+                         "phantom --subject with soft tissue")
+    pt.add_argument("--train-budget", type=_positive, default=60.0, metavar="S",
+                    help="--patient: seconds of training (default 60; ~300 on a GPU is the real thing)")
+    pt.add_argument("--realism", choices=DEMO_REALISM, default="full",
+                    help="--patient: realism level of the X-ray-like target (warpdrr.simulate.REALISM_LEVELS; default full)")
+    pt.add_argument("--patient-out", default=None, metavar="DIR",
+                    help="--patient: keep the trained checkpoint in this folder (default: not kept)")
     _add_registration(p)
     return parser
+
+
+# Realism levels the demo's --patient target can take (warpdrr.simulate.REALISM_LEVELS, mildest first).
+DEMO_REALISM = ("clean", "noisy", "full")
 
 
 # ------------------------------------------------------------------ checks and inputs
@@ -622,6 +640,11 @@ def cmd_demo(args) -> int:
     from .render import render
 
     trace = None if args.trace.lower() == "none" else str(_check_output(args.trace, (".rrd",), "--trace", args.overwrite))
+    if args.patient:
+        return _demo_patient(args, trace)
+    for option in ("ct", "patient_out"):
+        if getattr(args, option) is not None:
+            raise UsageError(f"--{option.replace('_', '-')} applies to the --patient demo only")
     seed = args.seed if args.seed is not None else int(torch.randint(0, 2**31 - 1, (1,)).item())
     truth = sample_poses(1, "gao", generator=torch.Generator().manual_seed(seed))
     volume = pelvis_phantom(args.subject, shape=args.shape).to(args.device)
@@ -633,6 +656,82 @@ def cmd_demo(args) -> int:
     starts, notes = demo_starts(volume, target, geometry)
     for note in notes:
         print(note)
+    result, rows = register_starts(volume, target, geometry, starts, truth=truth, trace=trace, **_registration_kwargs(args))
+    for name, r in rows:
+        print(f"{name} start -> pose {_fmt_pose(r['pose'])} ({'credible' if r['credible'] else 'NOT credible'})")
+    print(format_table(rows))
+    print(f"registration time: {result.wall_time:.1f} s on {args.device}")
+    if result.trace_path:
+        print(f"wrote {result.trace_path}; open it with: rerun {result.trace_path}")
+    return 0
+
+
+# Training sizes of the demo's patient-specific initializer: small batches on a CPU, where a step of
+# 128 simulated X-rays would take minutes; the init_net defaults on a GPU.
+_DEMO_TRAINING = {"cpu": dict(batch_size=16, val_samples=32, val_every=5), "cuda": dict()}
+
+
+def _demo_patient(args, trace) -> int:
+    """``warpdrr demo --patient``: the patient-specific path, end to end on one CT.
+
+    1. the CT (``--ct``, loaded whole: soft tissue, table and the scan's cut faces, as a radiograph
+       shows them) or the test phantom with a soft-tissue body;
+    2. :func:`init_net.fit` trains an initializer (variant "1", Gao range, from the shipped cohort
+       weights) on X-ray-like images of it for ``--train-budget`` seconds;
+    3. a target at a random Gao-range pose through :func:`warpdrr.simulate_xray` at ``--realism``;
+    4. registration from the zero start, the cohort initializer's and the patient initializer's.
+    """
+    import init_net
+
+    from .geometry import sample_poses
+    from .phantom import pelvis_phantom
+    from .simulate import REALISM_LEVELS, simulate_xray
+
+    if args.patient_out is not None:
+        from .training import output_folder
+
+        try:
+            output_folder(args.patient_out, "demo", [], what="--patient-out")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    seed = args.seed if args.seed is not None else int(torch.randint(0, 2**31 - 1, (1,)).item())
+    geometry = _preset(args, args.step).with_detector(args.detector)
+    if args.ct is not None:
+        from .io import load_ct
+
+        if not Path(args.ct).exists():
+            raise UsageError(f"--ct {args.ct!r}: no such file or folder")
+        try:
+            volume = load_ct(args.ct, shape=args.shape)
+        except (ValueError, TypeError, OSError) as exc:
+            raise UsageError(f"--ct {args.ct!r}: {str(exc).splitlines()[0]}") from None
+        record = init_net.ct_record(volume, args.ct, load_options={"shape": args.shape})
+        what = f"CT {Path(args.ct).name}"
+    else:
+        volume = pelvis_phantom(args.subject, shape=args.shape, soft_tissue=True)
+        record, what = None, f"phantom {args.subject} with soft tissue"
+    volume = volume.to(args.device)
+    truth = sample_poses(1, "gao", generator=torch.Generator().manual_seed(seed))
+    target = simulate_xray(volume, truth.to(args.device), geometry, **REALISM_LEVELS[args.realism], seed=seed)
+    print(f"{what} ({args.shape}^3), detector {geometry.height}x{geometry.width}, seed {seed}; "
+          f"target: realism {args.realism!r}")
+    print(f"true pose (rx ry rz deg, tx ty tz mm): {_fmt_pose(truth[0].tolist())}")
+
+    print(f"training the patient-specific initializer for {args.train_budget:g} s on {args.device} ...")
+    device_type = torch.device(args.device).type
+    net = init_net.fit(
+        volume, ct=record, variant="1", pose_range="gao", geometry=geometry.to_dict(), time_budget=args.train_budget,
+        level_samples=0, device=args.device, save=args.patient_out is not None, out_dir=args.patient_out,
+        overwrite=args.overwrite, **_DEMO_TRAINING[device_type],
+    )
+    m = net.metadata
+    print(f"trained {m['steps']} steps ({m['samples_seen']} simulated X-rays) in {m['train_seconds']} s; validation "
+          f"RMSE {m['val_rot_rmse_deg']:.2f} deg / {m['val_trans_rmse_mm']:.2f} mm"
+          + (f"; wrote {net.saved_path}" if net.saved_path is not None else ""))
+    starts, notes = demo_starts(volume, target, geometry)
+    for note in notes:
+        print(note)
+    starts.append(("patient", net.predict(target, volume=volume).cpu()))
     result, rows = register_starts(volume, target, geometry, starts, truth=truth, trace=trace, **_registration_kwargs(args))
     for name, r in rows:
         print(f"{name} start -> pose {_fmt_pose(r['pose'])} ({'credible' if r['credible'] else 'NOT credible'})")
