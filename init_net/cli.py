@@ -47,7 +47,7 @@ COHORT_ONLY = {
     "subjects": ("--subjects", "0-17"), "val_subjects": ("--val-subjects", "18-19"),
     "phantom_shape": ("--phantom-shape", 128), "samples": ("--samples", 8800), "epochs": ("--epochs", 1000),
     "fresh_every": ("--fresh-every", 0), "eight_bit": ("--eight-bit", False), "imagenet": ("--imagenet", None),
-    "qat_fraction": ("--qat-fraction", 0.2), "save_every": ("--save-every", 10),
+    "save_every": ("--save-every", 10),
 }
 PATIENT_ONLY = {
     "labels": ("--labels", None), "keep": ("--keep", None), "shape": ("--shape", 128), "init": ("--init", "cohort"),
@@ -117,8 +117,6 @@ def _parser() -> Parser:
     c.add_argument("--fresh-every", type=nonnegative_int, default=None, help="re-render the training set every N epochs (0: never)")
     c.add_argument("--eight-bit", action="store_true", default=None, help="the authors' 8-bit round trip of every image")
     c.add_argument("--imagenet", type=existing_file, default=None, metavar="PATH", help="local torchvision resnet18 state dict file")
-    c.add_argument("--qat-fraction", type=fraction, default=None,
-                   help="int8: last fraction of epochs / time budget trained with int8-rounded weights (0.2)")
     c.add_argument("--save-every", type=positive_int, default=None, help="write the training state every N epochs (10)")
 
     r = t.add_argument_group("run")
@@ -134,6 +132,8 @@ def _parser() -> Parser:
     r.add_argument("--state", default=None, help="resumable training state file (default: beside the checkpoint)")
     r.add_argument("--resume", action="store_true", help="continue from --state")
     r.add_argument("--storage", choices=["int8", "fp16", "fp32"], default=None, help="weight storage (cohort int8, patient fp16)")
+    r.add_argument("--qat-fraction", type=fraction, default=0.2,
+                   help="int8: last fraction of the steps / time budget trained with int8-rounded weights (0.2)")
     r.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if available)")
     r.add_argument("--git-commit", default=None, help="commit to record (default: git rev-parse HEAD)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -238,7 +238,8 @@ def _train_patient(a, argv) -> int:
         variant=a.variant, pose_range=a.pose_range, geometry=_geometry(a).to_dict(), init=init,
         time_budget=a.time_budget, steps=a.steps, batch_size=a.batch_size, group=a.group, lr=a.lr, realism=a.realism,
         crop_probability=a.crop_probability, val_samples=a.val_samples, val_every=a.val_every,
-        level_samples=a.level_samples, seed=a.seed, amp=not a.no_amp, storage=a.storage, out_dir=a.out,
+        level_samples=a.level_samples, seed=a.seed, amp=not a.no_amp, storage=a.storage,
+        qat_fraction=a.qat_fraction, out_dir=a.out,
         state_path=a.state, resume=a.resume, overwrite=a.overwrite, git_commit=a.git_commit,
         command=_command(argv), progress=not a.no_progress,
     )

@@ -198,7 +198,10 @@ class PatientConfig:
     Units: poses deg / mm; ``time_budget`` seconds of wall time from the start of :func:`fit`
     (validation set included) after which no step starts that would not end in time; ``lr`` per Adam
     step. ``steps`` caps the steps (the budget usually ends the run first). ``batch_size`` images per
-    step and process; ``group`` images per simulator call share one realism draw. ``out_dir``: folder
+    step and process; ``group`` images per simulator call share the realism options drawn per group
+    (heel, extension beyond the CT's faces). ``storage``: the checkpoint's weights, ``"fp16"`` (22 MB)
+    or ``"int8"`` (11 MB; then the last ``qat_fraction`` of the steps or of the time budget trains
+    with int8-rounded weights, as cohort training does, so storing them changes nothing). ``out_dir``: folder
     of the checkpoint (None with ``save=True``: a run folder under ``runs/``); ``state_path``: the
     resumable state (None: beside the checkpoint).
     """
@@ -220,6 +223,7 @@ class PatientConfig:
     seed: int = 0
     amp: bool = True
     storage: str = "fp16"
+    qat_fraction: float = 0.2
     save: bool = True
     out_dir: str | None = None
     state_path: str | None = None
@@ -245,6 +249,8 @@ class PatientConfig:
             raise ValueError(f"level_samples must be a non-negative integer (0: no per-level errors), got {self.level_samples!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a positive number, got {self.lr!r}")
+        if not (isinstance(self.qat_fraction, (int, float)) and 0 <= self.qat_fraction <= 1):
+            raise ValueError(f"qat_fraction must be in [0, 1], got {self.qat_fraction!r}")
         if not (isinstance(self.crop_probability, (int, float)) and 0 <= self.crop_probability <= 1):
             raise ValueError(f"crop_probability must be in [0, 1], got {self.crop_probability!r}")
         if self.storage not in ckpt.STORAGE_FORMATS:
@@ -260,7 +266,7 @@ class PatientConfig:
 
 # Fields that must match for resume to continue a run rather than start a different one.
 _RESUME_KEYS = ("variant", "pose_range", "geometry", "init", "batch_size", "group", "lr", "realism",
-                "crop_probability", "val_samples", "seed", "storage")
+                "crop_probability", "val_samples", "seed", "storage", "qat_fraction")
 
 
 def _starting_model(cfg: PatientConfig, geometry: Geometry) -> tuple[Initializer, dict]:
@@ -363,6 +369,7 @@ def fit(volume: Volume, config: PatientConfig | None = None, *, ct: dict | None 
         loop = TrainingLoop(
             LoopSettings(
                 steps=cfg.steps, val_every=cfg.val_every, time_budget=cfg.time_budget, validate_first=True,
+                final_fraction=cfg.qat_fraction if cfg.storage == "int8" else 0.0,
                 state_path=state_path, resume=cfg.resume,
                 settings={k: asdict(cfg)[k] for k in _RESUME_KEYS} | {"volume_sha256": ct["volume_sha256"],
                                                                        "world_size": dist.world},
@@ -383,7 +390,7 @@ def fit(volume: Volume, config: PatientConfig | None = None, *, ct: dict | None 
         val = _examples(vol, geometry, cfg, cfg.val_samples, 2, cfg.realism, moving)
         torch.manual_seed(cfg.seed)
         batches = _PatientBatches(vol, geometry, cfg, dist.rank, moving)
-        task = InitializerTask(model, dist, batches, val, cfg.lr, amp=cfg.amp)
+        task = InitializerTask(model, dist, batches, val, cfg.lr, amp=cfg.amp, int8_final=cfg.storage == "int8")
         result = loop.run(task, started=start)
         untrained = result.history[0] if result.history and result.history[0]["step"] == 0 else None
         metadata = {

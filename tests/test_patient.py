@@ -84,18 +84,21 @@ def test_checkpoint_records_the_ct_and_predict_warns_for_another(trained, ct_fil
         net.predict(xray, volume=other)
 
 
-@pytest.mark.parametrize("variant, init", [("2pe", "cohort"), ("2peac", "scratch")])
-def test_every_variant_trains_from_the_cli(variant, init, ct_files, tmp_path, capsys):
+@pytest.mark.parametrize("variant, init, storage", [("2pe", "cohort", "int8"), ("2peac", "scratch", "fp16")])
+def test_every_variant_trains_from_the_cli(variant, init, storage, ct_files, tmp_path, capsys):
     ct, seg = ct_files
     code = cli_main(["train", "--ct", str(ct), "--labels", str(seg), "--keep", "1", "--variant", variant,
-                     "--range", "extended", "--init", init, "--time-budget", "120", "--steps", "1",
+                     "--range", "extended", "--init", init, "--time-budget", "120", "--steps", "2", "--storage", storage,
                      "--batch-size", "4", "--val-samples", "4", "--level-samples", "0", "--out", str(tmp_path), *SMALL])
     assert code == 0
     printed = capsys.readouterr().out
     assert "validation RMSE" in printed and "(at the start:" in printed
     (path,) = tmp_path.glob("initializer-*.safetensors")
     m = Initializer.load(path).metadata
-    assert m["variant"] == variant and m["pose_range"] == "extended" and m["init"] == init and m["steps"] == 1
+    assert m["variant"] == variant and m["pose_range"] == "extended" and m["init"] == init and m["steps"] == 2
+    # int8: the last step trained with int8-rounded weights, so the stored file predicts what it did.
+    assert m["storage"]["format"] == storage and m["storage"]["bound_met"]
+    assert m["storage"]["quantization_aware_steps"] == (1 if storage == "int8" else 0)
     assert m["ct"]["labels"]["keep"] == [1] and m["ct"]["labels"]["sha256"] == hashlib.sha256(seg.read_bytes()).hexdigest()
 
 
