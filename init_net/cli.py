@@ -1,11 +1,14 @@
 """``init-net``: train initializer checkpoints and inspect them.
 
+    init-net train --ct ct.nii.gz --range gao --time-budget 200 --storage int8 --out runs/patient
     init-net train --ct ct.nii.gz --labels seg.nii.gz --keep 25-27,75-78 --range gao --time-budget 300 --out runs/patient
     init-net train --variant 1 --range gao --out runs/cohort             # the built-in cohort, paper settings
     init-net info runs/patient/initializer-1-gao-ct0123456789ab.safetensors
 
 With ``--ct`` it trains a patient-specific initializer on X-ray-like images of that one CT
-(:mod:`init_net.patient`); without, on DRRs of the built-in phantom cohort (:mod:`init_net.train`).
+(:mod:`init_net.patient`; ``--labels`` / ``--keep`` mask the CT first, so give them only when the
+X-rays it will see show that masked anatomy alone: a radiograph shows the whole body); without, on
+DRRs of the built-in phantom cohort (:mod:`init_net.train`).
 Outputs go to ``--out`` (a folder; default a new run folder under ``runs/``), never into the package;
 an existing checkpoint there is an error unless ``--overwrite``. Every bad value is one line naming
 the option, exit status 2; ``--debug`` shows tracebacks.

@@ -1,8 +1,8 @@
 """A patient-specific initializer: trained in minutes on the patient's own CT, for X-ray-like images.
 
     >>> import init_net, warpdrr
-    >>> volume = warpdrr.load_ct("ct.nii.gz", labels="seg.nii.gz", keep=warpdrr.io.TOTALSEGMENTATOR_PELVIS)
-    >>> net = init_net.fit(volume, pose_range="gao", time_budget=300, out_dir="runs/patient")   # GPU: ~5 min
+    >>> volume = warpdrr.load_ct("ct.nii.gz")           # whole: a radiograph shows soft tissue too
+    >>> net = init_net.fit(volume, pose_range="gao", time_budget=200, out_dir="runs/patient")   # GPU
     >>> theta0 = net.predict(xray, volume=volume)      # (B, 6) deg, mm; warns if volume is another CT
 
 The shipped initializers learnt the procedural phantoms; a real patient's anatomy differs from them
