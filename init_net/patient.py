@@ -370,6 +370,9 @@ def fit(volume: Volume, config: PatientConfig | None = None, *, ct: dict | None 
             LoopSettings(
                 steps=cfg.steps, val_every=cfg.val_every, time_budget=cfg.time_budget, validate_first=True,
                 final_fraction=cfg.qat_fraction if cfg.storage == "int8" else 0.0,
+                # The state (weights, Adam, best weights: ~200 MB) every 10th validation, not every one;
+                # an interrupted or finished run writes it anyway.
+                save_every=10 * cfg.val_every,
                 state_path=state_path, resume=cfg.resume,
                 settings={k: asdict(cfg)[k] for k in _RESUME_KEYS} | {"volume_sha256": ct["volume_sha256"],
                                                                        "world_size": dist.world},
