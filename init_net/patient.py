@@ -1,8 +1,8 @@
 """A patient-specific initializer: trained in minutes on the patient's own CT, for X-ray-like images.
 
     >>> import init_net, warpdrr
-    >>> volume = warpdrr.load_ct("ct.nii.gz", labels="seg.nii.gz", keep=warpdrr.io.TOTALSEGMENTATOR_PELVIS)
-    >>> net = init_net.fit(volume, pose_range="gao", time_budget=300, out_dir="runs/patient")   # GPU: ~5 min
+    >>> volume = warpdrr.load_ct("ct.nii.gz")           # whole: a radiograph shows soft tissue too
+    >>> net = init_net.fit(volume, pose_range="gao", time_budget=200, out_dir="runs/patient")   # GPU
     >>> theta0 = net.predict(xray, volume=volume)      # (B, 6) deg, mm; warns if volume is another CT
 
 The shipped initializers learnt the procedural phantoms; a real patient's anatomy differs from them
@@ -10,10 +10,11 @@ more than they differ from each other. Before surgery the patient's CT is always
 network can learn that one anatomy (as xvr does): :func:`fit` trains on DRRs of that CT rendered
 through the radiograph simulator (:func:`warpdrr.simulate_xray`) at poses drawn uniformly in the
 pose range, with the realism of every group of ``group`` images drawn at random
-(:func:`warpdrr.simulate.random_realism`: photon count, detector blur, scatter, spectrum, tone curve,
-inversion, collimation, soft tissue on or off), and, on this side, a random crop of the CT's field
-of view along the body axis (``crop_probability``; real X-rays show anatomy above and below the
-CT's cut faces, and the network should not rely on where the CT ends). Nothing is stored on disk:
+(:func:`warpdrr.simulate.sample_realism`, per image: tube potential and filtration, photon count,
+detector blur, scatter, tone curve, inversion, collimation, soft tissue on or off; per group: heel
+effect and anatomy added beyond, or cut off at, the CT's superior and inferior faces), and, on this
+side, a further random crop of the CT along the body axis (``crop_probability``; real X-rays show
+anatomy above and below the CT's cut faces, and the network should not rely on where the CT ends). Nothing is stored on disk:
 every step renders a fresh batch on the training device, drawn from a generator seeded by
 (seed, step, rank), so a resumed run sees the same data as an uninterrupted one.
 
@@ -132,9 +133,9 @@ def patient_checkpoint_name(variant: str, pose_range: str, fingerprint: str) -> 
 
 
 def _simulator():
-    from warpdrr.simulate import REALISM_LEVELS, random_realism, simulate_xray
+    from warpdrr.simulate import REALISM_LEVELS, sample_realism, simulate_xray
 
-    return simulate_xray, REALISM_LEVELS, random_realism
+    return simulate_xray, REALISM_LEVELS, sample_realism
 
 
 def _crop_ct(volume: Volume, generator: torch.Generator, max_fraction: float) -> Volume:
@@ -158,13 +159,14 @@ def simulate_examples(volume: Volume, poses: torch.Tensor, geometry: Geometry, g
     :func:`warpdrr.simulate_xray`, on the volume's device.
 
     ``realism``: ``"random"`` draws the options of every ``group`` consecutive images with
-    :func:`warpdrr.simulate.random_realism` (``generator``); a level name of
+    :func:`warpdrr.simulate.sample_realism` (``generator``; per image, except the heel and the
+    extension beyond the CT's faces, which a group shares); a level name of
     :data:`warpdrr.simulate.REALISM_LEVELS` or a dict of ``simulate_xray`` options uses those for all.
     With probability ``crop_probability`` a group's CT is cut off along the body axis first
     (:func:`_crop_ct`, up to ``crop_fraction`` at each end). The noise seed of each group is drawn
     from ``generator`` too, so the images are a function of the generator's state.
     """
-    simulate_xray, levels, random_realism = _simulator()
+    simulate_xray, levels, sample_realism = _simulator()
     if isinstance(realism, str) and realism != "random":
         if realism not in levels:
             raise ValueError(f"unknown realism level {realism!r}: choose 'random' or one of {sorted(levels)}")
@@ -179,7 +181,8 @@ def simulate_examples(volume: Volume, poses: torch.Tensor, geometry: Geometry, g
     with torch.no_grad():
         for start in range(0, poses.shape[0], group):
             sl = slice(start, start + group)
-            options = random_realism(generator) if fixed is None else fixed
+            n = min(group, poses.shape[0] - start)
+            options = sample_realism(n, generator) if fixed is None else fixed
             seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
             vol = volume
             if crop_probability > 0 and float(torch.rand((), generator=generator)) < crop_probability:
@@ -195,7 +198,10 @@ class PatientConfig:
     Units: poses deg / mm; ``time_budget`` seconds of wall time from the start of :func:`fit`
     (validation set included) after which no step starts that would not end in time; ``lr`` per Adam
     step. ``steps`` caps the steps (the budget usually ends the run first). ``batch_size`` images per
-    step and process; ``group`` images per simulator call share one realism draw. ``out_dir``: folder
+    step and process; ``group`` images per simulator call share the realism options drawn per group
+    (heel, extension beyond the CT's faces). ``storage``: the checkpoint's weights, ``"fp16"`` (22 MB)
+    or ``"int8"`` (11 MB; then the last ``qat_fraction`` of the steps or of the time budget trains
+    with int8-rounded weights, as cohort training does, so storing them changes nothing). ``out_dir``: folder
     of the checkpoint (None with ``save=True``: a run folder under ``runs/``); ``state_path``: the
     resumable state (None: beside the checkpoint).
     """
@@ -217,6 +223,7 @@ class PatientConfig:
     seed: int = 0
     amp: bool = True
     storage: str = "fp16"
+    qat_fraction: float = 0.2
     save: bool = True
     out_dir: str | None = None
     state_path: str | None = None
@@ -242,6 +249,8 @@ class PatientConfig:
             raise ValueError(f"level_samples must be a non-negative integer (0: no per-level errors), got {self.level_samples!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a positive number, got {self.lr!r}")
+        if not (isinstance(self.qat_fraction, (int, float)) and 0 <= self.qat_fraction <= 1):
+            raise ValueError(f"qat_fraction must be in [0, 1], got {self.qat_fraction!r}")
         if not (isinstance(self.crop_probability, (int, float)) and 0 <= self.crop_probability <= 1):
             raise ValueError(f"crop_probability must be in [0, 1], got {self.crop_probability!r}")
         if self.storage not in ckpt.STORAGE_FORMATS:
@@ -257,7 +266,7 @@ class PatientConfig:
 
 # Fields that must match for resume to continue a run rather than start a different one.
 _RESUME_KEYS = ("variant", "pose_range", "geometry", "init", "batch_size", "group", "lr", "realism",
-                "crop_probability", "val_samples", "seed", "storage")
+                "crop_probability", "val_samples", "seed", "storage", "qat_fraction")
 
 
 def _starting_model(cfg: PatientConfig, geometry: Geometry) -> tuple[Initializer, dict]:
@@ -360,6 +369,10 @@ def fit(volume: Volume, config: PatientConfig | None = None, *, ct: dict | None 
         loop = TrainingLoop(
             LoopSettings(
                 steps=cfg.steps, val_every=cfg.val_every, time_budget=cfg.time_budget, validate_first=True,
+                final_fraction=cfg.qat_fraction if cfg.storage == "int8" else 0.0,
+                # The state (weights, Adam, best weights: ~200 MB) every 10th validation, not every one;
+                # an interrupted or finished run writes it anyway.
+                save_every=10 * cfg.val_every,
                 state_path=state_path, resume=cfg.resume,
                 settings={k: asdict(cfg)[k] for k in _RESUME_KEYS} | {"volume_sha256": ct["volume_sha256"],
                                                                        "world_size": dist.world},
@@ -380,7 +393,7 @@ def fit(volume: Volume, config: PatientConfig | None = None, *, ct: dict | None 
         val = _examples(vol, geometry, cfg, cfg.val_samples, 2, cfg.realism, moving)
         torch.manual_seed(cfg.seed)
         batches = _PatientBatches(vol, geometry, cfg, dist.rank, moving)
-        task = InitializerTask(model, dist, batches, val, cfg.lr, amp=cfg.amp)
+        task = InitializerTask(model, dist, batches, val, cfg.lr, amp=cfg.amp, int8_final=cfg.storage == "int8")
         result = loop.run(task, started=start)
         untrained = result.history[0] if result.history and result.history[0]["step"] == 0 else None
         metadata = {
