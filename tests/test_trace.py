@@ -60,7 +60,7 @@ def test_trace_file_content(volume, tmp_path):
     path = tmp_path / "run.rrd"
     global_before = rr.get_global_data_recording()
     result = register(
-        volume, target, GEOMETRY, torch.zeros(3, 6), truth=truth, trace=TraceOptions(path, every=3, cases=[0, 1]), schedule=Schedule(max_iters=25)
+        volume, target, GEOMETRY, torch.zeros(3, 6), method="intensity", truth=truth, trace=TraceOptions(path, every=3, cases=[0, 1]), schedule=Schedule(max_iters=25)
     )
     assert rr.get_global_data_recording() is global_before  # the user's global recording is untouched
     assert result.trace_path == str(path) and path.exists()
@@ -92,7 +92,7 @@ def test_moving_image_lies_on_the_detector_plane_of_the_carm(volume, tmp_path):
     source), with the detector's intrinsics, so the 3-D view shows it where the X-ray is formed."""
     path = tmp_path / "run.rrd"
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
-    register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, trace=path, schedule=Schedule(max_iters=12))
+    register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, method="intensity", trace=path, schedule=Schedule(max_iters=12))
     carm = _columns(path, "/world/case_0/carm")
     (plane,) = carm["Pinhole:image_plane_distance"]
     assert np.asarray(plane).item() == pytest.approx(GEOMETRY.sdd)
@@ -111,7 +111,7 @@ def test_moving_image_lies_on_the_detector_plane_of_the_carm(volume, tmp_path):
 def test_bone_is_a_mesh(volume, tmp_path):
     path = tmp_path / "run.rrd"
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
-    register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=path, schedule=Schedule(max_iters=11))
+    register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=path, schedule=Schedule(max_iters=11))
     bone = _columns(path, "/world/bone")
     assert not any(c.startswith("Points3D:") for c in bone)
     (vertices,) = bone["Mesh3D:vertex_positions"]
@@ -147,6 +147,54 @@ def test_the_recording_a_user_opens(volume, tmp_path):
     assert read_tab_names(path) == ["zero", "Proposed,1"]
 
 
+def test_a_coarse_to_fine_registration_is_traced_at_each_stage_detector(volume, tmp_path):
+    """The default method ("xray") on a 32 x 32 detector runs a 16 x 16 stage, then the 32 x 32 one:
+    each stage's moving image, target and difference are logged at its own detector size, the C-arm's
+    pinhole is resized with them, and target and moving share one intensity window within a stage."""
+    from warpdrr.register import DEFAULT_METHOD
+    from warpdrr.register.xray_method import downsample
+
+    assert DEFAULT_METHOD == "xray"
+    init = torch.tensor([[2.0, -1.0, 1.0, 3.0, -2.0, 4.0]])
+    target = render(volume, torch.zeros(1, 6), GEOMETRY)
+    path = tmp_path / "run.rrd"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = register(volume, target, GEOMETRY, init, trace=path, schedule=Schedule(max_iters=4))
+    assert not [str(w.message) for w in caught if "trace" in str(w.message)]
+    assert result.trace_path == str(path) and not incomplete_path(path).exists()
+    assert len(result.stage_names) == 2
+    n0, n1 = result.stage_iterations[0].tolist()
+    coarse = GEOMETRY.with_detector(16)
+    sizes = [(16, 16)] * n0 + [(32, 32)] * n1  # per iteration, every one logged (every=1)
+    counts = read_entities(path)
+    assert counts["/case/0/loss"] == n0 + n1
+    moving = _images(path, "/world/case_0/carm/moving")
+    difference = _columns(path, "/case/0/difference")["Image:format"]
+    assert [m.shape for m in moving] == sizes
+    assert [(f["height"], f["width"]) for f in (d[0] if isinstance(d, list) else d for d in difference)] == sizes
+    targets = _images(path, "/case/0/target")
+    assert [t.shape for t in targets] == [(16, 16), (32, 32)]  # one per stage, with its first moving image
+    carm = _columns(path, "/world/case_0/carm")
+    resolutions = [np.asarray(r).ravel().tolist() for r in carm["Pinhole:resolution"]]
+    assert resolutions == [[16, 16], [32, 32]]
+    K = np.asarray(carm["Pinhole:image_from_camera"][0], dtype=np.float64).reshape(3, 3).T
+    assert K[0, 0] == pytest.approx(coarse.sdd / coarse.pixel_size) and K[0, 2] == pytest.approx(8.0)
+    # Stage 0: the target's block means and the first coarse moving image on their joint range.
+    t0 = downsample(target, 2)[0].double().numpy()
+    m0 = render(volume, init, coarse)[0].double().numpy()
+    lo, hi = min(t0.min(), m0.min()), max(t0.max(), m0.max())
+    expect = lambda x: np.clip(np.rint((x - lo) * 255 / (hi - lo)), 0, 255)  # noqa: E731
+    assert np.abs(targets[0].astype(int) - expect(t0)).max() <= 1
+    assert np.abs(moving[0].astype(int) - expect(m0)).max() <= 1
+    # Stage 1 has its own window: its target and first moving image together span 0..255.
+    first = moving[n0]
+    assert min(targets[1].min(), first.min()) == 0 and max(targets[1].max(), first.max()) == 255
+    texts = [str(t) for t in _columns(path, "/case/0/stage")["TextLog:text"]]
+    for s, name in enumerate(result.stage_names):
+        assert any(f"stage {s}: {name}" in t for t in texts)
+
+
 def test_tabs_are_named_by_the_start_and_images_share_one_scale(volume, tmp_path):
     """Case 0 starts at the truth but its target is half as bright: on a shared window the target is
     shown at half the moving's grey levels (per-image scaling would show them equal)."""
@@ -154,7 +202,7 @@ def test_tabs_are_named_by_the_start_and_images_share_one_scale(volume, tmp_path
     target = render(volume, truth, GEOMETRY) * torch.tensor([0.5, 1.0])[:, None, None]
     path = tmp_path / "run.rrd"
     options = TraceOptions(path, names=["zero", "Proposed,1"])
-    result = register(volume, target, GEOMETRY, truth, similarity="ncc", trace=options, schedule=Schedule(max_iters=11))
+    result = register(volume, target, GEOMETRY, truth, method="intensity", similarity="ncc", trace=options, schedule=Schedule(max_iters=11))
     assert result.trace_path == str(path)
     assert read_tab_names(path) == ["zero", "Proposed,1"]
     moving0 = render(volume, truth, GEOMETRY)  # the first moving image of each case
@@ -178,7 +226,7 @@ def test_trace_into_an_open_recording(volume, tmp_path):
     rec = rr.RecordingStream("user-app", recording_id="user-run")
     rec.save(str(path))
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
-    result = register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, trace=rec, schedule=Schedule(max_iters=12))
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, method="intensity", trace=rec, schedule=Schedule(max_iters=12))
     assert result.trace_path is None  # the caller owns the stream
     rec.flush()
     rec.disconnect()
@@ -214,14 +262,14 @@ def test_bad_trace_targets_are_errors_before_any_work(volume, tmp_path):
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
     for path, message in bad:
         with pytest.raises(ValueError, match=message):
-            register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=path, schedule=Schedule(max_iters=11))
+            register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=path, schedule=Schedule(max_iters=11))
     with pytest.raises(ValueError, match="outside the batch"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=TraceOptions(tmp_path / "a.rrd", cases=[3]))
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=TraceOptions(tmp_path / "a.rrd", cases=[3]))
     assert (tmp_path / "old.rrd").read_bytes() == b"an earlier run"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["folder.rrd", "old.rrd"]
     # overwrite=True replaces it.
     options = TraceOptions(tmp_path / "old.rrd", overwrite=True)
-    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=options, schedule=Schedule(max_iters=11))
+    result = register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=options, schedule=Schedule(max_iters=11))
     assert result.trace_path == str(tmp_path / "old.rrd")
     assert read_entities(tmp_path / "old.rrd")["/case/0/loss"] == int(result.iterations[0])
 
@@ -234,7 +282,7 @@ def test_a_second_writer_to_the_same_file_gets_a_clear_error(volume, tmp_path):
     first = RegistrationTracer.open(TraceOptions(path), volume=volume, geometry=GEOMETRY, target=target)
     assert first is not None and incomplete_path(path).exists() and not path.exists()
     with pytest.raises(ValueError, match="being written by another registration"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=path, schedule=Schedule(max_iters=11))
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=path, schedule=Schedule(max_iters=11))
     with pytest.raises(ValueError, match="being written by another registration"):
         RegistrationTracer.open(path, volume=volume, geometry=GEOMETRY, target=target)
     first.log_iteration([0], [0], torch.zeros(1, 6), torch.tensor([0.5]), target)
@@ -242,7 +290,7 @@ def test_a_second_writer_to_the_same_file_gets_a_clear_error(volume, tmp_path):
     assert read_entities(path)["/case/0/loss"] == 1  # readable: no second writer mixed into it
     assert not incomplete_path(path).exists()
     with pytest.raises(ValueError, match="already exists"):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=path, schedule=Schedule(max_iters=11))
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=path, schedule=Schedule(max_iters=11))
 
 
 def test_an_interrupted_trace_is_marked_incomplete(volume, tmp_path):
@@ -259,14 +307,14 @@ def test_an_interrupted_trace_is_marked_incomplete(volume, tmp_path):
         return ncc(moving, fixed)
 
     with pytest.raises(KeyboardInterrupt):
-        register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, similarity=interrupting_ncc, trace=path, schedule=Schedule(max_iters=20))
+        register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, method="intensity", similarity=interrupting_ncc, trace=path, schedule=Schedule(max_iters=20))
     gc.collect()  # the tracer of the interrupted call goes away, and its lock with it
     assert not path.exists()
     partial = incomplete_path(path)
     assert partial.name == "run.incomplete.rrd" and partial.exists()
     # A new trace to the same target warns that it replaces the leftover, then completes normally.
     with pytest.warns(RuntimeWarning, match="incomplete trace left by an interrupted"):
-        result = register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, similarity="ncc", trace=path, schedule=Schedule(max_iters=11))
+        result = register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, method="intensity", similarity="ncc", trace=path, schedule=Schedule(max_iters=11))
     assert result.trace_path == str(path) and not partial.exists()
     # abort(): what a registration calls when it is interrupted; the file keeps the incomplete name.
     other = tmp_path / "other.rrd"
@@ -310,7 +358,7 @@ def test_trace_failure_while_logging_is_a_warning_not_an_error(volume, tmp_path,
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
     path = tmp_path / "x.rrd"
     with pytest.warns(RuntimeWarning) as caught:
-        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), trace=path, schedule=Schedule(max_iters=11))
+        result = register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=path, schedule=Schedule(max_iters=11))
     messages = [str(w.message) for w in caught]
     assert any("trace stopped after an error: disk full" in m for m in messages)
     assert any("registration trace is incomplete; kept as" in m for m in messages)

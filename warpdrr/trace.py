@@ -20,11 +20,15 @@ is set up, a failure while logging only warns and stops the trace; it never stop
 Entities (``c`` is the case index), on the sequence timeline ``"iteration"`` (each case's own count,
 summed over stages):
 
-* ``case/c/target`` (static), ``world/case_c/carm/moving``: uint8 images on one intensity window per
-  case, shared by target and moving and fixed over the run (the range of the target and of the
-  first moving image together; later values outside it saturate), so equal grey means equal line
-  integral and brightness changes over iterations are real. The moving image lies under the C-arm's
-  pinhole, so the 3-D view shows it on the detector plane; the 2-D view shows the same entity.
+* ``case/c/target``, ``world/case_c/carm/moving``: uint8 images at the detector size of the stage
+  running (a coarse-to-fine method such as ``"xray"`` renders and compares its early stages on
+  coarser detectors: the stage's ``geometry`` and ``target``), on one intensity window per case and
+  stage, shared by target and moving and fixed over the stage (the range of the stage's target and
+  of its first moving image together; later values outside it saturate), so within a stage equal
+  grey means equal line integral and brightness changes over iterations are real. The target is
+  logged once per stage, with the stage's first moving image. The moving image lies under the
+  C-arm's pinhole, so the 3-D view shows it on the detector plane; the 2-D view shows the same
+  entity.
 * ``case/c/difference``: (moving - target) / window width, colour-mapped (blue < 0 < red) over the
   fixed range [-1, 1].
 * ``case/c/loss``: the stage's loss; ``case/c/pose/{rx,ry,rz,tx,ty,tz}``: the pose (deg, mm).
@@ -33,9 +37,12 @@ summed over stages):
 * ``world/volume`` (Boxes3D, the voxel grid's box), ``world/bone`` (Mesh3D, the bone surface of
   :func:`warpdrr.mesh.bone_mesh`): static, in the volume frame (mm). ``world/case_c/carm``:
   Transform3D (camera -> volume frame, the source at the camera's origin) every ``every``
-  iterations and a static Pinhole with the detector's intrinsics (camera_xyz RDF = +x columns, +y
-  rows, +z beam, the convention of :mod:`warpdrr.geometry`; image plane at sdd, the detector);
-  ``world/case_c/truth`` likewise at the true pose when given.
+  iterations and a Pinhole with the intrinsics of the stage's detector, logged with the case's first
+  image on that detector (camera_xyz RDF = +x columns, +y rows, +z beam, the convention of
+  :mod:`warpdrr.geometry`; image plane at sdd, the detector; the field of view is the same at every
+  stage, the pixel count is the stage's); ``world/case_c/truth``: a static Pinhole of the target's
+  detector at the true pose, when given. Images and the C-arm pose are logged every ``every``
+  iterations and at each stage's first iteration (where the detector size may change).
 * ``case/c/stage``: a text entry when the case starts (its name), enters a stage, and ends.
 
 The default blueprint has one tab per traced case, named by :attr:`TraceOptions.names` (e.g. the
@@ -360,8 +367,13 @@ class RegistrationTracer:
         self.truth = truth
         self.stage_names = stage_names
         self.failed = False
-        self._target = {c: target[c].detach().float().cpu() for c in self.cases}
-        self._window: dict[int, tuple[float, float]] = {}
+        self._full_target = target
+        self._stage_geometry = geometry  # the detector the current stage renders on
+        self._target = {c: target[c].detach().float().cpu() for c in self.cases}  # the current stage's
+        self._window: dict[int, tuple[float, float]] = {}  # per case, for the current stage
+        self._shown_target: set[int] = set()  # cases whose target has been logged at least once
+        self._pinhole_of: dict[int, Geometry] = {}  # the detector each case's C-arm pinhole shows now
+        self._stage_start = {c: 0 for c in self.cases}  # the current stage's first iteration per case
         self._last = {c: 0 for c in self.cases}  # last iteration logged per case (for abort's note)
         self._points = None
         if truth is not None:
@@ -452,18 +464,16 @@ class RegistrationTracer:
         for c in self.cases:
             for name in _POSE_NAMES:
                 rec.log(f"case/{c}/pose/{name}", rr.SeriesLines(names=name), static=True)
-            rec.log(f"world/case_{c}/carm", self._pinhole(), static=True)
             if self.truth is not None:
                 entity = f"world/case_{c}/truth"
-                rec.log(entity, self._pinhole(color=[60, 200, 60]), static=True)
+                rec.log(entity, self._pinhole(self.geometry, color=[60, 200, 60]), static=True)
                 rec.log(entity, self._transform(self.truth[c : c + 1]), static=True)
 
-    def _pinhole(self, color=None):
-        """The detector as a pinhole: focal lengths sdd / pitch (pixels), principal point where the
+    def _pinhole(self, g: Geometry, color=None):
+        """Detector ``g`` as a pinhole: focal lengths sdd / pitch (pixels), principal point where the
         perpendicular from the source meets the detector, image plane at sdd (the detector)."""
         import rerun as rr
 
-        g = self.geometry
         pitch_x = g.pixel_size
         pitch_y = getattr(g, "pixel_size_y", None) or g.pixel_size  # row pitch: Geometry (issue 23.2)
         x0, y0 = getattr(g, "x0", 0.0), getattr(g, "y0", 0.0)  # detector centre offset, mm
@@ -485,18 +495,44 @@ class RegistrationTracer:
         return rr.Transform3D(translation=R.T @ (source_cam - t), mat3x3=R.T)
 
     def _log_target(self, c: int, window: tuple[float, float]) -> None:
+        """The current stage's target of case ``c`` on ``window``, at the current time."""
         import rerun as rr
 
         self._window[c] = window
-        self.rec.log(f"case/{c}/target", rr.Image(_to_u8(self._target[c], window)), static=True)
+        self._shown_target.add(c)
+        self.rec.log(f"case/{c}/target", rr.Image(_to_u8(self._target[c], window)))
+
+    def _log_pinhole(self, c: int) -> None:
+        """The C-arm's pinhole of case ``c`` sized by the current stage's detector, at the current
+        time, when it is not the one shown already."""
+        if self._pinhole_of.get(c) != self._stage_geometry:
+            self._pinhole_of[c] = self._stage_geometry
+            self.rec.log(f"world/case_{c}/carm", self._pinhole(self._stage_geometry))
 
     # --- per iteration --------------------------------------------------------------------------
-    def stage(self, index: int, name: str, offsets: list[int]) -> None:
-        self._guard(self._stage, index, name, offsets)
+    def stage(self, index: int, name: str, offsets: list[int], *, geometry: Geometry | None = None,
+              target: torch.Tensor | None = None) -> None:
+        """Stage ``index`` (``name``) starts; case c's iterations in it count from ``offsets[c]``.
 
-    def _stage(self, index, name, offsets):
+        ``geometry`` and ``target`` are the stage's (:class:`warpdrr.register.methods.Stage`): the
+        detector its moving images are rendered on and the (B, h, w) images it compares them with.
+        None (or a target that is not one image per case on that detector, e.g. a learned method's
+        features) keeps the registration's geometry and target images.
+        """
+        self._guard(self._stage, index, name, offsets, geometry, target)
+
+    def _stage(self, index, name, offsets, geometry, target):
+        g = self.geometry if geometry is None else geometry
+        images = self._full_target
+        if (isinstance(target, torch.Tensor) and target.ndim == 3 and target.shape[0] == images.shape[0]
+                and tuple(target.shape[-2:]) == (g.height, g.width)):
+            images = target
+        self._stage_geometry = g
+        self._target = {c: images[c].detach().float().cpu() for c in self.cases}
+        self._window = {}  # each stage gets its own window, from its target and first moving image
         for c in self.cases:
-            self._text(c, offsets[c], f"stage {index}: {name}")
+            self._stage_start[c] = offsets[c]
+            self._text(c, offsets[c], f"stage {index}: {name} ({g.height} x {g.width} detector)")
 
     def log_iteration(self, cases: list[int], iterations: list[int], pose, loss, moving) -> None:
         if self.failed or not self._case_set.intersection(cases):
@@ -515,9 +551,10 @@ class RegistrationTracer:
 
             ids = torch.tensor([cases[r] for r in rows], device=self.truth.device)
             errors = pose_errors(pose[rows_t].to(self.truth.device), self.truth[ids], self._points)
+        shown = {r: iterations[r] % self.every == 0 or iterations[r] == self._stage_start[cases[r]] for r in rows}
         images = None
         # Multi-channel moving stacks (learned similarities) have no single image to show.
-        if any(iterations[r] % self.every == 0 for r in rows) and moving.ndim == 3:
+        if any(shown.values()) and moving.ndim == 3:
             images = moving[rows_t].detach().float().cpu()
         rec = self.rec
         for j, r in enumerate(rows):
@@ -531,9 +568,11 @@ class RegistrationTracer:
                 rec.log(f"case/{c}/error/rotation_deg", rr.Scalars(float(errors["geodesic_deg"][j])))
                 rec.log(f"case/{c}/error/translation_mm", rr.Scalars(float(errors["geodesic_mm"][j])))
                 rec.log(f"case/{c}/error/mtre_mm", rr.Scalars(float(errors["mtre"][j])))
-            if it % self.every == 0:
-                rec.log(f"world/case_{c}/carm", self._transform(pose[rows_t[j : j + 1]]))
-            if images is not None and it % self.every == 0:
+            if not shown[r]:
+                continue
+            self._log_pinhole(c)
+            rec.log(f"world/case_{c}/carm", self._transform(pose[rows_t[j : j + 1]]))
+            if images is not None and images[j].shape == self._target[c].shape:
                 m = images[j]
                 if c not in self._window:
                     self._log_target(c, _shared_window(self._target[c], m))
@@ -547,9 +586,11 @@ class RegistrationTracer:
 
     def _final(self, pose, loss, offsets):
         for c in self.cases:
-            if c not in self._window:  # no moving image was logged: the target on its own range
+            if c not in self._shown_target:  # no moving image was ever logged: the target on its own range
+                self.rec.set_time("iteration", sequence=0)
                 self._log_target(c, _shared_window(self._target[c]))
             self.rec.set_time("iteration", sequence=offsets[c])
+            self._log_pinhole(c)
             self.rec.log(f"world/case_{c}/carm", self._transform(pose[c : c + 1]))
             self._text(c, offsets[c], f"final loss {float(loss[c]):.6f}")
 

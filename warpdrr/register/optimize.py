@@ -243,7 +243,7 @@ def run_stages(
         state = CaseState(x, non_finite, stage)
         before = non_finite.clone()
         if tracer is not None:
-            tracer.stage(s, stage.name, offset)
+            tracer.stage(s, stage.name, offset, geometry=stage.geometry, target=stage.target)
         chosen = _choose_loop(loop, stage, device, tracer is not None)
         step = None
         if chosen == "device":
