@@ -1,5 +1,6 @@
 """Registration: convergence from a nearby start, the stopping rule, batching, extensibility, errors."""
 
+import dataclasses
 import math
 import sys
 
@@ -368,7 +369,7 @@ class _ChannelsWithHook(Method):
     def stages(self, volume, target, geometry, options):
         half = Volume(volume.values * 0.5, volume.spacing)
         stacked = torch.stack([target, 0.5 * target], 1)
-        mask = torch.ones(target.shape, dtype=torch.bool)
+        mask = torch.ones(target.shape, dtype=torch.bool, device=target.device)
 
         def refresh(pose, active):
             self.calls.append((pose.clone(), active.clone()))
@@ -396,10 +397,59 @@ def test_the_device_loop_runs_channel_stacks_and_hooks_as_the_host_loop_does(vol
         calls[loop] = method.calls
     assert results["device"].stage_loops == ["device", "device"]
     _assert_same(results["host"], results["device"])
-    # Before iterations 0, 3, 6, 9 of the first stage, plus at the start and final poses' evaluation.
-    assert len(calls["host"]) == len(calls["device"]) >= 4
-    for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["device"]):
+    # Before iterations 0, 3, 6, 9 of the first stage, plus at the start and final poses' evaluation;
+    # the device loop may add calls after every case stopped (before its next check), which see no
+    # running case and change nothing.
+    live = {loop: [c for c in calls[loop] if bool(c[1].any())] for loop in calls}
+    assert len(live["host"]) == len(live["device"]) >= 4
+    for (pose_a, active_a), (pose_b, active_b) in zip(live["host"], live["device"]):
         assert torch.equal(pose_a, pose_b) and torch.equal(active_a, active_b)
+
+
+class _CountReads(torch.overrides.TorchFunctionMode):
+    """Counts the tensor operations that read a value on the host (a synchronisation on CUDA)."""
+
+    def __init__(self):
+        super().__init__()
+        self.reads = 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if getattr(func, "__name__", "") in _NoHostReads.READS:
+            self.reads += 1
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("hook_every", [1, 4])
+def test_the_device_loop_reads_the_device_only_every_check_every_iterations(volume, hook_every):
+    # A hook that does not read the device itself (here: torch operations on the pose) must not add
+    # host reads: 24 iterations checked every 10 are 2 reads (after 10 and 20), whatever hook_every.
+    from warpdrr.register.device import DeviceStep
+    from warpdrr.register.optimize import _device_stage
+    from warpdrr.register.state import CaseState
+
+    target = render(volume, torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0]]), GEOMETRY)
+    (base,) = IntensityMethod().stages(volume, target, GEOMETRY, RegistrationOptions())
+    seen = torch.zeros(1, 6)
+    calls = []
+
+    def hook(pose, active):
+        calls.append(None)
+        seen.copy_(pose)
+
+    stage = Stage("hooked", None, base.similarity, target, volume=volume, geometry=GEOMETRY, max_iters=24,
+                  tol=1e-30, hook=hook, hook_every=hook_every)
+    param = Parameterisation("increment", torch.zeros(1, 6))
+    state = CaseState(param.initial(), torch.zeros(1, dtype=torch.bool), stage)
+    step = DeviceStep(stage, param, state)
+
+    class _Bar:
+        def update(self, n):
+            pass
+
+    with _CountReads() as counter:
+        _device_stage(step, stage, param, state, _Bar(), check_every=10)
+    assert counter.reads == 2
+    assert int(state.k) == 24 and len(calls) == -(-24 // hook_every)
 
 
 class _NoHostReads(torch.overrides.TorchFunctionMode):
@@ -446,13 +496,21 @@ def _cuda_cases(n: int, size: int = 64, seed: int = 0):
     return volume, geometry, target, init.to("cuda"), truth.to("cuda")
 
 
-def _assert_close(host, device, atol_pose=1e-3):
-    assert device.status == host.status
-    assert torch.equal(device.iterations, host.iterations), (host.iterations, device.iterations)
-    torch.testing.assert_close(device.pose, host.pose, atol=atol_pose, rtol=0)
-    for a, b in zip(host.losses, device.losses):
-        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
-    torch.testing.assert_close(device.final_loss, host.final_loss, atol=1e-5, rtol=1e-4)
+def _assert_close(host, device, atol_pose=1e-3, atol_loss=1e-5):
+    """``device`` equals ``host`` to float rounding. The images of the two loops add the same samples
+    in another order (the graphs split small batches' rays into segments), so a case whose spread of
+    losses sits within rounding of the tolerance may stop an iteration or two apart: at most one case
+    in eight may, and only by that; every other case must match in iterations, pose and losses."""
+    same = (device.stage_iterations == host.stage_iterations).all(-1)
+    apart = (device.stage_iterations - host.stage_iterations).abs().amax(-1)
+    assert int((~same).sum()) <= max(1, len(host) // 8), (host.stage_iterations, device.stage_iterations)
+    assert int(apart.max()) <= 2, (host.stage_iterations, device.stage_iterations)
+    rows = same.nonzero().flatten()
+    assert [device.status[b] for b in rows.tolist()] == [host.status[b] for b in rows.tolist()]
+    torch.testing.assert_close(device.pose[rows], host.pose[rows], atol=atol_pose, rtol=0)
+    for b in rows.tolist():
+        torch.testing.assert_close(device.losses[b], host.losses[b], atol=atol_loss, rtol=1e-4)
+    torch.testing.assert_close(device.final_loss[rows], host.final_loss[rows], atol=atol_loss, rtol=1e-4)
 
 
 @pytest.mark.cuda
@@ -467,13 +525,59 @@ def test_cuda_graphs_give_the_host_loops_result(schedule):
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("similarity", ["ncc", "multiscale_ncc", "grad_ncc_standard"])
+def test_cuda_graphs_capture_the_other_similarities(similarity):
+    volume, geometry, target, init, _ = _cuda_cases(8, seed=5)
+    schedule = Schedule(optimizer="adam", max_iters=80)
+    host = register(volume, target, geometry, init, similarity=similarity, schedule=schedule, loop="host")
+    device = register(volume, target, geometry, init, similarity=similarity, schedule=schedule)
+    assert host.stage_loops == ["host"] and device.stage_loops == ["device"]
+    _assert_close(host, device)
+
+
+@pytest.mark.cuda
 def test_cuda_graphs_keep_cases_independent_of_their_batch():
     volume, geometry, target, init, _ = _cuda_cases(6, seed=1)
     batched = register(volume, target, geometry, init)
+    assert batched.stage_loops == ["device"]
     for rows in ([0], [2, 5], [1, 3, 4]):
         alone = register(volume, target[rows], geometry, init[rows])
-        assert alone.iterations.tolist() == batched.iterations[rows].tolist()
-        torch.testing.assert_close(alone.pose, batched.pose[rows], atol=1e-4, rtol=0)
+        index = torch.tensor(rows)
+        part = dataclasses.replace(
+            alone, status=[batched.status[r] for r in rows], losses=[batched.losses[r] for r in rows],
+            **{name: getattr(batched, name)[index.to(getattr(batched, name).device)]
+               for name in ("pose", "iterations", "stage_iterations", "final_loss", "initial_loss")})
+        _assert_close(part, alone, atol_pose=1e-4)
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_run_stages_with_hooks_and_channel_stacks_as_the_host_loop():
+    volume, geometry, target, init, _ = _cuda_cases(6, seed=6)
+    results, calls = {}, {}
+    for loop in ("host", "auto"):
+        method = _ChannelsWithHook()
+        results[loop] = register(volume, target, geometry, init, method=method, schedule=Schedule(max_iters=60),
+                                 loop=loop)
+        calls[loop] = [c for c in method.calls if bool(c[1].any())]
+    assert results["auto"].stage_loops == ["device", "device"]
+    _assert_close(results["host"], results["auto"])
+    assert len(calls["host"]) == len(calls["auto"]) >= 4
+    for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["auto"]):
+        assert torch.equal(active_a, active_b)
+        torch.testing.assert_close(pose_b, pose_a, atol=1e-3, rtol=0)
+
+
+@pytest.mark.cuda
+def test_cuda_the_xray_method_runs_every_stage_as_graphs():
+    # The default estimator against radiographs: masked similarities at each pyramid level, the mask
+    # refreshed by a stage hook between replays (it renders, so it reads the device at each call).
+    if "xray" not in METHODS:
+        pytest.skip("the 'xray' method is not in this tree")
+    volume, geometry, target, init, _ = _cuda_cases(6, seed=7)
+    host = register(volume, target, geometry, init, method="xray", loop="host")
+    device = register(volume, target, geometry, init, method="xray")
+    assert device.stage_loops == ["device"] * len(device.stage_names)
+    _assert_close(host, device, atol_pose=1e-2, atol_loss=1e-4)
 
 
 @pytest.mark.cuda
@@ -485,13 +589,21 @@ def test_cuda_graphs_stop_non_finite_cases_without_raising():
     assert result.status == ["non_finite"] * 3 and torch.equal(result.pose, init)
 
 
+def _reads_the_host(moving, target):
+    """grad_ncc, times a factor read on the host: a synchronisation no CUDA graph can capture."""
+    loss = warpdrr.similarity.grad_ncc(moving, target)
+    return loss * float(loss.detach().max().item() > -1.0)
+
+
 @pytest.mark.cuda
 def test_cuda_an_uncapturable_similarity_falls_back_to_the_host_loop():
-    # multiscale_ncc checks its weights on the host: the second warm-up refuses it before any capture.
+    # The similarity reads a value on the host: the second warm-up refuses it before any capture.
     volume, geometry, target, init, _ = _cuda_cases(2, seed=3)
     with pytest.warns(RuntimeWarning, match="runs on the host loop"):
-        result = register(volume, target, geometry, init, similarity="multiscale_ncc", schedule=Schedule(max_iters=30))
+        result = register(volume, target, geometry, init, similarity=_reads_the_host, schedule=Schedule(max_iters=30))
     assert result.stage_loops == ["host"]
+    reference = register(volume, target, geometry, init, schedule=Schedule(max_iters=30), loop="host")
+    assert torch.equal(result.pose, reference.pose)  # the factor is 1: the host loop's own result
     torch.rand(4, device="cuda")  # the device's random generator still works
     again = register(volume, target, geometry, init, schedule=Schedule(max_iters=30))
     assert again.stage_loops == ["device"]
@@ -504,6 +616,5 @@ def test_cuda_learned_methods_run_both_stages_as_graphs(method):
     schedule = Schedule(max_iters=60)
     host = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule, loop="host")
     device = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule)
-    assert device.stage_loops == ["device", "device"]
-    assert torch.equal(device.stage_iterations, host.stage_iterations)
-    torch.testing.assert_close(device.pose, host.pose, atol=1e-2, rtol=0)
+    assert host.stage_loops == ["host", "host"] and device.stage_loops == ["device", "device"]
+    _assert_close(host, device, atol_pose=1e-2, atol_loss=1e-4)

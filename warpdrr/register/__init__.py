@@ -321,7 +321,12 @@ def register(
         )
 
     param = Parameterisation(rotation, init_pose)
-    outcome = run_stages(stages, param, tracer=tracer, progress=progress, loop=loop)
+    try:
+        outcome = run_stages(stages, param, tracer=tracer, progress=progress, loop=loop)
+    except BaseException as exc:  # Ctrl-C or an error: the trace keeps its .incomplete.rrd name, unlocked
+        if tracer is not None:
+            tracer.abort(type(exc).__name__)
+        raise
     trace_path = tracer.close() if tracer is not None else None
 
     checks = assess_credibility(volume, geometry, outcome.pose, outcome.initial_loss, outcome.final_loss,

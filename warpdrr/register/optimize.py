@@ -180,19 +180,25 @@ def _host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer,
 
 
 def _device_stage(step, stage: Stage, param: Parameterisation, state: CaseState, bar, check_every: int) -> None:
-    """Run ``stage`` as replays of ``step`` (a :class:`warpdrr.register.device.DeviceStep`), checking
-    every ``check_every`` iterations (and at each hook call) whether a case is still running."""
-    k = 0
+    """Run ``stage`` as replays of ``step`` (a :class:`warpdrr.register.device.DeviceStep`). The host
+    reads the device (whether a case is still running) only every ``check_every`` iterations; a hook
+    is called between replays at its own interval, with the state's tensors, without a read. (A hook
+    that itself reads the device, as one that calls :func:`warpdrr.render` does, synchronises at each
+    call: a hook_every below check_every then sets the rate.) A hook call after every case has
+    stopped, which the host loop would not make, changes nothing: no case runs."""
+    k, check = 0, check_every
     while k < stage.max_iters:
         _call_hook(stage, param, state, k)
-        n = min(check_every, stage.max_iters - k)
+        n = min(check, stage.max_iters) - k
         if stage.hook is not None:
             n = min(n, stage.hook_every - k % stage.hook_every)
         step.run(n)
         k += n
         bar.update(n)
-        if not bool(state.active.any()):
-            break
+        if k == check:
+            check += check_every
+            if not bool(state.active.any()):
+                break
 
 
 def _choose_loop(loop: str, stage: Stage, device: torch.device, tracing: bool) -> str:
