@@ -618,3 +618,31 @@ def test_cuda_learned_methods_run_both_stages_as_graphs(method):
     device = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule)
     assert host.stage_loops == ["host", "host"] and device.stage_loops == ["device", "device"]
     _assert_close(host, device, atol_pose=1e-2, atol_loss=1e-4)
+
+
+# ------------------------------------------------------------------------------------------ tracing
+
+
+def test_an_interrupted_traced_registration_releases_its_trace_at_once(volume, tmp_path):
+    # register aborts the trace when its loop raises: the partial file is marked and unlocked even
+    # while the exception (whose traceback holds the tracer) is still alive.
+    from warpdrr.trace import incomplete_path
+
+    target = render(volume, torch.tensor([[3.0, 0.0, 0.0, 4.0, 0.0, 0.0]]), GEOMETRY)
+    calls = []
+
+    def interrupting(moving, fixed):
+        calls.append(None)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return warpdrr.similarity.ncc(moving, fixed)
+
+    path = tmp_path / "run.rrd"
+    with pytest.raises(KeyboardInterrupt) as interrupted:
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), similarity=interrupting, trace=path,
+                 schedule=Schedule(max_iters=20))
+    assert interrupted.value is not None and incomplete_path(path).exists() and not path.exists()
+    with pytest.warns(RuntimeWarning, match="incomplete trace"):
+        again = register(volume, target, GEOMETRY, torch.zeros(1, 6), similarity="ncc", trace=path,
+                         schedule=Schedule(max_iters=11))
+    assert again.trace_path == str(path)
