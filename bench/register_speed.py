@@ -8,9 +8,10 @@ each case's pose and tests its stopping rule. This times, at one detector size a
 * ``graph_loss``: ``GraphedRenderer(...).graph_loss(grad_ncc against the targets)`` called at the same
   poses again and again: one CUDA graph replay of ray march, loss, backward and pose adjoint per call,
   value and gradient returned to the caller (what the renderer itself does per iteration);
-* ``register``, every case running: ``register(method="intensity", similarity="grad_ncc")`` with a
-  tolerance no case meets, so every case does ``--iters`` iterations (the device loop's whole-batch
-  rate, graph capture included);
+* ``register``, every case running: ``register(method="intensity", similarity="grad_ncc",
+  loop="device")`` (on CUDA what ``loop="auto"`` takes; on the CPU the same step run eagerly, so a
+  CPU smoke run exercises it) with a tolerance no case meets, so every case does ``--iters``
+  iterations (the device loop's whole-batch rate, graph capture included);
 * ``register``, paper's stopping rule: the default schedule (stop when the std of the last 10 losses
   is below 1e-4, at most 300 iterations) from the zero start, where cases stop at different times and
   the batch's stopped cases still take part in each replay (rendered at a pose that shows nothing);
@@ -66,7 +67,7 @@ def graph_loss_rate(volume, geometry, pose, target, calls: int) -> float:
     return pose.shape[0] * calls / (time.perf_counter() - started)
 
 
-def register_rate(volume, geometry, init, target, schedule: Schedule, loop: str = "auto") -> tuple[float, object]:
+def register_rate(volume, geometry, init, target, schedule: Schedule, loop: str = "device") -> tuple[float, object]:
     """(renders per second, result) of one ``register`` call (the paper's Intensity)."""
     result = wd.register(volume, target, geometry, init, "intensity", similarity="grad_ncc", schedule=schedule,
                          loop=loop)

@@ -21,14 +21,18 @@ similarity="grad_ncc"`` (the paper's Intensity, and the learned methods' refinem
 schedule (see the results file), ``--batch`` cases of one CT per call.
 
 Outputs in ``--out`` (at most 5 files): ``table1.md`` (tables beside the paper's numbers, paired
-one-tailed t-tests, a generated "Read it"), ``table1_cases.csv.gz`` (every case, rewritten after each
-finished run), ``table1_run.json`` (the settings and every invocation that contributed),
+one-tailed t-tests, a generated "Read it"), ``table1_cases.csv.gz`` (every case; rewritten at the end and,
+while runs finish, at most every ``CSV_EVERY_S`` seconds), ``table1_run.json`` (the settings and every invocation that contributed),
 ``table1_fig2.png`` (box plots of per-case RMSE differences Original - Proposed), ``table1_fig3.png``
 (target, start, result and difference maps for two cases).
 
 Resuming: ``--resume`` takes the runs already in ``--out``'s CSV (from an earlier invocation with the
 same settings, e.g. one stopped by a time limit) instead of registering them again, after checking
-that their targets and starts are the ones this invocation makes; the report covers all runs.
+that their targets and starts are the ones this invocation makes; the report covers all runs. With
+``--time-budget`` an invocation starts no run it expects to end past the budget and ends cleanly, so
+a command limited to 10 minutes runs as ``timeout 590 python -m bench.table1 ... --resume
+--time-budget 470``, repeated until it prints no "runs left"; a kill loses only the runs finished
+since the CSV's last rewrite.
 
 Several GPUs: launch it with ``torchrun`` (one process per GPU; any number). Every process makes the
 same cases and registers its share of each run (:func:`warpdrr.distributed.shard` of each CT's
@@ -40,7 +44,7 @@ cases), rank 0 gathers the results, takes the starts and every decision, and alo
         --estimators intensity miccai tmi                                   # the same on 8 GPUs
     python -m bench.table1 --device cpu --cases 4 --real-ct-cases 2 --detector 32 --shape 48 \\
         --max-iters 30 --out /tmp/table1                                    # CPU smoke run
-    timeout 550 python -m bench.table1 --out /tmp/t1 --resume ...          # continue where it stopped
+    timeout 590 python -m bench.table1 --out /tmp/t1 --resume --time-budget 470 ...   # continue where it stopped
 """
 
 from __future__ import annotations
@@ -450,33 +454,54 @@ CSV_NAME = "table1_cases.csv.gz"
 RUN_RECORD_NAME = "table1_run.json"
 
 
+# Seconds between rewrites of the CSV while runs finish (the whole file each time: ~90,000 rows at the
+# paper's count); a run stopped by a time limit loses at most the runs of this last stretch.
+CSV_EVERY_S = 60.0
+# --time-budget's guess for an estimator with no timed run yet, times the slowest timed one's per case.
+UNTIMED_FACTOR = 3.0
+
+
+def _csv_rows(key: tuple, run: Run, cases: CaseSet) -> list:
+    """The CSV rows of one run, formatted once (a finished run never changes) and kept in ``run.extra``."""
+    rows = run.extra.get("csv_rows")
+    if rows is not None:
+        return rows
+    source, pose_range, estimator, start = key
+    g = lambda v: f"{v:.4g}"  # noqa: E731
+    exact = lambda v: f"{v:.7g}"  # noqa: E731
+    e = {name: value.double().tolist() for name, value in run.errors.items()}
+    truth, init, pose = cases.truth.double().tolist(), run.init.double().tolist(), run.pose.double().tolist()
+    iterations = None if run.iterations is None else run.iterations.tolist()
+    wall_ms = (run.wall_s.double() * 1e3).tolist()
+    rows = []
+    for i in range(len(cases)):
+        row = [source, pose_range, estimator, start, i, cases.case_volume[i], run.status[i],
+               "" if iterations is None else int(iterations[i]), g(wall_ms[i])]
+        row += [exact(v) for v in truth[i]] + [exact(v) for v in init[i]] + [exact(v) for v in pose[i]]
+        row += [g(v) for v in e["rot_abs"][i]] + [g(v) for v in e["trans_abs"][i]]
+        row += [g(e[k][i]) for k in ERROR_KEYS] + [int(e["mtre"][i] < SUCCESS_THRESHOLD_MM)]
+        rows.append(row)
+    run.extra["csv_rows"] = rows
+    return rows
+
+
 def write_csv(path: Path, runs: dict, cases_by: dict) -> None:
     """One row per (source, range, estimator, start, case); estimator "initializer" rows score theta0.
 
-    Gzipped (the full run is ~30,000 rows) and replaced atomically, so that a run stopped mid-write
-    leaves the previous complete file. Poses keep 7 significant digits (float32), so that ``--resume``
-    recomputes the same errors from them; errors keep 4.
+    Gzipped (the paper's count is ~90,000 rows, ~10 MB) and replaced atomically, so that a run stopped
+    mid-write leaves the previous complete file. Poses keep 7 significant digits (float32), so that
+    ``--resume`` recomputes the same errors from them; errors keep 4. Each run's rows are formatted
+    once (:func:`_csv_rows`), so a rewrite costs the compression only.
     """
     header = (["source", "range", "estimator", "start", "case", "volume", "status", "iterations", "wall_ms"]
               + _pose_columns("truth") + _pose_columns("start") + _pose_columns("estimate")
               + [f"rot_abs_{a}" for a in "xyz"] + [f"trans_abs_{a}" for a in "xyz"] + list(ERROR_KEYS) + ["success"])
-    g = lambda v: f"{float(v):.4g}"  # noqa: E731
-    exact = lambda v: f"{float(v):.7g}"  # noqa: E731
     partial = path.with_name(path.name + ".partial")
     with gzip.open(partial, "wt", newline="", compresslevel=6) as f:
         w = csv.writer(f)
         w.writerow(header)
-        for (source, pose_range, estimator, start), run in runs.items():
-            cases = cases_by[(source, pose_range)]
-            e = run.errors
-            for i in range(len(cases)):
-                row = [source, pose_range, estimator, start, i, cases.case_volume[i], run.status[i],
-                       "" if run.iterations is None else int(run.iterations[i]), g(run.wall_s[i] * 1e3)]
-                row += [exact(v) for v in cases.truth[i]] + [exact(v) for v in run.init[i]]
-                row += [exact(v) for v in run.pose[i]]
-                row += [g(v) for v in e["rot_abs"][i]] + [g(v) for v in e["trans_abs"][i]]
-                row += [g(e[k][i]) for k in ERROR_KEYS] + [int(float(e["mtre"][i]) < SUCCESS_THRESHOLD_MM)]
-                w.writerow(row)
+        for key, run in runs.items():
+            w.writerows(_csv_rows(key, run, cases_by[key[:2]]))
     os.replace(partial, path)
 
 
@@ -561,8 +586,9 @@ def parse_args(argv=None):
     p.add_argument("--commit", default=None, help="commit to record where the tree is not a git checkout")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
-                   help="start no registration run that would end after this many seconds (estimated from the "
-                        "same estimator's last run); the report lists the runs left, and --resume finishes them")
+                   help="start no registration run that would end after this many seconds from the start (estimated "
+                        "per case from the same estimator's last run, resumed ones included); the report lists the "
+                        "runs left, and --resume finishes them")
     p.add_argument("--resume", action="store_true",
                    help=f"reuse the finished runs in --out's {CSV_NAME} (same settings) instead of redoing them")
     a = p.parse_args(argv)
@@ -616,18 +642,33 @@ def run_record(a, out: Path, command: str, device, processes: int = 1) -> dict:
 
 
 def registration_rate(runs: dict) -> tuple[int, float, dict]:
-    """(DRR forward+backward renders, device-seconds of registration, {estimator: renders per second})
-    over the registration runs: a case's iterations are its renders; its wall time (the batched call's
-    wall time / its cases, on whichever device ran it) less its start's predict time."""
-    renders, seconds = {}, {}
+    """(DRR forward+backward renders, device-seconds of registration, {(estimator, source): (renders,
+    device-seconds)}) over the registration runs: a case's iterations are its renders; its time is its
+    wall time (the batched call's wall time / its cases, on whichever device ran it) less its start's
+    predict time."""
+    parts: dict = {}
     for (source, pose_range, estimator, start), run in runs.items():
         if estimator == "initializer":
             continue
         predict = runs[(source, pose_range, "initializer", start)].wall_s
-        renders[estimator] = renders.get(estimator, 0) + int(run.iterations.sum())
-        seconds[estimator] = seconds.get(estimator, 0.0) + float((run.wall_s - predict).sum())
-    rates = {e: renders[e] / seconds[e] for e in renders if seconds[e] > 0}
-    return sum(renders.values()), sum(seconds.values()), rates
+        renders, seconds = parts.get((estimator, source), (0, 0.0))
+        parts[(estimator, source)] = (renders + int(run.iterations.sum()),
+                                      seconds + float((run.wall_s - predict).sum()))
+    return sum(r for r, _ in parts.values()), sum(t for _, t in parts.values()), parts
+
+
+def rate_lines(runs: dict, sources, context_size: int) -> list[str]:
+    """The header's registration-rate lines: in all, then per estimator and source (renders, device-
+    seconds, renders per second per device)."""
+    renders, seconds, parts = registration_rate(runs)
+    per = lambda n, t: f"{n / t:,.0f} per second" if t > 0 else "no time recorded"  # noqa: E731
+    lines = [f"- registration rate: {renders:,} DRR forward+backward renders in {seconds:,.0f} device-seconds of "
+             f"registration over all invocations, {per(renders, seconds)} per device"
+             + (f" ({context_size} devices side by side)" if context_size > 1 else "")]
+    for (estimator, source), (n, t) in sorted(parts.items(), key=lambda kv: (kv[0][0], sources.index(kv[0][1]))):
+        lines.append(f"  - {ESTIMATOR_LABELS.get(estimator, estimator)} on the {SOURCES[source]}: {n:,} renders in "
+                     f"{t:,.1f} device-seconds, {per(n, t)}")
+    return lines
 
 
 def save_record(record: dict, out: Path) -> None:
@@ -696,8 +737,10 @@ def main(argv=None) -> int:
     total = sum(n_of[src] * len(estimators) * len([s for s in a.starts if s == "original" or (r, s) in models])
                 for src, r in plan)
     bar = tqdm(total=total, desc="register", unit="case", disable=not show)
-    run_seconds: dict[str, float] = {}  # estimator -> duration of its last run here (for --time-budget)
+    # estimator -> seconds per case of its latest run (resumed ones included), for --time-budget
+    per_case: dict[str, float] = {}
     pending: list[tuple] = []
+    last_write = time.perf_counter()
     for source, pose_range in plan:
         cases = make_cases(source, pose_range, n_of[source], a.seed, volumes, geometry, device)
         cases_by[(source, pose_range)] = cases
@@ -714,10 +757,16 @@ def main(argv=None) -> int:
                 if key in resumed_keys:
                     if root:
                         runs[key] = resumed_run(earlier[key], key, cases, init, csv_path)
+                        # its recorded call time per case (one device's), as the guess for this estimator's next run
+                        seconds = float((runs[key].wall_s - init_s).sum()) / len(cases) / context.world_size
+                        per_case[estimator] = max(seconds, 0.0)
                     bar.update(len(cases))
                     continue
                 if a.time_budget is not None:
-                    guess = run_seconds.get(estimator, max(run_seconds.values(), default=0.0))
+                    known = distributed.broadcast(per_case, context)
+                    # an estimator not timed yet: thrice the slowest one that was (a learned similarity
+                    # costs more per iteration than the Intensity's)
+                    guess = len(cases) * known.get(estimator, UNTIMED_FACTOR * max(known.values(), default=0.0))
                     late = distributed.broadcast(time.perf_counter() - t_start + guess > a.time_budget, context)
                     if late:
                         pending.append(key)
@@ -726,12 +775,14 @@ def main(argv=None) -> int:
                 bar.set_postfix_str(f"{source} {pose_range} {estimator} {LABELS[start]}")
                 t_run = time.perf_counter()
                 gathered = register_cases(cases, estimator, init, a.batch, device, geometry, a.max_iters, bar, context)
-                run_seconds[estimator] = time.perf_counter() - t_run
+                per_case[estimator] = (time.perf_counter() - t_run) / len(cases)
                 if root:
                     pose, iters, status, wall = gathered
                     runs[key] = Run(source, pose_range, estimator, start, init, pose, _errors(pose, cases), iters,
                                     status, wall + init_s)
-                    write_csv(csv_path, runs, cases_by)
+                    if time.perf_counter() - last_write >= CSV_EVERY_S:
+                        write_csv(csv_path, runs, cases_by)
+                        last_write = time.perf_counter()
     bar.close()
     if not root:
         distributed.teardown(context)
@@ -760,7 +811,6 @@ def main(argv=None) -> int:
     record["invocations"][-1]["seconds"] = round(elapsed, 1)
     save_record(record, out)
     reg_runs = [r for k, r in runs.items() if k[2] != "initializer"]
-    renders, reg_wall, rates = registration_rate(runs)
     n_resumed = sum(1 for r in reg_runs if r.extra.get("resumed"))
     lr = DEFAULT_LEARNING_RATES["sgd"]
     invocations = record["invocations"]
@@ -782,10 +832,7 @@ def main(argv=None) -> int:
         f"- versions: {versions('numpy', 'scipy', 'matplotlib')}",
         f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}; this invocation {elapsed:.0f} s "
         f"on {context.world_size} process(es), one per device",
-        f"- registration rate: {renders:,} DRR forward+backward renders in {reg_wall:.0f} device-seconds of "
-        "registration over all invocations"
-        + (f", {renders / reg_wall:,.0f} per second per device (" if reg_wall > 0 else " (")
-        + ", ".join(f"{ESTIMATOR_LABELS.get(e, e)} {r:,.0f}" for e, r in rates.items()) + " per second)",
+        *rate_lines(runs, sources, context.world_size),
         f"- test cases: {a.cases} per range of the test phantoms `warpdrr.pelvis_phantom(s, shape={a.shape})`, "
         f"s = 20..24 in turn"
         + (f"; {a.real_ct_cases} per range of the real CT `{ct_path.name}` ("

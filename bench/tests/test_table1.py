@@ -220,6 +220,10 @@ def test_resume_reuses_finished_runs_and_checks_them(smoke, tmp_path):
                           for r in redone)
     md = (out / "table1.md").read_text()
     assert "made by 3 invocations" in md and "incomplete" not in md
+    assert re.search(r"- registration rate: [\d,]+ DRR forward\+backward renders in [\d,]+ device-seconds", md)
+    assert re.search(r"  - Intensity on the test phantoms \(subjects 20-24\): [\d,]+ renders in [\d.,]+ "
+                     r"device-seconds, [\d,]+ per second", md)
+    assert len(re.findall(r"`python -m bench.table1 .*` at commit .*, \d+ s on 1 process", md)) == 3
     record = __import__("json").loads((out / "table1_run.json").read_text())
     assert len(record["invocations"]) == 3 and all(inv["seconds"] is not None for inv in record["invocations"])
 
@@ -349,5 +353,6 @@ def test_two_processes_under_torchrun_give_one_processs_table(tmp_path):
     assert rows(tmp_path / "two") == rows(tmp_path / "one")
     md = (tmp_path / "two" / "table1.md").read_text()
     assert "- command: `torchrun --nproc-per-node 2 -m bench.table1 --device cpu" in md
-    assert "on 2 process(es), one per device" in md and "per second per device (Intensity " in md
+    assert "on 2 process(es), one per device" in md and "per second per device (2 devices side by side)" in md
+    assert "  - Intensity on the test phantoms (subjects 20-24): " in md
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(p.name for p in (tmp_path / "one").iterdir())
