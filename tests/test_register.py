@@ -646,3 +646,43 @@ def test_an_interrupted_traced_registration_releases_its_trace_at_once(volume, t
         again = register(volume, target, GEOMETRY, torch.zeros(1, 6), similarity="ncc", trace=path,
                          schedule=Schedule(max_iters=11))
     assert again.trace_path == str(path)
+
+
+class _RenderingHook(Method):
+    """grad_ncc under a mask that a hook renders from the poses it is given, as the "xray" method's
+    cut-face mask is: render() raises on a pose beyond float32."""
+
+    name = "test_rendering_hook"
+
+    def stages(self, volume, target, geometry, options):
+        (stage,) = IntensityMethod().stages(volume, target, geometry, options)
+        mask = torch.ones(target.shape, dtype=torch.bool, device=target.device)
+
+        def refresh(pose, active):
+            mask.copy_(render(volume, pose, geometry) >= 0)  # every pixel; the render is the point
+
+        def masked(moving, target, mask):
+            return warpdrr.similarity.grad_ncc(moving, target, mask=mask)
+
+        return [dataclasses.replace(stage, similarity=masked, mask=mask, hook=refresh, hook_every=1)]
+
+
+@pytest.mark.parametrize("loop", ["host", "device"])
+def test_a_non_finite_pose_reaching_a_rendering_hook_stops_only_that_case(volume, loop):
+    # Case 1's first update takes its pose beyond float32 (see _explode_case_one); the hook, called
+    # before the next iteration with every case's pose, renders and must not raise on it.
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    target = render(volume, truth, GEOMETRY)
+    target[1] = -target[1]
+
+    class Exploding(_RenderingHook):
+        def stages(self, volume, target, geometry, options):
+            (stage,) = super().stages(volume, target, geometry, options)
+            return [dataclasses.replace(stage, similarity=lambda moving, target, mask: _explode_case_one(moving, target))]
+
+    with pytest.warns(RuntimeWarning, match=r"cases \[1\]"):
+        result = register(volume, target, GEOMETRY, torch.zeros(2, 6), method=Exploding(),
+                          schedule=Schedule(max_iters=30), loop=loop)
+    assert result.status[1] == "non_finite" and int(result.iterations[1]) == 1
+    assert torch.equal(result.pose[1], torch.zeros(6))
+    assert result.status[0] != "non_finite" and int(result.iterations[0]) > 1

@@ -139,9 +139,15 @@ def evaluate(stage: Stage, pose: torch.Tensor) -> torch.Tensor:
 
 
 def _call_hook(stage: Stage, param: Parameterisation, state: CaseState, k: int) -> None:
+    """Call the stage's hook before iteration ``k`` when due, without reading the device. A case whose
+    last update took its pose beyond float32 (it stops at this iteration, "non_finite") is handed to
+    the hook as inactive at the zero pose, so that a hook that renders (and would raise on such a
+    pose) never stops the other cases."""
     if stage.hook is not None and k % stage.hook_every == 0:
         with torch.no_grad():
-            stage.hook(param.pose(state.x).detach(), state.active.clone())
+            pose = param.pose(state.x).detach()
+            finite = torch.isfinite(pose.to(torch.float32)).all(-1)
+            stage.hook(torch.where(finite[:, None], pose, torch.zeros_like(pose)), state.active & finite)
 
 
 def _host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer, offset: list, bar, progress: bool):
