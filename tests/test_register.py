@@ -357,6 +357,18 @@ def test_the_device_loop_gives_the_host_loops_result(volume, schedule):
     _assert_same(host, device)
 
 
+@pytest.mark.parametrize("similarity", ["ncc", "multiscale_ncc"])
+def test_the_device_loop_gives_the_host_loops_result_for_other_similarities(volume, similarity):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    target = render(volume, truth, GEOMETRY)
+    mask = torch.ones(target.shape, dtype=torch.bool)
+    mask[:, :3] = False  # a collimated border: the masked form of the similarity
+    runs = {loop: register(volume, target, GEOMETRY, torch.zeros(2, 6), similarity=similarity, mask=mask,
+                           schedule=Schedule(optimizer="adam", max_iters=30), loop=loop) for loop in ("host", "device")}
+    assert runs["device"].stage_loops == ["device"]
+    _assert_same(runs["host"], runs["device"])
+
+
 class _ChannelsWithHook(Method):
     """Two stages: a stack of two channel volumes compared by MSE under a mask that a hook refreshes
     every 3 iterations (from the poses it is given), then grad_ncc. Records the hook's calls."""
