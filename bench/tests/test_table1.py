@@ -338,13 +338,16 @@ def test_two_processes_under_torchrun_give_one_processs_table(tmp_path):
 
     small = ["--device", "cpu", "--cases", "6", "--real-ct-cases", "0", "--detector", "16", "--shape", "24",
              "--max-iters", "12", "--starts", "original", "--ranges", "gao", "--no-progress", "--batch", "2"]
-    root = Path(__file__).resolve().parents[1]
+    # The checkout's root (this file is bench/tests/...), first on the path: the processes must import
+    # this tree's bench and warpdrr, not an installed (editable) copy of another checkout.
+    root = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1")
     run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
                           "-m", "bench.table1", *small, "--out", str(tmp_path / "two")],
                          cwd=root, env=env, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert table1.main([*small, "--out", str(tmp_path / "one")]) == 0
+    assert str(root) in table1.__file__
 
     def rows(folder):
         with gzip.open(folder / "table1_cases.csv.gz", "rt", newline="") as f:
