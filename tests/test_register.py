@@ -19,9 +19,16 @@ from warpdrr.register import (
     RegistrationOptions,
     Schedule,
     Stage,
-    register,
     register_method,
 )
+from warpdrr.register import register as _register
+
+
+def register(volume, target, geometry, init_pose, method="intensity", **options):
+    """warpdrr.register with the paper's Intensity unless a method is named: these tests are about the
+    loop, the statuses and the stopping rule (the default "xray" method has tests/test_xray_register.py)."""
+    return _register(volume, target, geometry, init_pose, method, **options)
+
 
 GEOMETRY = Geometry.paper(step=2.0).with_detector(32)
 
