@@ -376,6 +376,20 @@ def test_the_device_loop_gives_the_host_loops_result_for_other_similarities(volu
     _assert_same(runs["host"], runs["device"])
 
 
+def test_the_device_loop_gives_the_host_loops_result_for_the_xray_method():
+    # The default estimator: a pyramid of masked multiscale_ncc stages whose cut-face mask a hook
+    # renders every hook_every iterations, between the device loop's replays.
+    if "xray" not in METHODS:
+        pytest.skip("the 'xray' method is not in this tree")
+    volume = warpdrr.pelvis_phantom(20, shape=32)
+    geometry = Geometry.paper(step=4.0).with_detector(32)
+    target = render(volume, torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]]), geometry)
+    runs = {loop: register(volume, target, geometry, torch.zeros(2, 6), method="xray", loop=loop)
+            for loop in ("host", "device")}
+    assert runs["device"].stage_loops == ["device"] * len(runs["device"].stage_names) and len(runs["device"].stage_names) > 1
+    _assert_same(runs["host"], runs["device"])
+
+
 class _ChannelsWithHook(Method):
     """Two stages: a stack of two channel volumes compared by MSE under a mask that a hook refreshes
     every 3 iterations (from the poses it is given), then grad_ncc. Records the hook's calls."""
