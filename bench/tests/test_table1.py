@@ -220,6 +220,10 @@ def test_resume_reuses_finished_runs_and_checks_them(smoke, tmp_path):
                           for r in redone)
     md = (out / "table1.md").read_text()
     assert "made by 3 invocations" in md and "incomplete" not in md
+    assert re.search(r"- registration rate: [\d,]+ DRR forward\+backward renders in [\d,]+ device-seconds", md)
+    assert re.search(r"  - Intensity on the test phantoms \(subjects 20-24\): [\d,]+ renders in [\d.,]+ "
+                     r"device-seconds, [\d,]+ per second", md)
+    assert len(re.findall(r"`python -m bench.table1 .*` at commit .*, \d+ s on 1 process", md)) == 3
     record = __import__("json").loads((out / "table1_run.json").read_text())
     assert len(record["invocations"]) == 3 and all(inv["seconds"] is not None for inv in record["invocations"])
 
@@ -334,13 +338,16 @@ def test_two_processes_under_torchrun_give_one_processs_table(tmp_path):
 
     small = ["--device", "cpu", "--cases", "6", "--real-ct-cases", "0", "--detector", "16", "--shape", "24",
              "--max-iters", "12", "--starts", "original", "--ranges", "gao", "--no-progress", "--batch", "2"]
-    root = Path(__file__).resolve().parents[1]
+    # The checkout's root (this file is bench/tests/...), first on the path: the processes must import
+    # this tree's bench and warpdrr, not an installed (editable) copy of another checkout.
+    root = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1")
     run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
                           "-m", "bench.table1", *small, "--out", str(tmp_path / "two")],
                          cwd=root, env=env, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert table1.main([*small, "--out", str(tmp_path / "one")]) == 0
+    assert str(root) in table1.__file__
 
     def rows(folder):
         with gzip.open(folder / "table1_cases.csv.gz", "rt", newline="") as f:
@@ -349,5 +356,6 @@ def test_two_processes_under_torchrun_give_one_processs_table(tmp_path):
     assert rows(tmp_path / "two") == rows(tmp_path / "one")
     md = (tmp_path / "two" / "table1.md").read_text()
     assert "- command: `torchrun --nproc-per-node 2 -m bench.table1 --device cpu" in md
-    assert "on 2 process(es), one per device" in md and "per second per device (Intensity " in md
+    assert "on 2 process(es), one per device" in md and "per second per device (2 devices side by side)" in md
+    assert "  - Intensity on the test phantoms (subjects 20-24): " in md
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(p.name for p in (tmp_path / "one").iterdir())

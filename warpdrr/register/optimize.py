@@ -139,9 +139,15 @@ def evaluate(stage: Stage, pose: torch.Tensor) -> torch.Tensor:
 
 
 def _call_hook(stage: Stage, param: Parameterisation, state: CaseState, k: int) -> None:
+    """Call the stage's hook before iteration ``k`` when due, without reading the device. A case whose
+    last update took its pose beyond float32 (it stops at this iteration, "non_finite") is handed to
+    the hook as inactive at the zero pose, so that a hook that renders (and would raise on such a
+    pose) never stops the other cases."""
     if stage.hook is not None and k % stage.hook_every == 0:
         with torch.no_grad():
-            stage.hook(param.pose(state.x).detach(), state.active.clone())
+            pose = param.pose(state.x).detach()
+            finite = torch.isfinite(pose.to(torch.float32)).all(-1)
+            stage.hook(torch.where(finite[:, None], pose, torch.zeros_like(pose)), state.active & finite)
 
 
 def _host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer, offset: list, bar, progress: bool):
@@ -180,19 +186,25 @@ def _host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer,
 
 
 def _device_stage(step, stage: Stage, param: Parameterisation, state: CaseState, bar, check_every: int) -> None:
-    """Run ``stage`` as replays of ``step`` (a :class:`warpdrr.register.device.DeviceStep`), checking
-    every ``check_every`` iterations (and at each hook call) whether a case is still running."""
-    k = 0
+    """Run ``stage`` as replays of ``step`` (a :class:`warpdrr.register.device.DeviceStep`). The host
+    reads the device (whether a case is still running) only every ``check_every`` iterations; a hook
+    is called between replays at its own interval, with the state's tensors, without a read. (A hook
+    that itself reads the device, as one that calls :func:`warpdrr.render` does, synchronises at each
+    call: a hook_every below check_every then sets the rate.) A hook call after every case has
+    stopped, which the host loop would not make, changes nothing: no case runs."""
+    k, check = 0, check_every
     while k < stage.max_iters:
         _call_hook(stage, param, state, k)
-        n = min(check_every, stage.max_iters - k)
+        n = min(check, stage.max_iters) - k
         if stage.hook is not None:
             n = min(n, stage.hook_every - k % stage.hook_every)
         step.run(n)
         k += n
         bar.update(n)
-        if not bool(state.active.any()):
-            break
+        if k == check:
+            check += check_every
+            if not bool(state.active.any()):
+                break
 
 
 def _choose_loop(loop: str, stage: Stage, device: torch.device, tracing: bool) -> str:
