@@ -203,7 +203,7 @@ def main(argv=None) -> int:
         ptq = s.get("post_training_int8_of_float_weights")
         lines += [
             f"- `{r['path'].name}`: variant {m['variant']}, range {m['pose_range']}, trained by `{m.get('command')}` "
-            f"at commit {m.get('git_commit')} on {m.get('device')}: {m.get('epochs')} epochs of "
+            f"on {m.get('device')}: {m.get('epochs')} epochs of "
             f"{m.get('samples')} DRRs (requested {m.get('epochs_requested')}, time budget hit: "
             f"{m.get('stopped_by_time_budget')}) in {m.get('train_seconds')} s, best validation MSE "
             f"{m.get('val_loss'):.3f} at epoch {m.get('best_epoch')} (subjects {m.get('val_subjects')}); "

@@ -57,7 +57,6 @@ import json
 import os
 import math
 import shlex
-import subprocess
 import sys
 import time
 import warnings
@@ -394,7 +393,7 @@ def similarity_lines(estimators) -> list[str]:
         lines.append(
             f"- {ESTIMATOR_LABELS[estimator]} similarity: `{path.name}`, {m.get('steps', 'unknown')} training steps "
             f"({m.get('samples_seen', 'unknown')} cases) in {m.get('train_seconds', 'unknown')} s on "
-            f"{m.get('device', 'unknown')} at commit {m.get('git_commit', 'unknown')}; validation direction loss "
+            f"{m.get('device', 'unknown')}; validation direction loss "
             f"{(m.get('untrained_val') or {}).get('loss', float('nan')):.3f} untrained -> {val.get('loss', float('nan')):.3f}"
         )
     return lines
@@ -543,23 +542,6 @@ def resumed_run(rows: list, key: tuple, cases: CaseSet, init: torch.Tensor, path
                extra={"resumed": True})
 
 
-def git_state(given: str | None = None) -> str:
-    """HEAD of this checkout with a dirty mark when warpdrr/, init_net/ or bench/ differ from it; where
-    there is no git checkout (a copied tree on a GPU machine), the commit ``given`` with --commit."""
-    fallback = f"{given} (given with --commit; no git checkout here)" if given else "unknown (not a git checkout)"
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "warpdrr", "init_net", "bench"], cwd=ROOT,
-                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return fallback
-    if given and not head.startswith(given):
-        head += f" (--commit said {given})"
-    return head + (" (dirty: uncommitted changes in warpdrr/, init_net/ or bench/)" if dirty else "")
-
-
-# --------------------------------------------------------------------------------------- driver
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -583,7 +565,6 @@ def parse_args(argv=None):
                    help=f"its TotalSegmentator label map; pelvis ids {list(TOTALSEGMENTATOR_PELVIS)} are kept (default "
                         f"{DEFAULT_CT_LABELS} with the default --ct; none with --ct: the whole CT)")
     p.add_argument("--note", default="", help="a line under the title (e.g. 'CPU smoke run')")
-    p.add_argument("--commit", default=None, help="commit to record where the tree is not a git checkout")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
                    help="start no registration run that would end after this many seconds from the start (estimated "
@@ -635,7 +616,7 @@ def run_record(a, out: Path, command: str, device, processes: int = 1) -> dict:
                 "table1: cannot resume: settings differ from the earlier run in "
                 + ", ".join(f"{k} ({old!r} then, {new!r} now)" for k, (old, new) in differ.items()))
     record["invocations"].append({
-        "command": command, "commit": git_state(a.commit), "machine": machine_description(device),
+        "command": command, "machine": machine_description(device),
         "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "seconds": None,
         "processes": processes})
     return record
@@ -815,11 +796,11 @@ def main(argv=None) -> int:
     lr = DEFAULT_LEARNING_RATES["sgd"]
     invocations = record["invocations"]
     if len(invocations) == 1:
-        made_by = [f"- command: `{command}`", f"- git commit: {git_state(a.commit)}"]
+        made_by = [f"- command: `{command}`"]
     else:
         made_by = [f"- made by {len(invocations)} invocations with the same settings, each continuing the last "
                    f"(`--resume`; {n_resumed} of {len(reg_runs)} registration runs came from earlier ones):"]
-        made_by += [f"  - `{inv['command']}` at commit {inv['commit']}, {inv['started']}, "
+        made_by += [f"  - `{inv['command']}`, {inv['started']}, "
                     + (f"{inv['seconds']:.0f} s" if inv.get("seconds") is not None else "stopped before it finished")
                     + f" on {inv.get('processes', 1)} process(es)"
                     for inv in invocations]
@@ -854,7 +835,7 @@ def main(argv=None) -> int:
         unknown = lambda key: "unknown" if m.get(key) is None else m[key]  # noqa: E731
         lines.append(f"  - {pose_range} {LABELS[start]}: `{Path(m['_path']).name}`, {unknown('epochs')} epochs of "
                      f"{unknown('samples')} DRRs, ImageNet start: {'yes' if m.get('imagenet') else 'no'}, "
-                     f"validation MSE {unknown('val_loss')}, trained at commit {unknown('git_commit')} "
+                     f"validation MSE {unknown('val_loss')}, trained "
                      f"on {unknown('device')}")
     lines += similarity_lines(estimators)
     if pending:

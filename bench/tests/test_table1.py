@@ -123,7 +123,7 @@ def test_paired_targets(smoke):
 
 def test_markdown_records_run_and_notes(smoke):
     md = smoke["md"]
-    for needle in ("- command: `python -m bench.table1 --device cpu", "- git commit:", "- machine: CPU ",
+    for needle in ("- command: `python -m bench.table1 --device cpu", "- machine: CPU ",
                    "- versions: python", "- date: ", "test smoke run", "## Read it", "## Paired one-tailed t-tests",
                    "![Figure 2](table1_fig2.png)", "![Figure 3](table1_fig3.png)"):
         assert needle in md, needle
@@ -223,7 +223,7 @@ def test_resume_reuses_finished_runs_and_checks_them(smoke, tmp_path):
     assert re.search(r"- registration rate: [\d,]+ DRR forward\+backward renders in [\d,]+ device-seconds", md)
     assert re.search(r"  - Intensity on the test phantoms \(subjects 20-24\): [\d,]+ renders in [\d.,]+ "
                      r"device-seconds, [\d,]+ per second", md)
-    assert len(re.findall(r"`python -m bench.table1 .*` at commit .*, \d+ s on 1 process", md)) == 3
+    assert len(re.findall(r"`python -m bench.table1 .*`, .*, \d+ s on 1 process", md)) == 3
     record = __import__("json").loads((out / "table1_run.json").read_text())
     assert len(record["invocations"]) == 3 and all(inv["seconds"] is not None for inv in record["invocations"])
 
