@@ -37,6 +37,9 @@ from bench.environment import machine_description, versions
 from warpdrr.outputs import atomic_write_text
 from warpdrr.outputs import check_output as check_writable
 
+# The repository's root: bench runs from a checkout, and its results live under bench/results.
+ROOT = Path(__file__).resolve().parents[1]
+
 MARKER = re.compile(r"^<!-- configuration: (.*) -->$")
 
 
