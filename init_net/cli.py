@@ -25,6 +25,7 @@ from warpdrr.cli_support import (
     Parser,
     UsageError,
     check_device,
+    detector_pixels,
     existing_file,
     existing_path,
     fraction,
@@ -32,6 +33,7 @@ from warpdrr.cli_support import (
     positive_float,
     positive_int,
     run_command,
+    volume_voxels,
 )
 from warpdrr.phantom import parse_subjects
 
@@ -90,14 +92,14 @@ def _parser() -> Parser:
     g.add_argument("--variant", choices=sorted(VARIANTS), default="1", help="input variant (default 1)")
     g.add_argument("--range", dest="pose_range", choices=["gao", "extended"], default="gao", help="pose range (gao)")
     g.add_argument("--geometry", choices=sorted(GEOMETRIES), default="paper", help="C-arm preset (paper)")
-    g.add_argument("--detector", type=positive_int, default=None, help="square detector of N pixels, same field of view")
+    g.add_argument("--detector", type=detector_pixels, default=None, help="square detector of N pixels, same field of view")
     g.add_argument("--step", type=positive_float, default=None, help="ray sample spacing in mm (preset's default)")
 
     pt = t.add_argument_group("patient-specific (--ct)")
     pt.add_argument("--ct", type=existing_path, default=None, help="the patient's CT: a NIfTI file or a DICOM folder")
     pt.add_argument("--labels", type=existing_file, default=None, help="label map on the CT's grid (e.g. TotalSegmentator)")
     pt.add_argument("--keep", type=_keep_type, default=None, help="label ids / ranges / names to keep, e.g. 25-27,75-78")
-    pt.add_argument("--shape", type=positive_int, default=None, help="volume voxels per side when loading the CT (128)")
+    pt.add_argument("--shape", type=volume_voxels, default=None, help="volume voxels per side when loading the CT (128)")
     pt.add_argument("--init", default=None, help="starting weights: cohort (default), scratch or a checkpoint file")
     pt.add_argument("--realism", default=None, help="random (default) or one level of warpdrr.simulate.REALISM_LEVELS")
     pt.add_argument("--steps", type=positive_int, default=None, help="step cap (the time budget usually ends it first)")
@@ -111,7 +113,7 @@ def _parser() -> Parser:
     c = t.add_argument_group("cohort (without --ct)")
     c.add_argument("--subjects", default=None, help="training subjects of warpdrr.pelvis_phantom (0-17)")
     c.add_argument("--val-subjects", default=None, help="held-out validation subjects (18-19)")
-    c.add_argument("--phantom-shape", type=positive_int, default=None, help="phantom volume size in voxels per side (128)")
+    c.add_argument("--phantom-shape", type=volume_voxels, default=None, help="phantom volume size in voxels per side (128)")
     c.add_argument("--samples", type=positive_int, default=None, help="training DRRs (paper: 8,800)")
     c.add_argument("--epochs", type=positive_int, default=None, help="epochs (paper: 1000); see --time-budget")
     c.add_argument("--fresh-every", type=nonnegative_int, default=None, help="re-render the training set every N epochs (0: never)")

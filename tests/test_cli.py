@@ -79,24 +79,26 @@ def test_a_diverging_registration_is_not_credible_and_exits_3(tmp_path, capsys):
 
 
 @needs_ct
-def test_a_dicom_dx_of_the_real_ct_registers_through_the_cli(tmp_path, capsys):
-    # A raw ("for processing") DX simulated from the real CT at a known pose; the CLI reads its
+def test_a_dicom_dx_simulated_from_the_real_ct_registers_through_the_cli(tmp_path, capsys):
+    # A raw ("for processing") DX simulated from the real CT at a known pose (warpdrr.simulate_xray:
+    # soft tissue, 1e5 quanta per pixel, 0.5 mm blur), written with pydicom; the CLI reads its
     # geometry from the header and registers from a start 3 deg / 5 mm off.
-    volume, world = warpdrr.load_ct(CT, labels=SEG, keep=warpdrr.io.TOTALSEGMENTATOR_PELVIS, shape=48,
-                                    return_affine=True)
+    volume, world = warpdrr.load_ct(CT, shape=48, return_affine=True)
     geometry = warpdrr.Geometry(sdd=1100.0, sid=750.0, height=40, width=40, pixel_size=3.5, step=2.0)
     truth = torch.tensor([[4.0, -3.0, 6.0, 5.0, -4.0, 10.0]])
-    drr = warpdrr.render(volume, truth, geometry)[0].double().numpy()
-    dx = write_xray(tmp_path / "pelvis.dcm", np.round(40000 * np.exp(-drr)).astype(np.uint16), sdd=1100.0,
-                    sid=750.0, pixel=(3.5, 3.5), relationship="LIN", sign=1)
+    xray = warpdrr.simulate_xray(volume, truth, geometry, energy_kev=70.0, photons=1e5, blur_mm=0.5, seed=0)
+    signal = np.round(40000 * np.exp(-xray[0].double().numpy()))
+    dx = write_xray(tmp_path / "pelvis.dcm", np.clip(signal, 0, 65535).astype(np.uint16), sdd=1100.0, sid=750.0,
+                    pixel=(3.5, 3.5), relationship="LIN", sign=1)
     out = tmp_path / "result.json"
     start = [f"{v:g}" for v in (truth[0] + torch.tensor([3.0, -2.0, 2.0, 5.0, 4.0, -5.0])).tolist()]
-    code = main(["register", "--ct", str(CT), "--labels", str(SEG), "--keep", "sacrum,vertebrae_S1,vertebrae_L5",
-                 "femur_left", "femur_right", "hip_left", "hip_right", "--shape", "48", "--step", "2",
-                 "--xray", str(dx), "--init", *start, "--similarity", "ncc", "--json", str(out)])
+    code = main(["register", "--ct", str(CT), "--shape", "48", "--step", "2", "--xray", str(dx), "--init", *start,
+                 "--similarity", "ncc", "--json", str(out)])
     assert code == 0, capsys.readouterr().err
     result = json.loads(out.read_text())
     assert result["geometry"]["sdd"] == 1100.0 and result["geometry"]["sid"] == 750.0
+    assert result["status"] == "converged" and result["credible"] is True and result["iterations"] > 0
+    assert result["final_similarity"] < result["initial_similarity"]
     errors = warpdrr.metrics.pose_errors(torch.tensor([result["pose"]]), truth)
     assert float(errors["rot_rmse"][0]) < 2.0 and float(errors["trans_rmse"][0]) < 3.0, result["pose"]
     # camera_from_world is in the CT file's world: a world point maps as the pose maps its volume point.

@@ -312,8 +312,31 @@ def _load_volume(args, return_affine: bool = False):
         with _option("--ct", args.ct):
             volume, world = load_ct(args.ct, labels=args.labels, keep=keep, shape=args.shape, return_affine=True,
                                     max_bytes=args.max_memory * 2**30)
+    if not bool((volume.values != 0).any()):
+        name = "--phantom" if args.ct is None else ("--labels/--keep" if args.labels is not None else "--ct")
+        value = args.phantom if args.ct is None else (args.labels if args.labels is not None else args.ct)
+        raise UsageError(f"{name} {value}: the volume has nothing in it (every voxel is air): nothing to render "
+                         "or register")
     volume = volume.to(args.device)
     return (volume, world) if return_affine else volume
+
+
+def _check_step(args, volume, geometry) -> None:
+    """--step against the volume (before any work): every ray gets samples, none too many."""
+    from .geometry import check_step
+
+    with _option("--step", f"{args.step:g}"):
+        check_step(geometry, volume.shape, volume.spacing)
+
+
+def _check_structure(args, image: torch.Tensor) -> None:
+    """--xray must show something: finite pixels that do not all have one value."""
+    if not bool(torch.isfinite(image).all()):
+        raise UsageError(f"--xray {args.xray}: {int((~torch.isfinite(image)).sum())} pixels are not finite")
+    low, high = float(image.min()), float(image.max())
+    if low == high:
+        raise UsageError(f"--xray {args.xray}: every pixel is {low:g} (after reading it as line integrals): "
+                         "no structure to register against")
 
 
 def _save_image(image: np.ndarray, path: Path, overwrite: bool) -> None:
@@ -347,6 +370,7 @@ def cmd_render(args) -> int:
     pose = _check_pose_range(args.pose, "--pose", geometry)
     _check_sources(args)
     volume = _load_volume(args)
+    _check_step(args, volume, geometry)
     with torch.no_grad():
         image = render(volume, pose.to(args.device), geometry)[0].cpu().numpy()
     _save_image(image, out, args.overwrite)
@@ -556,10 +580,12 @@ def cmd_register(args) -> int:
     trace = None if args.trace is None else _check_output(args.trace, (".rrd",), "--trace", args.overwrite)
     _check_sources(args)
     image, geometry = _read_target(args)
+    _check_structure(args, image)
     init = None if args.init is None else _check_pose_range(args.init, "--init", geometry)
     truth = None if args.truth is None else _check_pose_range(args.truth, "--truth", geometry)
     net = None if args.initializer is None else _load_initializer(args, geometry)
     volume, world_from_volume = _load_volume(args, return_affine=True)
+    _check_step(args, volume, geometry)
     if net is not None:
         start = _initializer_start(net, image, geometry, volume, args.device)
     else:

@@ -22,6 +22,11 @@ __all__ = [
     "UsageError",
     "positive_int",
     "nonnegative_int",
+    "int_in",
+    "detector_pixels",
+    "volume_voxels",
+    "DETECTOR_RANGE",
+    "SHAPE_RANGE",
     "positive_float",
     "fraction",
     "existing_file",
@@ -62,6 +67,33 @@ def nonnegative_int(text: str) -> int:
     return _number(text, int, "a non-negative integer", lambda v: v >= 0)
 
 
+# Limits of sizes, as ``warpdrr``'s: beyond them a value is a mistake or would not fit in memory (a
+# 200000^2 detector, a 100000^3 volume), refused while parsing rather than by the allocator.
+DETECTOR_RANGE = (3, 4096)
+SHAPE_RANGE = (8, 1024)
+
+
+def int_in(lo: int, hi: int) -> Callable[[str], int]:
+    """An argument type: an integer in ``lo..hi``."""
+    def parse(text: str) -> int:
+        value = _number(text, int, f"an integer in {lo}..{hi}", lambda v: True)
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in {lo}..{hi}, got {text!r}")
+        return value
+    parse.__name__ = f"int_in_{lo}_{hi}"
+    return parse
+
+
+def detector_pixels(text: str) -> int:
+    """Detector pixels per side, in :data:`DETECTOR_RANGE`."""
+    return int_in(*DETECTOR_RANGE)(text)
+
+
+def volume_voxels(text: str) -> int:
+    """Volume voxels per side, in :data:`SHAPE_RANGE`."""
+    return int_in(*SHAPE_RANGE)(text)
+
+
 def positive_float(text: str) -> float:
     """A finite number > 0."""
     return _number(text, float, "a positive number", lambda v: math.isfinite(v) and v > 0)
@@ -72,13 +104,27 @@ def fraction(text: str) -> float:
     return _number(text, float, "a number in [0, 1]", lambda v: 0 <= v <= 1)
 
 
+def _kind(path: Path) -> str:
+    """What a path that is neither a regular file nor a folder is, for messages naming the real cause."""
+    import stat
+
+    mode = path.stat().st_mode
+    for test, name in ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
 def existing_file(text: str) -> str:
     """A path to an existing regular file."""
     path = Path(text)
     if not path.exists():
         raise argparse.ArgumentTypeError(f"no such file: {text!r}")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder, not a file")
     if not path.is_file():
-        raise argparse.ArgumentTypeError(f"not a regular file: {text!r}")
+        raise argparse.ArgumentTypeError(f"{text!r} is {_kind(path)}, not a regular file")
     return text
 
 
@@ -88,7 +134,7 @@ def existing_path(text: str) -> str:
     if not path.exists():
         raise argparse.ArgumentTypeError(f"no such file or folder: {text!r}")
     if not (path.is_file() or path.is_dir()):
-        raise argparse.ArgumentTypeError(f"not a regular file or folder: {text!r}")
+        raise argparse.ArgumentTypeError(f"{text!r} is {_kind(path)}, not a regular file or folder")
     return text
 
 

@@ -22,11 +22,13 @@ from ..cli_support import (
     Parser,
     UsageError,
     check_device,
+    detector_pixels,
     existing_file,
     nonnegative_int,
     positive_float,
     positive_int,
     run_command,
+    volume_voxels,
 )
 from ..geometry import Geometry
 from ..phantom import parse_subjects
@@ -50,11 +52,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="start offsets: this range times U(0.05, 1) (default: --range)")
     t.add_argument("--subjects", default="0-17", help="training phantoms")
     t.add_argument("--val-subjects", default="18-19", help="held-out validation phantoms")
-    t.add_argument("--phantom-shape", type=positive_int, default=128, help="phantom voxels per side (targets are rendered from it)")
+    t.add_argument("--phantom-shape", type=volume_voxels, default=128, help="phantom voxels per side (targets are rendered from it)")
     t.add_argument("--geometry", choices=sorted(GEOMETRIES), default="paper", help="the targets' C-arm preset")
-    t.add_argument("--target-detector", type=positive_int, default=128, help="the targets' detector pixels per side")
+    t.add_argument("--target-detector", type=detector_pixels, default=128, help="the targets' detector pixels per side")
     t.add_argument("--step", type=positive_float, default=1.0, help="the targets' ray step, mm")
-    t.add_argument("--detector", type=positive_int, default=64, help="projection detector pixels per side (same field of view)")
+    t.add_argument("--detector", type=detector_pixels, default=64, help="projection detector pixels per side (same field of view)")
     t.add_argument("--projection-step", type=positive_float, default=2.0, help="projection ray step, mm")
     t.add_argument("--feature-spacing", type=positive_float, default=4.0, help="voxel size of the projected volumes, mm")
     t.add_argument("--model", default="{}", help="JSON dict of further model arguments, e.g. '{\"channels\": 3}'")
