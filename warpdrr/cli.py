@@ -580,10 +580,10 @@ def cmd_register(args) -> int:
     trace = None if args.trace is None else _check_output(args.trace, (".rrd",), "--trace", args.overwrite)
     _check_sources(args)
     image, geometry = _read_target(args)
-    _check_structure(args, image)
     init = None if args.init is None else _check_pose_range(args.init, "--init", geometry)
     truth = None if args.truth is None else _check_pose_range(args.truth, "--truth", geometry)
     net = None if args.initializer is None else _load_initializer(args, geometry)
+    _check_structure(args, image)
     volume, world_from_volume = _load_volume(args, return_affine=True)
     _check_step(args, volume, geometry)
     if net is not None:
