@@ -128,7 +128,7 @@ def _parser() -> Parser:
     r.add_argument("--batch-size", type=positive_int, default=None, help="batch size per process (cohort 256, patient 128)")
     r.add_argument("--lr", type=positive_float, default=1e-4, help="Adam learning rate (1e-4, the paper's)")
     r.add_argument("--no-amp", action="store_true", help="no bf16 autocast on CUDA")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0, help="seed of poses, realism draws and weights (0)")
     r.add_argument("--time-budget", type=positive_float, default=None, metavar="SECONDS",
                    help="wall-time budget, data included (patient default 300; cohort: none)")
     r.add_argument("--out", default=None, help="folder for the checkpoint and its .json (default: a new folder under runs/)")
@@ -142,7 +142,7 @@ def _parser() -> Parser:
 
     i = sub.add_parser("info", help="print a checkpoint's metadata (JSON)")
     i.add_argument("--debug", action="store_true", help="show tracebacks")
-    i.add_argument("path", type=existing_file)
+    i.add_argument("path", type=existing_file, help="an initializer checkpoint (.safetensors)")
     i.add_argument("--history", action="store_true", help="include the per-step loss history")
     return p
 

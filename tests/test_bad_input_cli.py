@@ -146,3 +146,17 @@ def test_keep_takes_ids_or_names_only_on_the_command_line(keep, tmp_path, capsys
     _one_line(*_run(warpdrr_main, ["render", "--ct", ct, "--labels", tmp_path / "seg.nii.gz", "--keep", keep,
                                    "--shape", "16", "--pose", *"000000", "--out", tmp_path / "o.npy"], capsys),
               f"--keep {keep}")
+
+
+def test_every_option_of_the_training_clis_is_documented_in_help():
+    import argparse
+
+    from init_net.cli import _parser as init_net_parser
+    from warpdrr.learned.cli import _parser as learn_parser
+
+    for parser in (init_net_parser(), learn_parser()):
+        subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        for name, sub in subparsers.choices.items():
+            for action in sub._actions:
+                if not isinstance(action, argparse._HelpAction):
+                    assert action.help and action.help != argparse.SUPPRESS, (parser.prog, name, action.option_strings)

@@ -45,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train one learned similarity on DRRs of the built-in cohort",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     t.add_argument("--debug", action="store_true", help="show tracebacks")
-    t.add_argument("--method", choices=["miccai", "tmi"], required=True)
+    t.add_argument("--method", choices=["miccai", "tmi"], required=True, help="which learned similarity to train")
     t.add_argument("--range", dest="pose_range", choices=["gao", "extended"], default="extended",
                    help="true poses uniform in this range")
     t.add_argument("--offset-range", choices=["gao", "extended"], default=None,
@@ -60,8 +60,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--projection-step", type=positive_float, default=2.0, help="projection ray step, mm")
     t.add_argument("--feature-spacing", type=positive_float, default=4.0, help="voxel size of the projected volumes, mm")
     t.add_argument("--model", default="{}", help="JSON dict of further model arguments, e.g. '{\"channels\": 3}'")
-    t.add_argument("--batch-size", type=positive_int, default=16)
-    t.add_argument("--subjects-per-step", type=positive_int, default=2)
+    t.add_argument("--batch-size", type=positive_int, default=16, help="training cases per step and process")
+    t.add_argument("--subjects-per-step", type=positive_int, default=2, help="phantoms the cases of one step come from")
     t.add_argument("--steps", type=positive_int, default=100000, help="step cap; --time-budget usually ends the run first")
     t.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate")
     t.add_argument("--grad-clip", type=positive_float, default=1.0, help="max gradient norm of the weights")
@@ -69,9 +69,9 @@ def _parser() -> argparse.ArgumentParser:
     aug.add_argument("--augment", dest="augment", action="store_true", default=None,
                      help="jitter the targets (default for tmi)")
     aug.add_argument("--no-augment", dest="augment", action="store_false", help="no jitter (default for miccai)")
-    t.add_argument("--val-samples", type=positive_int, default=64)
+    t.add_argument("--val-samples", type=positive_int, default=64, help="validation cases")
     t.add_argument("--val-every", type=positive_int, default=50, help="validate every N steps")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=0, help="seed of poses, offsets and weights")
     t.add_argument("--time-budget", type=positive_float, default=None, metavar="SECONDS",
                    help="start no step after this many seconds (phantoms and validation included)")
     t.add_argument("--out", default=None,
@@ -83,10 +83,10 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--storage", choices=["fp16", "fp32", "int8"], default="fp16", help="weight storage")
     t.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
     t.add_argument("--git-commit", default=None, help="commit to record (default: git rev-parse HEAD)")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
     i = sub.add_parser("info", help="print a checkpoint's metadata (JSON)")
     i.add_argument("--debug", action="store_true", help="show tracebacks")
-    i.add_argument("path", type=existing_file)
+    i.add_argument("path", type=existing_file, help="a learned-similarity checkpoint (.safetensors)")
     i.add_argument("--history", action="store_true", help="include the validation history")
     return p
 
