@@ -19,6 +19,7 @@ from ..trace import RegistrationTracer, TraceOptions
 from .credibility import credible as assess_credibility
 from .methods import (
     DEFAULT_LEARNING_RATES,
+    DEFAULT_METHOD,
     METHODS,
     OPTIMIZERS,
     ROTATIONS,
@@ -56,9 +57,6 @@ __all__ = [
     "run_stages",
     "STATUSES",
 ]
-
-# The estimator register() uses when none is named.
-DEFAULT_METHOD = "intensity"
 
 # A case's status: the stopping rule fired in every stage / some stage hit its cap / not credible
 # (see warpdrr.register.credibility) / stopped on a NaN or infinity.
@@ -321,7 +319,12 @@ def register(
         )
 
     param = Parameterisation(rotation, init_pose)
-    outcome = run_stages(stages, param, tracer=tracer, progress=progress, loop=loop)
+    try:
+        outcome = run_stages(stages, param, tracer=tracer, progress=progress, loop=loop)
+    except BaseException as exc:  # Ctrl-C or an error: the trace keeps its .incomplete.rrd name, unlocked
+        if tracer is not None:
+            tracer.abort(type(exc).__name__)
+        raise
     trace_path = tracer.close() if tracer is not None else None
 
     checks = assess_credibility(volume, geometry, outcome.pose, outcome.initial_loss, outcome.final_loss,
