@@ -28,6 +28,7 @@ from warpdrr.cli_support import (
     Parser,
     UsageError,
     check_device,
+    detector_pixels,
     existing_file,
     existing_path,
     fraction,
@@ -35,6 +36,7 @@ from warpdrr.cli_support import (
     positive_float,
     positive_int,
     run_command,
+    volume_voxels,
 )
 from warpdrr.phantom import parse_subjects
 
@@ -93,14 +95,14 @@ def _parser() -> Parser:
     g.add_argument("--variant", choices=sorted(VARIANTS), default="1", help="input variant (default 1)")
     g.add_argument("--range", dest="pose_range", choices=["gao", "extended"], default="gao", help="pose range (gao)")
     g.add_argument("--geometry", choices=sorted(GEOMETRIES), default="paper", help="C-arm preset (paper)")
-    g.add_argument("--detector", type=positive_int, default=None, help="square detector of N pixels, same field of view")
+    g.add_argument("--detector", type=detector_pixels, default=None, help="square detector of N pixels, same field of view")
     g.add_argument("--step", type=positive_float, default=None, help="ray sample spacing in mm (preset's default)")
 
     pt = t.add_argument_group("patient-specific (--ct)")
     pt.add_argument("--ct", type=existing_path, default=None, help="the patient's CT: a NIfTI file or a DICOM folder")
     pt.add_argument("--labels", type=existing_file, default=None, help="label map on the CT's grid (e.g. TotalSegmentator)")
     pt.add_argument("--keep", type=_keep_type, default=None, help="label ids / ranges / names to keep, e.g. 25-27,75-78")
-    pt.add_argument("--shape", type=positive_int, default=None, help="volume voxels per side when loading the CT (128)")
+    pt.add_argument("--shape", type=volume_voxels, default=None, help="volume voxels per side when loading the CT (128)")
     pt.add_argument("--init", default=None, help="starting weights: cohort (default), scratch or a checkpoint file")
     pt.add_argument("--realism", default=None, help="random (default) or one level of warpdrr.simulate.REALISM_LEVELS")
     pt.add_argument("--steps", type=positive_int, default=None, help="step cap (the time budget usually ends it first)")
@@ -114,7 +116,7 @@ def _parser() -> Parser:
     c = t.add_argument_group("cohort (without --ct)")
     c.add_argument("--subjects", default=None, help="training subjects of warpdrr.pelvis_phantom (0-17)")
     c.add_argument("--val-subjects", default=None, help="held-out validation subjects (18-19)")
-    c.add_argument("--phantom-shape", type=positive_int, default=None, help="phantom volume size in voxels per side (128)")
+    c.add_argument("--phantom-shape", type=volume_voxels, default=None, help="phantom volume size in voxels per side (128)")
     c.add_argument("--samples", type=positive_int, default=None, help="training DRRs (paper: 8,800)")
     c.add_argument("--epochs", type=positive_int, default=None, help="epochs (paper: 1000); see --time-budget")
     c.add_argument("--fresh-every", type=nonnegative_int, default=None, help="re-render the training set every N epochs (0: never)")
@@ -127,7 +129,7 @@ def _parser() -> Parser:
     r.add_argument("--batch-size", type=positive_int, default=None, help="batch size per process (cohort 256, patient 128)")
     r.add_argument("--lr", type=positive_float, default=1e-4, help="Adam learning rate (1e-4, the paper's)")
     r.add_argument("--no-amp", action="store_true", help="no bf16 autocast on CUDA")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0, help="seed of poses, realism draws and weights (0)")
     r.add_argument("--time-budget", type=positive_float, default=None, metavar="SECONDS",
                    help="wall-time budget, data included (patient default 300; cohort: none)")
     r.add_argument("--out", default=None, help="folder for the checkpoint and its .json (default: a new folder under runs/)")
@@ -143,7 +145,7 @@ def _parser() -> Parser:
 
     i = sub.add_parser("info", help="print a checkpoint's metadata (JSON)")
     i.add_argument("--debug", action="store_true", help="show tracebacks")
-    i.add_argument("path", type=existing_file)
+    i.add_argument("path", type=existing_file, help="an initializer checkpoint (.safetensors)")
     i.add_argument("--history", action="store_true", help="include the per-step loss history")
     return p
 
