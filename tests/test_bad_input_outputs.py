@@ -3,8 +3,7 @@ sweep as a test that fails on the behaviour the issue reports.
 
 Training runs are tiny (one 32^3 phantom, 16 x 16 projections, two steps); faults that must be
 caught before any work run with the phantom cohort replaced by a function that fails, so "before
-any work" is checked, not timed. Tests marked xfail need a change in a file this suite's author
-does not own; the reason names the file.
+any work" is checked, not timed.
 """
 
 import hashlib
@@ -228,9 +227,6 @@ def test_cli_trace_and_json_are_0644_and_never_overwritten(tmp_path, private_uma
     assert (rrd.read_bytes(), out.read_bytes()) == before
 
 
-@pytest.mark.xfail(reason="warpdrr/cli.py (io): cmd_register checks --trace with --overwrite but hands register "
-                          "a bare path, whose TraceOptions refuses the existing file; pass "
-                          "TraceOptions.of(args.trace, names=..., overwrite=args.overwrite)")
 def test_cli_trace_overwrite_replaces_an_existing_trace(tmp_path, capsys):
     npy = _render_target(tmp_path)
     rrd = tmp_path / "r.rrd"
@@ -239,8 +235,6 @@ def test_cli_trace_overwrite_replaces_an_existing_trace(tmp_path, capsys):
     assert rrd.read_bytes() != b"an earlier trace"
 
 
-@pytest.mark.xfail(reason="warpdrr/cli.py (io; demo: train): register_starts passes the trace as a path, so the tabs "
-                          "are 'case 0'...; build it with TraceOptions.of(trace, names=[name for name, _ in starts])")
 def test_cli_trace_tabs_are_named_by_the_start(tmp_path, capsys):
     npy = _render_target(tmp_path)
     rrd = tmp_path / "r.rrd"
@@ -248,9 +242,6 @@ def test_cli_trace_tabs_are_named_by_the_start(tmp_path, capsys):
     assert read_tab_names(rrd) == ["init"]
 
 
-@pytest.mark.xfail(reason="warpdrr/cli.py (io): the trace options are made inside register(), so a locked trace "
-                          "is a failure (exit 1) after the CT is read, not a bad --trace (exit 2) before; make "
-                          "them with TraceOptions.of(...) where --trace is checked")
 def test_cli_second_writer_to_a_trace_exits_2_before_any_work(tmp_path, capsys):
     npy = _render_target(tmp_path)
     volume = warpdrr.pelvis_phantom(21, shape=32)
@@ -268,9 +259,6 @@ def test_cli_second_writer_to_a_trace_exits_2_before_any_work(tmp_path, capsys):
         first.close()
 
 
-@pytest.mark.xfail(reason="warpdrr/register/__init__.py (reg): register() does not call tracer.abort() when the "
-                          "loop raises, so the trace's lock lives as long as the traceback (a notebook keeps it) "
-                          "and the recording gets no 'registration stopped' note")
 def test_an_interrupted_registration_releases_its_trace_and_notes_the_stop(tmp_path):
     from test_trace import _columns
 
@@ -287,7 +275,7 @@ def test_an_interrupted_registration_releases_its_trace_and_notes_the_stop(tmp_p
 
     path = tmp_path / "run.rrd"
     with pytest.raises(KeyboardInterrupt) as kept:  # the traceback stays alive, as in a notebook
-        warpdrr.register(volume, target, geometry, torch.ones(1, 6), similarity=interrupting, trace=path)
+        warpdrr.register(volume, target, geometry, torch.ones(1, 6), method="intensity", similarity=interrupting, trace=path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         texts = _columns(incomplete_path(path), "/case/0/stage").get("TextLog:text", [])

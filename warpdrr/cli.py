@@ -426,9 +426,11 @@ def register_starts(volume, target, geometry, starts: list[tuple[str, torch.Tens
             (:class:`warpdrr.register.RegistrationResult`).
     """
     from .register import register
+    from .trace import TraceOptions
 
     if not starts:
         raise ValueError("register_starts needs at least one (name, pose) start")
+    trace = TraceOptions.of(trace, names=[name for name, _ in starts])  # tabs named by the start
     device = volume.device
     init = torch.cat([pose.reshape(1, 6).float() for _, pose in starts]).to(device)
     n = init.shape[0]
@@ -591,11 +593,23 @@ def _json_result(args, geometry, world_from_volume, result, row, start_name) -> 
     return out
 
 
+def _trace_options(path, overwrite: bool):
+    """--trace's TraceOptions, checked before any work: a bad place, an existing file (unless
+    --overwrite) or a file another registration is writing is a UsageError naming --trace."""
+    from .trace import TraceOptions
+
+    _check_output(path, (".rrd",), "--trace", overwrite)
+    try:
+        return TraceOptions(path, overwrite=overwrite)
+    except ValueError as exc:
+        raise UsageError(f"--trace {path}: {exc}") from None
+
+
 def cmd_register(args) -> int:
     from .outputs import atomic_write_text
 
     json_path = None if args.json is None else _check_output(args.json, (".json",), "--json", args.overwrite)
-    trace = None if args.trace is None else _check_output(args.trace, (".rrd",), "--trace", args.overwrite)
+    trace = None if args.trace is None else _trace_options(args.trace, args.overwrite)
     _check_sources(args)
     image, geometry = _read_target(args)
     init = None if args.init is None else _check_pose_range(args.init, "--init", geometry)
@@ -610,7 +624,7 @@ def cmd_register(args) -> int:
         start = ("init", init if init is not None else torch.zeros(1, 6))
 
     result, rows = register_starts(volume, image, geometry, [start], truth=truth,
-                                   trace=None if trace is None else str(trace), **_registration_kwargs(args))
+                                   trace=trace, **_registration_kwargs(args))
     r = rows[0][1]
     print(f"start ({start[0]}): {_fmt_pose(result.init_pose[0].tolist())}")
     print(f"final pose (rx ry rz deg, tx ty tz mm): {_fmt_pose(r['pose'])}")
@@ -665,7 +679,7 @@ def cmd_demo(args) -> int:
     from .phantom import pelvis_phantom
     from .render import render
 
-    trace = None if args.trace.lower() == "none" else str(_check_output(args.trace, (".rrd",), "--trace", args.overwrite))
+    trace = None if args.trace.lower() == "none" else _trace_options(args.trace, args.overwrite)
     if args.patient:
         return _demo_patient(args, trace)
     for option in ("ct", "patient_out"):
