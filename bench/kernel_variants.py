@@ -139,26 +139,26 @@ def main(argv=None) -> None:
     device = torch.device("cuda")
     volume = warpdrr.pelvis_phantom(20).to(device)
 
-    shipped_forward = dict(raymarch._FORWARD)
-    shipped_adjoint = dict(raymarch._POSE_ADJOINT)
+    shipped_forward = dict(raymarch.FORWARD_KERNELS)
+    shipped_adjoint = dict(raymarch.POSE_ADJOINT_KERNELS)
     forward = {
         (sampler, label): shipped_forward[(sampler, True)] if not options
-        else raymarch._make_forward(sampler, True, suffix=slug(label), **options)
+        else raymarch.make_forward(sampler, True, suffix=slug(label), **options)
         for sampler in ("exact", "texture")
         for label, options in FORWARD_VARIANTS.items()
     }
     adjoint = {
-        label: shipped_adjoint[True] if not options else raymarch._make_pose_adjoint(True, suffix=slug(label), **options)
+        label: shipped_adjoint[True] if not options else raymarch.make_pose_adjoint(True, suffix=slug(label), **options)
         for label, options in ADJOINT_VARIANTS.items()
     }
 
     def use(sampler=None, forward_kernel=None, adjoint_kernel=None):
-        raymarch._FORWARD.update(shipped_forward)
-        raymarch._POSE_ADJOINT.update(shipped_adjoint)
+        raymarch.FORWARD_KERNELS.update(shipped_forward)
+        raymarch.POSE_ADJOINT_KERNELS.update(shipped_adjoint)
         if forward_kernel is not None:
-            raymarch._FORWARD[(sampler, True)] = forward_kernel
+            raymarch.FORWARD_KERNELS[(sampler, True)] = forward_kernel
         if adjoint_kernel is not None:
-            raymarch._POSE_ADJOINT[True] = adjoint_kernel
+            raymarch.POSE_ADJOINT_KERNELS[True] = adjoint_kernel
 
     lines = []
     for size in args.sizes:

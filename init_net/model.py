@@ -24,6 +24,7 @@ from torch import nn
 from warpdrr import POSE_RANGES, Geometry, Volume, render
 
 from warpdrr import checkpoint as ckpt
+from warpdrr.bridge import tensor_version
 from .encoding import (
     PE_CHANNELS,
     VARIANTS,
@@ -215,8 +216,8 @@ class Initializer(nn.Module):
             return True
         from .patient import volume_fingerprint
 
-        key = (id(volume.values), volume.values._version, volume.values.data_ptr(),
-               None if volume.hu is None else (id(volume.hu), volume.hu._version))
+        key = (id(volume.values), tensor_version(volume.values),
+               None if volume.hu is None else (id(volume.hu), tensor_version(volume.hu)))
         cache = self.__dict__.setdefault("_fingerprints", {})
         if key not in cache:
             cache.clear()

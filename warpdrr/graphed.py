@@ -134,14 +134,14 @@ class GraphedRenderer:
         with torch.cuda.stream(side):
             self._march = march_on_current_stream()
             make_scratch(self._march)
-            self._march_image()
-            self._march_pose_gradient(self._image)
+            self.march_image()
+            self.march_pose_gradient(self._image)
             self._forward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._forward_graph, stream=side):
-                self._march_image()
+                self.march_image()
             self._backward_graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._backward_graph, stream=side, pool=self._forward_graph.pool()):
-                self._march_pose_gradient(self._image)
+                self.march_pose_gradient(self._image)
         torch.cuda.current_stream(device).wait_stream(side)
 
     def __call__(self, pose: torch.Tensor) -> torch.Tensor:
@@ -175,18 +175,37 @@ class GraphedRenderer:
         """The memory pool id of the renderer's CUDA graphs (None on the CPU, where there are none)."""
         return None if self._forward_graph is None else tuple(self._forward_graph.pool())
 
+    # The renderer's buffers and launches, for a caller that queues them inside a larger step of its
+    # own (GraphedLoss; the registration's device loop, warpdrr.register.device) instead of calling
+    # the renderer: write the pose buffer, queue march_image and march_pose_gradient on
+    # capture_stream, read the results from the returned buffers before the next launch overwrites
+    # them. No checks run here: these are what __call__ and the graphs replay.
+
+    @property
+    def pose_buffer(self) -> torch.Tensor:
+        """The (B, 6) float32 pose buffer the launches read (deg, mm)."""
+        return self._pose
+
+    @property
+    def capture_stream(self) -> torch.cuda.Stream | None:
+        """The side stream the renderer's graphs were captured on and its launches warmed up on;
+        a larger capture queues them there too (None on the CPU)."""
+        return self._capture_stream
+
     def graph_loss(self, loss: Callable[[torch.Tensor], torch.Tensor]) -> "GraphedLoss":
         """``loss(image)`` and its gradient with respect to the pose, as one CUDA graph replay per
         call: see :class:`GraphedLoss`."""
         return GraphedLoss(self, loss)
 
-    def _march_image(self) -> None:
-        """Queue the march at the pose buffer into the image buffer. A small batch's rays split into
-        segments: the second launch is free in a graph."""
+    def march_image(self) -> torch.Tensor:
+        """Queue the march at the pose buffer into the (B, H, W) float32 image buffer, and return that
+        buffer. A small batch's rays split into segments: the second launch is free in a graph."""
         self._march.image(self._image, split=True, segment_sums=self._segment_sums)
+        return self._image
 
-    def _march_pose_gradient(self, grad_image: torch.Tensor) -> torch.Tensor:
-        """Queue dL/dpose for ``grad_image`` at the pose buffer into the pose-gradient buffer."""
+    def march_pose_gradient(self, grad_image: torch.Tensor) -> torch.Tensor:
+        """Queue dL/dpose for ``grad_image`` (B, H, W) float32 contiguous at the pose buffer into the
+        (B, 6) float32 pose-gradient buffer, and return that buffer."""
         return self._march.pose_gradient(grad_image, partials=self._adjoint_partials, grad_pose=self._grad_pose)
 
     def _check(self, pose: torch.Tensor) -> None:
@@ -217,7 +236,7 @@ class GraphedRenderer:
             self._forward_graph.replay()
             image = self._image.clone()
         else:
-            self._march_image()
+            self.march_image()
             image = self._image.clone()
         finite_test.raise_unless_finite(pose)
         return image
@@ -229,7 +248,7 @@ class GraphedRenderer:
             self._pose_of_call = call
         self._image.copy_(grad_image)
         if self._backward_graph is None:
-            self._march_pose_gradient(self._image)
+            self.march_pose_gradient(self._image)
         else:
             self._backward_graph.replay()
         return self._grad_pose.clone()
@@ -287,7 +306,7 @@ class GraphedLoss:
         if device.type != "cuda":
             self._step()  # checks what loss returns now rather than at the first call
             return
-        side = renderer._capture_stream
+        side = renderer.capture_stream
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
             # Two warm-ups before capture, as torch asks of autograd and of lazily initialised
@@ -297,7 +316,7 @@ class GraphedLoss:
             self._step()
             graph = torch.cuda.CUDAGraph()
             try:
-                with _synchronisation_raises():
+                with synchronisation_raises():
                     self._step()
                 with torch.cuda.graph(graph, stream=side):
                     self._value, self._grad_pose = self._step()
@@ -314,8 +333,7 @@ class GraphedLoss:
     def _step(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Queue the march at the pose buffer, the loss, its backward and the pose adjoint."""
         renderer = self.renderer
-        renderer._march_image()
-        image = renderer._image.detach().requires_grad_(True)
+        image = renderer.march_image().detach().requires_grad_(True)
         with torch.enable_grad():
             value = self.loss(image)
         if not isinstance(value, torch.Tensor) or not value.is_floating_point():
@@ -325,7 +343,7 @@ class GraphedLoss:
         if not value.requires_grad:
             raise ValueError("loss's value does not depend on the image (no gradient flows back to it)")
         (grad_image,) = torch.autograd.grad(value.sum(), image)
-        grad_pose = renderer._march_pose_gradient(grad_image.to(torch.float32).contiguous())
+        grad_pose = renderer.march_pose_gradient(grad_image.to(torch.float32).contiguous())
         return value.detach(), grad_pose
 
     def __call__(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -355,7 +373,7 @@ class GraphedLoss:
 
 
 @contextlib.contextmanager
-def _synchronisation_raises():
+def synchronisation_raises():
     """torch's CUDA operations that synchronise with the host raise RuntimeError inside this block."""
     previous = torch.cuda.get_sync_debug_mode()
     with warnings.catch_warnings():

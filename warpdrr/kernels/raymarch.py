@@ -414,7 +414,10 @@ def _make_segment_sum(sampler: str, skip: bool):
     return segment_sum
 
 
-def _make_forward(sampler: str, skip: bool, **options):
+def make_forward(sampler: str, skip: bool, **options):
+    """The one-thread-per-ray forward kernel for ``sampler`` and skipping. ``options`` are Warp kernel
+    options over ``FORWARD_OPTIONS`` and ``suffix`` sets a variant's kernel apart by name (how a
+    benchmark of launch options builds its variants)."""
     segment_sum = _make_segment_sum(sampler, skip)
     name = f"drr_forward_{sampler}" + ("_skip" if skip else "") + options.pop("suffix", "")
 
@@ -554,7 +557,9 @@ def _make_forward_channels(skip: bool, **options):
     return drr_forward_channels
 
 
-def _make_pose_adjoint(skip: bool, **options):
+def make_pose_adjoint(skip: bool, **options):
+    """The pose-adjoint kernel, with or without skipping; ``options`` and ``suffix`` as for
+    :func:`make_forward` (over ``POSE_ADJOINT_OPTIONS``)."""
     name = "drr_pose_adjoint" + ("_skip" if skip else "") + options.pop("suffix", "")
 
     @wp.kernel(name=name, enable_backward=False, **{**POSE_ADJOINT_OPTIONS, **options})
@@ -651,11 +656,14 @@ def segments_per_ray(shape: tuple, spacing: tuple, step: float) -> int:
 
 
 # Built at import so all specialisations share this module's single compile.
-_FORWARD = {(sampler, skip): _make_forward(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)}
+# forward_kernel and pose_adjoint_kernel read these at every launch: a benchmark may swap a variant in.
+FORWARD_KERNELS = {
+    (sampler, skip): make_forward(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)
+}
 _FORWARD_SEGMENTS = {
     (sampler, skip): _make_forward_segments(sampler, skip) for sampler in ("exact", "texture") for skip in (False, True)
 }
-_POSE_ADJOINT = {skip: _make_pose_adjoint(skip) for skip in (False, True)}
+POSE_ADJOINT_KERNELS = {skip: make_pose_adjoint(skip) for skip in (False, True)}
 _FORWARD_CHANNELS = {skip: _make_forward_channels(skip) for skip in (False, True)}
 # Channels one march of ``forward_channels_kernel`` carries (its volume's wp.vec4 voxels).
 CHANNELS_PER_MARCH = 4
@@ -665,7 +673,7 @@ ADJOINT_BLOCK = 256
 
 def forward_kernel(sampler: str, skip_empty: bool):
     """The forward kernel specialised for ``sampler`` ("exact" or "texture") and skipping."""
-    return _FORWARD[(sampler, bool(skip_empty))]
+    return FORWARD_KERNELS[(sampler, bool(skip_empty))]
 
 
 def forward_segments_kernel(sampler: str, skip_empty: bool):
@@ -680,7 +688,7 @@ def forward_channels_kernel(skip_empty: bool):
 
 def pose_adjoint_kernel(skip_empty: bool):
     """The pose-adjoint kernel, with or without empty-space skipping."""
-    return _POSE_ADJOINT[bool(skip_empty)]
+    return POSE_ADJOINT_KERNELS[bool(skip_empty)]
 
 
 @wp.kernel

@@ -23,11 +23,10 @@ from __future__ import annotations
 
 import contextlib
 import math
-import warnings
 
 import torch
 
-from ..graphed import GraphedRenderer
+from ..graphed import GraphedRenderer, synchronisation_raises
 from .credibility import detector_bounds
 from .state import CaseState
 
@@ -49,32 +48,11 @@ def park_pose(volumes, geometry) -> list[float]:
     return [0.0, 0.0, 0.0, 2.0 * reach + 100.0, 0.0, 0.0]
 
 
-class _March:
-    """A :class:`warpdrr.GraphedRenderer`'s ray march and buffers, queued as part of a larger step
-    (the renderer's own calls and graphs are not used): pose buffer ``pose`` (B, 6) float32,
-    :meth:`forward` -> the (B, H, W) image buffer, :meth:`adjoint` (B, H, W) dL/dimage -> its
-    (B, 6) float32 pose-gradient buffer, launched on ``stream`` (None on the CPU)."""
-
-    # The one place that reaches into GraphedRenderer: its buffers and launch methods have no public
-    # names yet; warpdrr's Warp bridge module is to give them some.
-    def __init__(self, volume, geometry, batch: int):
-        renderer = GraphedRenderer(volume, geometry, batch)
-        self.renderer = renderer
-        self.pose = renderer._pose
-        self.stream = renderer._capture_stream
-
-    def forward(self) -> torch.Tensor:
-        self.renderer._march_image()
-        return self.renderer._image
-
-    def adjoint(self, grad_image: torch.Tensor) -> torch.Tensor:
-        return self.renderer._march_pose_gradient(grad_image)
-
-
 @contextlib.contextmanager
 def _joined(stream):
-    """Launches inside go to ``stream`` (a march's own): make it wait for the current stream's work
-    first and the current stream wait for it after (a fork and join, also inside a capture)."""
+    """Launches inside go to ``stream`` (a renderer's capture stream): make it wait for the current
+    stream's work first and the current stream wait for it after (a fork and join, also inside a
+    capture)."""
     if stream is None:
         yield
         return
@@ -85,19 +63,6 @@ def _joined(stream):
     stream.wait_stream(current)
     yield
     current.wait_stream(stream)
-
-
-@contextlib.contextmanager
-def _synchronisation_raises():
-    """torch's CUDA operations that synchronise with the host raise RuntimeError inside this block."""
-    previous = torch.cuda.get_sync_debug_mode()
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Synchronization debug mode is a prototype")
-        torch.cuda.set_sync_debug_mode("error")
-    try:
-        yield
-    finally:
-        torch.cuda.set_sync_debug_mode(previous)
 
 
 class DeviceStep:
@@ -117,7 +82,9 @@ class DeviceStep:
             raise ValueError(f"stage {stage.name!r} does not render volumes with the warp backend")
         self.stage, self.param, self.state = stage, param, state
         batch = state.x.shape[0]
-        self.marches = [_March(volume, stage.geometry, batch) for volume in stage.volumes]
+        # One renderer per volume, used for its buffers and launches only (its own calls and graphs
+        # are not): the step queues them itself, inside its one graph.
+        self.renderers = [GraphedRenderer(volume, stage.geometry, batch) for volume in stage.volumes]
         self.stacked = isinstance(stage.volume, tuple)
         self.park = torch.tensor(park_pose(stage.volumes, stage.geometry), dtype=torch.float32, device=state.x.device)
         self.graph = None
@@ -134,20 +101,20 @@ class DeviceStep:
         ran = state.active & pose_ok
         shown = torch.where(ran[:, None], pose32, self.park)
         images = []
-        for march in self.marches:
-            march.pose.copy_(shown)
-            with _joined(march.stream):
-                images.append(march.forward())
+        for renderer in self.renderers:
+            renderer.pose_buffer.copy_(shown)
+            with _joined(renderer.capture_stream):
+                images.append(renderer.march_image())
         moving = (torch.stack(images, 1) if self.stacked else images[0]).detach().requires_grad_(True)
         with torch.enable_grad():
             loss = stage.loss(moving)
             (grad_image,) = torch.autograd.grad(loss.sum(), moving)
         grad_image = grad_image.to(torch.float32)
         grad_pose = None
-        for c, march in enumerate(self.marches):
+        for c, renderer in enumerate(self.renderers):
             part = (grad_image[:, c] if self.stacked else grad_image).contiguous()
-            with _joined(march.stream):
-                part = march.adjoint(part)
+            with _joined(renderer.capture_stream):
+                part = renderer.march_pose_gradient(part)
             grad_pose = part if grad_pose is None else grad_pose + part
         with torch.enable_grad():
             (grad,) = torch.autograd.grad(pose, xs, grad_pose.to(pose.dtype))
@@ -156,14 +123,14 @@ class DeviceStep:
     def _capture(self) -> None:
         state = self.state
         device = state.x.device
-        side = self.marches[0].stream
+        side = self.renderers[0].capture_stream
         saved = state.snapshot()
         side.wait_stream(torch.cuda.current_stream(device))
         try:
             with torch.cuda.stream(side):
                 self._step()  # lazy initialisation (kernel modules, handles) outside the capture
                 try:
-                    with _synchronisation_raises():
+                    with synchronisation_raises():
                         self._step()
                 except RuntimeError as error:
                     text = str(error).strip()

@@ -30,6 +30,7 @@ import weakref
 
 import torch
 
+from ..bridge import tensor_version
 from ..geometry import euler_to_matrix
 
 __all__ = [
@@ -157,7 +158,7 @@ def cached_channels(hu: torch.Tensor, spacing: tuple, extend_mm: tuple[float, fl
 
     Returns ``(channels, centre_shift_mm)``; both are read-only for the caller.
     """
-    key = (hu._version, hu.data_ptr(), tuple(spacing), extend_mm)
+    key = (*tensor_version(hu), tuple(spacing), extend_mm)
     entry = _cache.get("last")
     if entry is not None and entry[0]() is hu and entry[1] == key:
         return entry[2], entry[3]
