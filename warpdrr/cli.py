@@ -674,6 +674,18 @@ def demo_starts(volume, target: torch.Tensor, geometry) -> tuple[list[tuple[str,
     return starts, notes
 
 
+def _register_and_print(args, volume, target, geometry, starts, truth, trace) -> int:
+    """The demos' end: register from every start, print each start's pose, the table and the time."""
+    result, rows = register_starts(volume, target, geometry, starts, truth=truth, trace=trace, **_registration_kwargs(args))
+    for name, r in rows:
+        print(f"{name} start -> pose {_fmt_pose(r['pose'])} ({'credible' if r['credible'] else 'NOT credible'})")
+    print(format_table(rows))
+    print(f"registration time: {result.wall_time:.1f} s on {args.device}")
+    if result.trace_path:
+        print(f"wrote {result.trace_path}; open it with: rerun {result.trace_path}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .geometry import sample_poses
     from .phantom import pelvis_phantom
@@ -696,14 +708,7 @@ def cmd_demo(args) -> int:
     starts, notes = demo_starts(volume, target, geometry)
     for note in notes:
         print(note)
-    result, rows = register_starts(volume, target, geometry, starts, truth=truth, trace=trace, **_registration_kwargs(args))
-    for name, r in rows:
-        print(f"{name} start -> pose {_fmt_pose(r['pose'])} ({'credible' if r['credible'] else 'NOT credible'})")
-    print(format_table(rows))
-    print(f"registration time: {result.wall_time:.1f} s on {args.device}")
-    if result.trace_path:
-        print(f"wrote {result.trace_path}; open it with: rerun {result.trace_path}")
-    return 0
+    return _register_and_print(args, volume, target, geometry, starts, truth, trace)
 
 
 # Training sizes of the demo's patient-specific initializer: small batches on a CPU, where a step of
@@ -772,14 +777,7 @@ def _demo_patient(args, trace) -> int:
     for note in notes:
         print(note)
     starts.append(("patient", net.predict(target, volume=volume).cpu()))
-    result, rows = register_starts(volume, target, geometry, starts, truth=truth, trace=trace, **_registration_kwargs(args))
-    for name, r in rows:
-        print(f"{name} start -> pose {_fmt_pose(r['pose'])} ({'credible' if r['credible'] else 'NOT credible'})")
-    print(format_table(rows))
-    print(f"registration time: {result.wall_time:.1f} s on {args.device}")
-    if result.trace_path:
-        print(f"wrote {result.trace_path}; open it with: rerun {result.trace_path}")
-    return 0
+    return _register_and_print(args, volume, target, geometry, starts, truth, trace)
 
 
 # ------------------------------------------------------------------ main

@@ -154,6 +154,15 @@ def _sobel_weight(weight: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _sobel_pair(moving, target, name: str, mask, padding: str):
+    """The gradient losses' inputs: the Sobel gradients (gx, gy) of ``moving`` and of ``target``
+    (checked by :func:`_pair` for ``name``), and the mask's weight at the gradients' pixels (None
+    without a mask)."""
+    moving, target, weight = _pair(moving, target, name, mask)
+    moving_xy, target_xy = sobel(moving, padding), sobel(target, padding)
+    return moving_xy, target_xy, None if weight is None else _sobel_weight(weight)
+
+
 def grad_ncc(
     moving: torch.Tensor, target: torch.Tensor, eps: float = 1e-10, padding: str = "zeros", mask=None
 ) -> torch.Tensor:
@@ -170,11 +179,7 @@ def grad_ncc(
         every pixel (in particular for identical images). See the module docstring for how this
         differs from the textbook gradient correlation (:func:`grad_ncc_standard`).
     """
-    moving, target, weight = _pair(moving, target, "grad_ncc", mask)
-    mx, my = sobel(moving, padding)
-    tx, ty = sobel(target, padding)
-    if weight is not None:
-        weight = _sobel_weight(weight)
+    (mx, my), (tx, ty), weight = _sobel_pair(moving, target, "grad_ncc", mask, padding)
     return 1 - 0.5 * _authors_ncc(mx, tx, eps, weight) - 0.5 * _authors_ncc(my, ty, eps, weight)
 
 
@@ -187,11 +192,7 @@ def grad_ncc_standard(
     ``sum(a' b') / sqrt(sum a'^2 sum b'^2)``. (B,) in [0, 2]; 0 only when each gradient image is a
     positive multiple of the other's (plus a constant).
     """
-    moving, target, weight = _pair(moving, target, "grad_ncc_standard", mask)
-    mx, my = sobel(moving, padding)
-    tx, ty = sobel(target, padding)
-    if weight is not None:
-        weight = _sobel_weight(weight)
+    (mx, my), (tx, ty), weight = _sobel_pair(moving, target, "grad_ncc_standard", mask, padding)
     return 1 - 0.5 * _pearson(mx, tx, eps, weight) - 0.5 * _pearson(my, ty, eps, weight)
 
 

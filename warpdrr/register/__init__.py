@@ -17,6 +17,7 @@ import torch
 from ..geometry import Geometry, Volume, check_pose, nonfinite_rows
 from ..trace import RegistrationTracer, TraceOptions
 from .credibility import credible as assess_credibility
+from . import methods
 from .methods import (
     DEFAULT_LEARNING_RATES,
     DEFAULT_METHOD,
@@ -28,6 +29,7 @@ from .methods import (
     RegistrationOptions,
     Schedule,
     Stage,
+    accepts_mask,
     get_method,
     register_method,
     stage_settings,
@@ -35,28 +37,9 @@ from .methods import (
 from .optimize import LOOPS, LoopResult, Parameterisation, run_stages
 from . import learned_methods  # noqa: F401,E402  registers "miccai" and "tmi" (weights load lazily)
 
-__all__ = [
-    "register",
-    "DEFAULT_METHOD",
-    "RegistrationResult",
-    "Schedule",
-    "Method",
-    "Stage",
-    "stage_settings",
-    "RegistrationOptions",
-    "IntensityMethod",
-    "METHODS",
-    "register_method",
-    "get_method",
-    "DEFAULT_LEARNING_RATES",
-    "OPTIMIZERS",
-    "ROTATIONS",
-    "LOOPS",
-    "LoopResult",
-    "Parameterisation",
-    "run_stages",
-    "STATUSES",
-]
+# The estimators' names are what warpdrr.register.methods exports.
+__all__ = ["register", "RegistrationResult", "STATUSES", "DEFAULT_METHOD", *methods.__all__,
+           "LOOPS", "LoopResult", "Parameterisation", "run_stages"]
 
 # A case's status: the stopping rule fired in every stage / some stage hit its cap / not credible
 # (see warpdrr.register.credibility) / stopped on a NaN or infinity.

@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 
 from ..geometry import Geometry, Volume
-from .methods import IntensityMethod, Method, Stage, register_method
+from .methods import IntensityMethod, Method, Stage, register_method, stage_settings
 
 __all__ = ["LearnedMethod", "FIRST_STEP", "AUTHORS_LEARNED_TOL", "clear_cache"]
 
@@ -140,24 +140,12 @@ class LearnedMethod(Method):
             channels = tuple(Volume(v.values.detach().contiguous(), v.spacing) for v in model.channel_volumes(volume))
             prepared = model.prepare_target(resample_images(target, proj.height, proj.width))
 
-        stages = [
-            Stage(
-                name=f"{self.name}_similarity",
-                render=None,
-                similarity=model.similarity,
-                target=prepared,
-                volume=channels,
-                geometry=proj,
-                backend=options.backend,
-                optimizer="sgd",
-                lr_rot=lr_rot,
-                lr_trans=lr_trans,
-                momentum=schedule.momentum,
-                max_iters=max_iters,
-                tol=tol,
-                window=schedule.window,
-            )
-        ]
+        # The learned stage: the authors' SGD at its own rates, cap and tolerance; the schedule's
+        # momentum and window.
+        settings = dict(stage_settings(schedule), optimizer="sgd", lr_rot=lr_rot, lr_trans=lr_trans,
+                        max_iters=max_iters, tol=tol)
+        stages = [Stage(name=f"{self.name}_similarity", render=None, similarity=model.similarity, target=prepared,
+                        volume=channels, geometry=proj, backend=options.backend, **settings)]
         if refine:
             stages += IntensityMethod().stages(volume, target, geometry, replace(options, extra={}))
         return stages

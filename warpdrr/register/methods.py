@@ -68,7 +68,7 @@ DEFAULT_LEARNING_RATES = {
 }
 
 
-def _check_settings(owner: str, values: dict) -> None:
+def check_settings(owner: str, values: dict) -> None:
     """ValueError naming ``owner`` and the setting for an optimiser setting out of its range; None
     values are not checked (a :class:`Schedule` leaves them to the method)."""
     for key, value in values.items():
@@ -123,7 +123,7 @@ class Schedule:
     rotation: str | None = None
 
     def __post_init__(self) -> None:
-        _check_settings("schedule", {f.name: getattr(self, f.name) for f in fields(self)})
+        check_settings("schedule", {f.name: getattr(self, f.name) for f in fields(self)})
 
     def resolved(self, defaults: "Schedule | None" = None) -> "Schedule":
         """This schedule with every None field filled: from ``defaults``, then the paper's Intensity
@@ -207,7 +207,7 @@ class Stage:
 
     def __post_init__(self) -> None:
         owner = f"stage {self.name!r}"
-        _check_settings(owner, {key: getattr(self, key) for key in (
+        check_settings(owner, {key: getattr(self, key) for key in (
             "optimizer", "lr_rot", "lr_trans", "momentum", "max_iters", "tol", "window", "min_iters", "hook_every")})
         if (self.render is None) == (self.volume is None):
             raise ValueError(f"{owner}: give either render or volume and geometry, not both or neither")

@@ -42,7 +42,7 @@ import torch
 
 from ..similarity import get_similarity
 from .masks import FACES, cut_faces
-from .methods import Method, Schedule, Stage, _check_settings, accepts_mask, register_method
+from .methods import Method, Schedule, Stage, accepts_mask, check_settings, register_method
 
 __all__ = ["XrayMethod", "Level", "DEFAULT_LEVELS", "DEFAULT_HOOK_EVERY", "MIN_DEFAULT_SIDE", "downsample"]
 
@@ -79,7 +79,7 @@ class Level:
             raise ValueError(f"xray level: factor must be a positive integer, got {self.factor!r}")
         if not callable(self.similarity):
             get_similarity(self.similarity)  # ValueError naming the choices
-        _check_settings("xray level", {k: getattr(self, k) for k in (
+        check_settings("xray level", {k: getattr(self, k) for k in (
             "optimizer", "lr_rot", "lr_trans", "momentum", "max_iters", "tol", "window")})
 
 

@@ -19,6 +19,7 @@ case's own) accept a number or a (B,) tensor; :func:`warpdrr.simulate.sample_rea
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import torch
@@ -98,23 +99,8 @@ def simulate_xray(
     pose: torch.Tensor,
     geometry: Geometry,
     *,
-    kvp=None,
-    al_mm=None,
-    cu_mm=None,
-    energy_kev: float | None = None,
-    soft_tissue=True,
-    photons=None,
-    blur_mm=0.0,
-    spr=0.0,
-    scatter_mm=50.0,
-    heel: str | None = None,
-    collimation=0.0,
-    collimator_mm: float = 2.0,
-    tone=None,
-    invert=False,
     extend_mm=0.0,
-    seed: int | None = None,
-    generator: torch.Generator | None = None,
+    **exposure,
 ) -> torch.Tensor:
     """Simulated radiographs of ``volume`` at ``pose``: (B, H, W) float32 on the pose's device.
 
@@ -170,27 +156,13 @@ def simulate_xray(
         <= 0, a kVp or energy outside the tables, an unknown heel side, option tensors of the wrong
         shape, a pose on another device than the volume.
     """
+    # The exposure options are expose's keywords (the signature below lists them): an unknown one is
+    # refused before the ray march.
+    unknown = sorted(set(exposure) - set(_EXPOSURE_OPTIONS))
+    if unknown:
+        raise TypeError(f"simulate_xray() got an unexpected keyword argument {unknown[0]!r}")
     thickness = project_materials(volume, pose, geometry, extend_mm=extend_mm)
-    return expose(
-        thickness,
-        geometry,
-        kvp=kvp,
-        al_mm=al_mm,
-        cu_mm=cu_mm,
-        energy_kev=energy_kev,
-        soft_tissue=soft_tissue,
-        photons=photons,
-        blur_mm=blur_mm,
-        spr=spr,
-        scatter_mm=scatter_mm,
-        heel=heel,
-        collimation=collimation,
-        collimator_mm=collimator_mm,
-        tone=tone,
-        invert=invert,
-        seed=seed,
-        generator=generator,
-    )
+    return expose(thickness, geometry, **exposure)
 
 
 def expose(
@@ -269,6 +241,22 @@ def expose(
             image = _apply_tone(image, open_field, slope_shift)
         image = torch.where(inverted[:, None, None], invert_image(image, toned=slope_shift is not None), image)
     return image.to(torch.float32).contiguous()
+
+
+def _simulate_xray_signature() -> inspect.Signature:
+    """simulate_xray's signature as callers see it: its own arguments and every keyword of expose
+    (``extend_mm`` where it stood among them, before ``seed``)."""
+    own = inspect.signature(simulate_xray).parameters
+    keywords = [p for p in inspect.signature(expose).parameters.values() if p.kind is p.KEYWORD_ONLY]
+    at = [p.name for p in keywords].index("seed")
+    keywords.insert(at, own["extend_mm"])
+    fixed = [own["volume"], own["pose"], own["geometry"]]
+    return inspect.signature(simulate_xray).replace(parameters=fixed + keywords)
+
+
+# expose's options, which simulate_xray passes on; help() and inspect show simulate_xray's full list.
+_EXPOSURE_OPTIONS = tuple(p for p in inspect.signature(expose).parameters if p not in ("thickness", "geometry"))
+simulate_xray.__signature__ = _simulate_xray_signature()
 
 
 def invert_image(image: torch.Tensor, toned: bool) -> torch.Tensor:
