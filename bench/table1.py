@@ -76,7 +76,7 @@ from warpdrr.io import TOTALSEGMENTATOR_PELVIS
 from warpdrr.metrics import SUCCESS_THRESHOLD_MM, bone_points, pose_errors, summarize
 from warpdrr.register import DEFAULT_LEARNING_RATES, METHODS, Schedule
 
-from ._table1_paper import PAPER
+from .table1_paper import PAPER
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CT = ROOT.parent / "shared" / "data" / "pelvis-ct" / "example_ct.nii.gz"
@@ -774,8 +774,8 @@ def main(argv=None) -> int:
                                                        order[kv[0][2]], a.starts.index(kv[0][3]))))
     tests = tests_for(runs)
 
-    from . import _table1_figures as figs
-    from ._table1_report import read_it
+    from . import table1_figures as figs
+    from .table1_report import read_it
 
     written = []
     write_csv(csv_path, runs, cases_by)

@@ -84,7 +84,7 @@ def _keep(text: str) -> list:
     return out
 
 
-def _parser() -> Parser:
+def build_parser() -> Parser:
     p = Parser(prog="init-net", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--debug", dest="debug_all", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
@@ -278,7 +278,7 @@ def _train_patient(a, argv) -> int:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    a = _parser().parse_args(argv)
+    a = build_parser().parse_args(argv)
     debug = bool(a.debug or a.debug_all)
 
     def handler() -> int:

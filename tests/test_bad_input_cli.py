@@ -151,8 +151,8 @@ def test_keep_takes_ids_or_names_only_on_the_command_line(keep, tmp_path, capsys
 def test_every_option_of_the_training_clis_is_documented_in_help():
     import argparse
 
-    from init_net.cli import _parser as init_net_parser
-    from warpdrr.learned.cli import _parser as learn_parser
+    from init_net.cli import build_parser as init_net_parser
+    from warpdrr.learned.cli import build_parser as learn_parser
 
     for parser in (init_net_parser(), learn_parser()):
         subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))

@@ -260,7 +260,7 @@ def test_cli_second_writer_to_a_trace_exits_2_before_any_work(tmp_path, capsys):
 
 
 def test_an_interrupted_registration_releases_its_trace_and_notes_the_stop(tmp_path):
-    from test_trace import _columns
+    from test_trace import recorded_columns
 
     volume = warpdrr.pelvis_phantom(21, shape=32)
     geometry = warpdrr.Geometry.paper(step=4.0).with_detector(16)
@@ -278,7 +278,7 @@ def test_an_interrupted_registration_releases_its_trace_and_notes_the_stop(tmp_p
         warpdrr.register(volume, target, geometry, torch.ones(1, 6), method="intensity", similarity=interrupting, trace=path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        texts = _columns(incomplete_path(path), "/case/0/stage").get("TextLog:text", [])
+        texts = recorded_columns(incomplete_path(path), "/case/0/stage").get("TextLog:text", [])
     assert any("registration stopped" in str(t) for t in texts)
     TraceOptions(path)  # not locked any more
     del kept

@@ -189,8 +189,9 @@ def test_save_load_roundtrip_fp32_exact_and_int8_measured(tmp_path, volumes):
     p8 = net.save(tmp_path / "b.safetensors", storage="int8")
     assert p8.stat().st_size < 0.27 * path.stat().st_size
     back8 = Initializer.load(p8)
+    quantised = set(ckpt.quantisable_layers(net.state_dict()))
     for (k, w), (_, w8) in zip(net.state_dict().items(), back8.state_dict().items()):
-        if ckpt._quantisable(k, w):
+        if k in quantised:
             step = w.flatten(1).abs().amax(1) / 127
             assert torch.all((w - w8).abs().flatten(1) <= step[:, None] / 2 + 1e-7), k
         else:

@@ -457,7 +457,7 @@ def test_the_device_loop_reads_the_device_only_every_check_every_iterations(volu
     # A hook that does not read the device itself (here: torch operations on the pose) must not add
     # host reads: 24 iterations checked every 10 are 2 reads (after 10 and 20), whatever hook_every.
     from warpdrr.register.device import DeviceStep
-    from warpdrr.register.optimize import _device_stage
+    from warpdrr.register.optimize import run_device_stage
     from warpdrr.register.state import CaseState
 
     target = render(volume, torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0]]), GEOMETRY)
@@ -480,7 +480,7 @@ def test_the_device_loop_reads_the_device_only_every_check_every_iterations(volu
             pass
 
     with _CountReads() as counter:
-        _device_stage(step, stage, param, state, _Bar(), check_every=10)
+        run_device_stage(step, stage, param, state, _Bar(), check_every=10)
     assert counter.reads == 2
     assert int(state.k) == 24 and len(calls) == -(-24 // hook_every)
 

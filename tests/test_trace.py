@@ -24,7 +24,7 @@ def volume():
     return phantom_like(32, 7.5)
 
 
-def _columns(path, entity: str) -> dict[str, list]:
+def recorded_columns(path, entity: str) -> dict[str, list]:
     """Every logged value of ``entity``'s columns, static rows first, then in iteration order."""
     rows: list[tuple] = []
     for chunk in RrdReader(str(path)).stream():
@@ -45,7 +45,7 @@ def _columns(path, entity: str) -> dict[str, list]:
 
 
 def _images(path, entity: str) -> list[np.ndarray]:
-    cols = _columns(path, entity)
+    cols = recorded_columns(path, entity)
     images = []
     for buffer, fmt in zip(cols["Image:buffer"], cols["Image:format"]):
         fmt = fmt[0] if isinstance(fmt, list) else fmt
@@ -80,11 +80,11 @@ def test_trace_file_content(volume, tmp_path):
     assert read_tab_names(path) == ["case 0", "case 1"]
     reader = RrdReader(path)
     assert len(reader.blueprints()) == 1
-    carm = _columns(path, "/world/case_0/carm")
+    carm = recorded_columns(path, "/world/case_0/carm")
     assert any(c.startswith("Transform3D:") for c in carm)
     pinhole = [c for c in carm if c.startswith("Pinhole:")]
     assert pinhole and len(carm[pinhole[0]]) == 1  # the intrinsics are static, logged once
-    assert "Image:buffer" in _columns(path, "/case/0/difference")
+    assert "Image:buffer" in recorded_columns(path, "/case/0/difference")
 
 
 def test_moving_image_lies_on_the_detector_plane_of_the_carm(volume, tmp_path):
@@ -93,7 +93,7 @@ def test_moving_image_lies_on_the_detector_plane_of_the_carm(volume, tmp_path):
     path = tmp_path / "run.rrd"
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
     register(volume, target, GEOMETRY, torch.zeros(1, 6) + 1.0, method="intensity", trace=path, schedule=Schedule(max_iters=12))
-    carm = _columns(path, "/world/case_0/carm")
+    carm = recorded_columns(path, "/world/case_0/carm")
     (plane,) = carm["Pinhole:image_plane_distance"]
     assert np.asarray(plane).item() == pytest.approx(GEOMETRY.sdd)
     (matrix,) = carm["Pinhole:image_from_camera"]
@@ -112,7 +112,7 @@ def test_bone_is_a_mesh(volume, tmp_path):
     path = tmp_path / "run.rrd"
     target = render(volume, torch.zeros(1, 6), GEOMETRY)
     register(volume, target, GEOMETRY, torch.zeros(1, 6), method="intensity", trace=path, schedule=Schedule(max_iters=11))
-    bone = _columns(path, "/world/bone")
+    bone = recorded_columns(path, "/world/bone")
     assert not any(c.startswith("Points3D:") for c in bone)
     (vertices,) = bone["Mesh3D:vertex_positions"]
     (triangles,) = bone["Mesh3D:triangle_indices"]
@@ -170,12 +170,12 @@ def test_a_coarse_to_fine_registration_is_traced_at_each_stage_detector(volume, 
     counts = read_entities(path)
     assert counts["/case/0/loss"] == n0 + n1
     moving = _images(path, "/world/case_0/carm/moving")
-    difference = _columns(path, "/case/0/difference")["Image:format"]
+    difference = recorded_columns(path, "/case/0/difference")["Image:format"]
     assert [m.shape for m in moving] == sizes
     assert [(f["height"], f["width"]) for f in (d[0] if isinstance(d, list) else d for d in difference)] == sizes
     targets = _images(path, "/case/0/target")
     assert [t.shape for t in targets] == [(16, 16), (32, 32)]  # one per stage, with its first moving image
-    carm = _columns(path, "/world/case_0/carm")
+    carm = recorded_columns(path, "/world/case_0/carm")
     resolutions = [np.asarray(r).ravel().tolist() for r in carm["Pinhole:resolution"]]
     assert resolutions == [[16, 16], [32, 32]]
     K = np.asarray(carm["Pinhole:image_from_camera"][0], dtype=np.float64).reshape(3, 3).T
@@ -190,7 +190,7 @@ def test_a_coarse_to_fine_registration_is_traced_at_each_stage_detector(volume, 
     # Stage 1 has its own window: its target and first moving image together span 0..255.
     first = moving[n0]
     assert min(targets[1].min(), first.min()) == 0 and max(targets[1].max(), first.max()) == 255
-    texts = [str(t) for t in _columns(path, "/case/0/stage")["TextLog:text"]]
+    texts = [str(t) for t in recorded_columns(path, "/case/0/stage")["TextLog:text"]]
     for s, name in enumerate(result.stage_names):
         assert any(f"stage {s}: {name}" in t for t in texts)
 
@@ -217,7 +217,7 @@ def test_tabs_are_named_by_the_start_and_images_share_one_scale(volume, tmp_path
         assert np.abs(shown_moving.astype(int) - expect_m).max() <= 1
     (dim,) = _images(path, "/case/0/target")
     assert dim.max() <= 129 and _images(path, "/world/case_0/carm/moving")[0].max() == 255
-    texts = _columns(path, "/case/1/stage")["TextLog:text"]
+    texts = recorded_columns(path, "/case/1/stage")["TextLog:text"]
     assert any("Proposed,1" in str(t) for t in texts)
 
 
@@ -323,7 +323,7 @@ def test_an_interrupted_trace_is_marked_incomplete(volume, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a file with no footer reads back with a legacy-format warning
         assert tracer.abort("KeyboardInterrupt") == str(incomplete_path(other))
-        texts = _columns(incomplete_path(other), "/case/0/stage")["TextLog:text"]
+        texts = recorded_columns(incomplete_path(other), "/case/0/stage")["TextLog:text"]
     assert not other.exists() and any("stopped: KeyboardInterrupt" in str(t) for t in texts)
 
 

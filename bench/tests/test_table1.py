@@ -16,8 +16,8 @@ import warpdrr.learned
 from warpdrr.metrics import pose_errors
 from warpdrr.register import STATUSES
 from bench import table1
-from bench._table1_figures import pick_cases
-from bench._table1_paper import PAPER
+from bench.table1_figures import pick_cases
+from bench.table1_paper import PAPER
 
 DETECTOR, SHAPE, MAX_ITERS, CASES = 16, 32, 15, 5
 MICCAI_SHIPPED = (Path(warpdrr.__file__).parent / "learned" / "checkpoints" / "miccai.safetensors").is_file()
@@ -311,7 +311,7 @@ def _synthetic_runs(better: bool, n: int = 40):
 def test_read_it_follows_the_numbers(better):
     from argparse import Namespace
 
-    from bench._table1_report import claim_counts, read_it
+    from bench.table1_report import claim_counts, read_it
 
     runs = _synthetic_runs(better)
     tests = table1.tests_for(runs)

@@ -38,7 +38,7 @@ __all__ = ["main"]
 GEOMETRIES = {"paper": Geometry.paper, "prost-code": Geometry.prost_code}
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="warpdrr-learn", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--debug", dest="debug_all", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
@@ -132,7 +132,7 @@ def _config(a: argparse.Namespace, argv: list[str]):
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    a = _parser().parse_args(argv)
+    a = build_parser().parse_args(argv)
 
     def handler() -> int:
         if a.command == "info":

@@ -59,7 +59,8 @@ from ..geometry import axis_angle_to_matrix, euler_to_matrix, matrix_to_axis_ang
 from .methods import ROTATIONS, Stage
 from .state import CaseState
 
-__all__ = ["ROTATIONS", "LOOPS", "Parameterisation", "run_stages", "LoopResult", "evaluate"]
+__all__ = ["ROTATIONS", "LOOPS", "Parameterisation", "run_stages", "run_host_stage", "run_device_stage", "LoopResult",
+           "evaluate"]
 
 LOOPS = ("auto", "host", "device")
 
@@ -150,7 +151,7 @@ def _call_hook(stage: Stage, param: Parameterisation, state: CaseState, k: int) 
             stage.hook(torch.where(finite[:, None], pose, torch.zeros_like(pose)), state.active & finite)
 
 
-def _host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer, offset: list, bar, progress: bool):
+def run_host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer, offset: list, bar, progress: bool):
     """Run ``stage`` by rendering, at each iteration, the cases still running (see the module docstring)."""
     B, device = state.x.shape[0], state.x.device
     for k in range(stage.max_iters):
@@ -185,7 +186,7 @@ def _host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer,
             bar.set_postfix(stage=stage.name, active=int(state.active.sum()), refresh=False)
 
 
-def _device_stage(step, stage: Stage, param: Parameterisation, state: CaseState, bar, check_every: int) -> None:
+def run_device_stage(step, stage: Stage, param: Parameterisation, state: CaseState, bar, check_every: int) -> None:
     """Run ``stage`` as replays of ``step`` (a :class:`warpdrr.register.device.DeviceStep`). The host
     reads the device (whether a case is still running) only every ``check_every`` iterations; a hook
     is called between replays at its own interval, with the state's tensors, without a read. (A hook
@@ -269,9 +270,9 @@ def run_stages(
                 chosen = "host"
         loops.append(chosen)
         if step is not None:
-            _device_stage(step, stage, param, state, bar, check_every)
+            run_device_stage(step, stage, param, state, bar, check_every)
         else:
-            _host_stage(stage, param, state, tracer, offset, bar, progress)
+            run_host_stage(stage, param, state, tracer, offset, bar, progress)
         capped_any |= state.finish()
         iterations = state.iterations.cpu()
         stage_iters[:, s] = iterations

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from ._table1_paper import PAPER, PAPER_COLUMNS
+from .table1_paper import PAPER, PAPER_COLUMNS
 
 __all__ = ["read_it", "claim_counts"]
 
