@@ -21,7 +21,7 @@ def test_deterministic_and_returns_fresh_copies():
     a = pelvis_phantom(3, shape=32)
     a.values += 1.0  # editing a returned volume must not change the cache
     b = pelvis_phantom(3, shape=32)
-    warpdrr.phantom.pelvis._CACHE.clear()
+    warpdrr.phantom.pelvis.clear_cache()
     c = pelvis_phantom(3, shape=32)  # rebuilt from scratch
     assert torch.equal(b.values, c.values)
     assert not torch.equal(a.values, b.values)
@@ -118,7 +118,7 @@ def test_head_at_row_zero_and_femurs_below():
 
 
 def test_fast_enough():
-    warpdrr.phantom.pelvis._CACHE.clear()
+    warpdrr.phantom.pelvis.clear_cache()
     start = time.perf_counter()
     pelvis_phantom(11, shape=96)
     assert time.perf_counter() - start < 10.0

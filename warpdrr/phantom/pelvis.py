@@ -169,6 +169,11 @@ def pelvis_phantom(subject: int, shape: int = 128, *, soft_tissue: bool = False)
     return Volume(torch.from_numpy(values.copy()), (spacing, spacing, spacing), hu=torch.from_numpy(hu_from_mu(values)))
 
 
+def clear_cache() -> None:
+    """Forget the phantoms built so far: the next :func:`pelvis_phantom` call builds its volume anew."""
+    _CACHE.clear()
+
+
 def hu_from_mu(values: np.ndarray) -> np.ndarray:
     """CT numbers (float32 HU) of the phantom's attenuation (1/mm): the inverse of
     :func:`warpdrr.io.hu_to_mu`, ``HU = 1000 (mu / MU_WATER - 1)``, so air (0 /mm) is -1000 HU, muscle
