@@ -160,3 +160,67 @@ def test_every_option_of_the_training_clis_is_documented_in_help():
             for action in sub._actions:
                 if not isinstance(action, argparse._HelpAction):
                     assert action.help and action.help != argparse.SUPPRESS, (parser.prog, name, action.option_strings)
+
+
+# ---------------------------------------------------------------- warpdrr-learn: model and steps, before any work
+
+
+def _no_phantoms(*args, **kwargs):
+    raise RuntimeError("the training data was being made before the options were checked")
+
+
+LEARN_SMALL = ["train", "--subjects", "0", "--val-subjects", "18", "--phantom-shape", "32", "--target-detector", "32",
+               "--detector", "16", "--device", "cpu", "--no-progress"]
+
+
+@pytest.mark.parametrize("method, extra, fragments", [
+    ("miccai", ["--model", '{"channels": -3}'], ["--model", "channels", "-3", "positive integer"]),
+    ("miccai", ["--model", '{"channels": 0}'], ["--model", "channels", "got 0"]),
+    ("miccai", ["--model", '{"width3d": "8"}'], ["--model", "width3d", "'8'"]),
+    ("miccai", ["--model", '{"embed_channels": 2.5}'], ["--model", "embed_channels", "2.5"]),
+    ("miccai", ["--model", '{"channels": true}'], ["--model", "channels", "True"]),
+    ("miccai", ["--model", '{"colour": 1}'], ["--model", "unknown key 'colour'", "channels"]),
+    ("miccai", ["--model", '{"feature_spacing": -1}'], ["--model", "feature_spacing", "-1"]),
+    ("tmi", ["--model", '{"depth": 0}'], ["--model", "depth", "got 0"]),
+    ("tmi", ["--model", '{"heads": 5}'], ["--model", "heads 5", "dim 64"]),
+    ("tmi", ["--model", '{"patch": 7}'], ["--model", "patch size 7", "[16, 16]"]),
+    ("tmi", ["--model", '{"image_size": "ab"}'], ["--model", "image_size 'ab'"]),
+    ("miccai", ["--step", "1e6"], ["--step 1e+06", "too large"]),
+    ("tmi", ["--step", "1e-9"], ["--step 1e-09", "too small"]),
+    ("miccai", ["--projection-step", "1e6"], ["--projection-step 1e+06", "too large"]),
+])
+def test_warpdrr_learn_refuses_bad_models_and_steps_before_any_work(method, extra, fragments, tmp_path, monkeypatch,
+                                                                     capsys):
+    """Issue 26: `--model '{"channels": -3}'` and `--step 1e6` were refused only after the phantoms
+    and the validation DRRs were made (minutes), not naming the option, or not cleanly (wrong types)."""
+    import importlib
+
+    from warpdrr.learned.cli import main
+
+    monkeypatch.setattr(importlib.import_module("warpdrr.learned.train"), "cohort", _no_phantoms)
+    out = tmp_path / "run"
+    code, err = _run(main, [*LEARN_SMALL, "--method", method, "--out", out, *extra], capsys)
+    _one_line(code, err, *fragments)
+    assert err.startswith("warpdrr-learn train: error: ") and not out.exists()
+
+
+def test_the_model_constructors_and_the_up_front_check_apply_one_rule():
+    """The check the CLI and LearnConfig.check run is the one the constructors run."""
+    from warpdrr.learned import MiccaiSimilarity, TmiSimilarity, build_model
+    from warpdrr.learned.models import check_model_config
+    from warpdrr.learned.train import LearnConfig
+
+    with pytest.raises(ValueError, match="channels must be a positive integer, got -3"):
+        MiccaiSimilarity(channels=-3)
+    with pytest.raises(ValueError, match="channels must be a positive integer, got -3"):
+        check_model_config("miccai", {"channels": -3})
+    with pytest.raises(ValueError, match="channels must be a positive integer, got -3"):
+        build_model("miccai", {"channels": -3})
+    with pytest.raises(ValueError, match="channels must be a positive integer, got -3"):
+        LearnConfig(model_config={"channels": -3}).check()
+    with pytest.raises(ValueError, match="mlp must be a positive integer, got 0"):
+        TmiSimilarity(mlp=0)
+    with pytest.raises(ValueError, match=r"image_size \[10, 10\] must be two multiples of the patch size 4"):
+        LearnConfig(method="tmi", detector=10, model_config={"patch": 4}).check()
+    assert check_model_config("tmi", {"dim": 32})["dim"] == 32
+    assert check_model_config("miccai", {})["channels"] == 3

@@ -30,8 +30,9 @@ from ..cli_support import (
     run_command,
     volume_voxels,
 )
-from ..geometry import Geometry
-from ..phantom import parse_subjects
+from ..geometry import Geometry, check_step
+from ..phantom import FIELD_MM, parse_subjects
+from .models import check_model_config, feature_grid
 
 __all__ = ["main"]
 
@@ -115,6 +116,7 @@ def _config(a: argparse.Namespace, argv: list[str]):
     if a.resume and a.state is None and a.out is None:
         raise UsageError("--resume needs --state or the --out folder of the run to continue")
     geometry = GEOMETRIES[a.geometry](step=a.step).with_detector(a.target_detector)
+    _check_steps(a, geometry)
     kwargs = dict(
         method=a.method, pose_range=a.pose_range, offset_range=a.offset_range,
         train_subjects=subjects["--subjects"], val_subjects=subjects["--val-subjects"],
@@ -127,7 +129,33 @@ def _config(a: argparse.Namespace, argv: list[str]):
     )
     if a.device is not None:
         kwargs["device"] = a.device
-    return LearnConfig(**kwargs)
+    cfg = LearnConfig(**kwargs)
+    try:  # the rules the model's constructor applies, before any phantom is made
+        arguments = check_model_config(cfg.method, cfg.model_arguments())
+    except ValueError as exc:
+        raise UsageError(f"--model {a.model!r}: {exc}") from None
+    _check_projection_step(a, geometry, arguments["feature_spacing"])
+    return cfg
+
+
+def _check_steps(a: argparse.Namespace, geometry: Geometry) -> None:
+    """--step against the built-in phantoms' grid: every target ray gets samples, none too many."""
+    side = FIELD_MM / a.phantom_shape
+    try:
+        check_step(geometry, (a.phantom_shape,) * 3, (side,) * 3)
+    except ValueError as exc:
+        raise UsageError(f"--step {a.step:g}: {exc}") from None
+
+
+def _check_projection_step(a: argparse.Namespace, geometry: Geometry, feature_spacing: float) -> None:
+    """--projection-step against the grid the model projects (the phantom resampled to its feature spacing)."""
+    from .train import projection_geometry
+
+    shape, spacing = feature_grid((a.phantom_shape,) * 3, (FIELD_MM,) * 3, feature_spacing)
+    try:
+        check_step(projection_geometry(geometry, a.detector, a.projection_step), shape, spacing)
+    except ValueError as exc:
+        raise UsageError(f"--projection-step {a.projection_step:g}: {exc}") from None
 
 
 def main(argv=None) -> int:

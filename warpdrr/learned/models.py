@@ -29,7 +29,9 @@ double backward, which the training loss needs.
 
 from __future__ import annotations
 
+import inspect
 import math
+import numbers
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +46,8 @@ __all__ = [
     "TmiSimilarity",
     "MODELS",
     "build_model",
+    "check_model_config",
+    "feature_grid",
     "project",
     "standardize",
     "resample_images",
@@ -86,6 +90,25 @@ def project(volumes: list[Volume], pose: torch.Tensor, geometry: Geometry, backe
     return torch.stack([render(v, pose, geometry, backend=backend) for v in volumes], 1)
 
 
+def feature_grid(shape, extent, feature_spacing: float) -> tuple[tuple[int, ...], tuple[float, ...]]:
+    """(voxels, spacing mm) of the grid :meth:`LearnedSimilarity.prepare_volume` resamples a CT of
+    ``shape`` voxels over ``extent`` mm to: about ``feature_spacing`` mm, never more voxels than the CT."""
+    size = tuple(max(1, min(int(n), round(e / feature_spacing))) for n, e in zip(shape, extent))
+    return size, tuple(e / n for e, n in zip(extent, size))
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _positive_mm(name: str, value) -> float:
+    if isinstance(value, bool) or not (isinstance(value, numbers.Real) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive number of mm, got {value!r}")
+    return float(value)
+
+
 class LearnedSimilarity(nn.Module):
     """Common part: CT preprocessing, channel volumes, the (moving, target) interface.
 
@@ -98,9 +121,27 @@ class LearnedSimilarity(nn.Module):
 
     def __init__(self, feature_spacing: float):
         super().__init__()
-        if not (isinstance(feature_spacing, (int, float)) and math.isfinite(feature_spacing) and feature_spacing > 0):
-            raise ValueError(f"feature_spacing must be a positive number of mm, got {feature_spacing!r}")
-        self.feature_spacing = float(feature_spacing)
+        self.feature_spacing = _positive_mm("feature_spacing", feature_spacing)
+
+    @classmethod
+    def check_config(cls, config: dict) -> dict:
+        """The constructor's full arguments (``config`` over its defaults), or ValueError naming the
+        first unknown key or bad value. The constructor applies the same rules to its arguments, so a
+        configuration can be checked before anything else is built (``warpdrr-learn train --model``)."""
+        if not isinstance(config, dict):
+            raise ValueError(f"the model config must be a dict of constructor arguments, got {config!r}")
+        params = {k: p.default for k, p in list(inspect.signature(cls.__init__).parameters.items())[1:]}
+        unknown = [k for k in config if k not in params]
+        if unknown:
+            raise ValueError(f"unknown key {unknown[0]!r} (known: {', '.join(params)})")
+        full = {**params, **config}
+        cls._check_arguments(**full)
+        return full
+
+    @staticmethod
+    def _check_arguments(**arguments) -> None:
+        """ValueError naming the first bad constructor argument (subclasses extend it)."""
+        _positive_mm("feature_spacing", arguments["feature_spacing"])
 
     def prepare_volume(self, volume: Volume) -> tuple[torch.Tensor, tuple[float, float, float]]:
         """(1, 1, d, h, w) CT area-averaged to about ``feature_spacing`` mm and divided by its maximum,
@@ -109,13 +150,12 @@ class LearnedSimilarity(nn.Module):
         if not isinstance(volume, Volume):
             raise TypeError(f"volume must be a warpdrr.Volume, got {type(volume).__name__}")
         values = volume.values.detach().to(torch.float32)[None, None]
-        size = [max(1, min(n, round(e / self.feature_spacing))) for n, e in zip(volume.shape, volume.extent)]
-        if tuple(size) != volume.shape:
-            values = F.interpolate(values, size=size, mode="area")
+        size, spacing = feature_grid(volume.shape, volume.extent, self.feature_spacing)
+        if size != tuple(volume.shape):
+            values = F.interpolate(values, size=list(size), mode="area")
         peak = values.max()
         if not bool(peak > 0):
             raise ValueError("the volume has no positive attenuation: nothing to register")
-        spacing = tuple(e / n for e, n in zip(volume.extent, size))
         return values / peak, spacing
 
     def channel_volumes(self, volume: Volume) -> list[Volume]:
@@ -195,6 +235,8 @@ class MiccaiSimilarity(LearnedSimilarity):
 
     def __init__(self, channels: int = 3, width3d: int = 8, width2d: int = 32, embed_channels: int = 64,
                  feature_spacing: float = 4.0):
+        self._check_arguments(channels=channels, width3d=width3d, width2d=width2d, embed_channels=embed_channels,
+                              feature_spacing=feature_spacing)
         super().__init__(feature_spacing)
         self.config = dict(channels=channels, width3d=width3d, width2d=width2d, embed_channels=embed_channels,
                            feature_spacing=float(feature_spacing))
@@ -202,6 +244,12 @@ class MiccaiSimilarity(LearnedSimilarity):
         self.encoder3d = FeatureEncoder3D(channels, width3d)
         self.moving_encoder = ImageEncoder2D(channels, width2d, embed_channels)
         self.target_encoder = ImageEncoder2D(1, width2d, embed_channels)
+
+    @staticmethod
+    def _check_arguments(**arguments) -> None:
+        LearnedSimilarity._check_arguments(**arguments)
+        for name in ("channels", "width3d", "width2d", "embed_channels"):
+            _positive_int(name, arguments[name])
 
     def encode_volume(self, x):
         return self.encoder3d(x)
@@ -274,10 +322,10 @@ class TmiSimilarity(LearnedSimilarity):
 
     def __init__(self, image_size=(64, 64), patch: int = 8, dim: int = 64, depth: int = 3, heads: int = 4,
                  mlp: int = 128, embed: int = 64, feature_spacing: float = 4.0):
+        self._check_arguments(image_size=image_size, patch=patch, dim=dim, depth=depth, heads=heads, mlp=mlp,
+                              embed=embed, feature_spacing=feature_spacing)
         super().__init__(feature_spacing)
         image_size = tuple(int(s) for s in image_size)
-        if len(image_size) != 2 or any(s % patch for s in image_size):
-            raise ValueError(f"image_size {image_size} must be two multiples of the patch size {patch}")
         self.config = dict(image_size=list(image_size), patch=patch, dim=dim, depth=depth, heads=heads, mlp=mlp,
                            embed=embed, feature_spacing=float(feature_spacing))
         self.channels = 1
@@ -291,6 +339,19 @@ class TmiSimilarity(LearnedSimilarity):
         self.cross = nn.ModuleList(_Attention(dim, heads) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, embed)
+
+    @staticmethod
+    def _check_arguments(**arguments) -> None:
+        LearnedSimilarity._check_arguments(**arguments)
+        for name in ("patch", "dim", "depth", "heads", "mlp", "embed"):
+            _positive_int(name, arguments[name])
+        image_size, patch = arguments["image_size"], arguments["patch"]
+        if (isinstance(image_size, (str, bytes)) or not hasattr(image_size, "__len__") or len(image_size) != 2
+                or any(isinstance(s, bool) or not isinstance(s, numbers.Integral) or s < 1 for s in image_size)
+                or any(s % patch for s in image_size)):
+            raise ValueError(f"image_size {image_size!r} must be two multiples of the patch size {patch}")
+        if arguments["dim"] % arguments["heads"]:
+            raise ValueError(f"dim {arguments['dim']} is not divisible by heads {arguments['heads']}")
 
     def encode_volume(self, x):
         return x[0]
@@ -324,12 +385,20 @@ class TmiSimilarity(LearnedSimilarity):
 MODELS = {"miccai": MiccaiSimilarity, "tmi": TmiSimilarity}
 
 
-def build_model(method: str, config: dict | None = None) -> LearnedSimilarity:
-    """A fresh (untrained) model of ``method`` ("miccai" or "tmi") from a ``config`` dict."""
+def check_model_config(method: str, config: dict | None = None) -> dict:
+    """The full constructor arguments of a ``method`` model from ``config``, or ValueError
+    ("bad <method> model config: ...") naming the first unknown key or bad value, by the rules the
+    constructor applies; nothing is built."""
     if method not in MODELS:
         raise ValueError(f"unknown learned similarity {method!r}: choose one of {sorted(MODELS)}")
-    config = dict(config or {})
     try:
-        return MODELS[method](**config)
-    except TypeError as exc:
-        raise ValueError(f"bad {method} model config {config}: {exc}") from exc
+        return MODELS[method].check_config({} if config is None else config)
+    except ValueError as exc:
+        raise ValueError(f"bad {method} model config: {exc}") from None
+
+
+def build_model(method: str, config: dict | None = None) -> LearnedSimilarity:
+    """A fresh (untrained) model of ``method`` ("miccai" or "tmi") from a ``config`` dict
+    (checked first by :func:`check_model_config`)."""
+    check_model_config(method, config)
+    return MODELS[method](**dict(config or {}))

@@ -45,7 +45,7 @@ from ..training import (
 )
 from .checkpoint import save_model
 from .geodesic import direction_loss, geodesic_direction
-from .models import LearnedSimilarity, build_model, project, resample_images
+from .models import LearnedSimilarity, build_model, check_model_config, project, resample_images
 
 __all__ = ["LearnConfig", "LearnTask", "train", "pose_gradient", "evaluate", "make_cases", "augment", "training_loss", "Cases", "projection_geometry"]
 
@@ -126,6 +126,17 @@ class LearnConfig:
         if self.storage not in STORAGE_FORMATS:
             raise ValueError(f"unknown storage {self.storage!r}: choose one of {STORAGE_FORMATS}")
         Geometry.from_dict(self.geometry)
+        check_model_config(self.method, self.model_arguments())
+
+    def model_arguments(self) -> dict:
+        """``model_config`` as the model is built from it: TMI reads images of the projection detector
+        unless ``image_size`` says otherwise."""
+        if not isinstance(self.model_config, dict):
+            raise ValueError(f"model_config must be a dict of model arguments, got {self.model_config!r}")
+        config = dict(self.model_config)
+        if self.method == "tmi":
+            config.setdefault("image_size", [self.detector, self.detector])
+        return config
 
     @property
     def use_augment(self) -> bool:
@@ -349,10 +360,7 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
         volumes = cohort(subjects, cfg.phantom_shape, device, volumes)
 
         torch.manual_seed(cfg.seed)
-        config = dict(cfg.model_config)
-        if cfg.method == "tmi":
-            config.setdefault("image_size", [proj.height, proj.width])
-        model = build_model(cfg.method, config).to(device)
+        model = build_model(cfg.method, cfg.model_arguments()).to(device)
         val = make_cases(volumes, list(cfg.val_subjects), cfg.val_samples, cfg.pose_range, offset_range, geometry, proj,
                          seeded_generator(cfg.seed, 2))
         task = LearnTask(cfg, model, volumes, val, geometry, proj, dist)
