@@ -15,11 +15,10 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import warpdrr
-from warpdrr.io import TOTALSEGMENTATOR_PELVIS, hu_to_mu, read_image
+from warpdrr.io import TOTALSEGMENTATOR_PELVIS, whole_ct_on_grid
 from warpdrr.metrics import bone_points, pose_errors
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,20 +30,8 @@ NEAR_ROT_DEG, NEAR_TRANS_MM = 10.0, 15.0
 
 def load_real_ct(shape: int, ct=DEFAULT_CT, labels=DEFAULT_LABELS) -> tuple[warpdrr.Volume, warpdrr.Volume]:
     """(bone-only volume, whole-CT volume with ``hu``) on one ``shape``^3 grid (CPU)."""
-    from scipy import ndimage
-
     bone, world = warpdrr.load_ct(ct, labels=labels, keep=TOTALSEGMENTATOR_PELVIS, shape=shape, return_affine=True)
-    hu, affine = read_image(ct)
-    d, h, w = bone.shape
-    s0, s1, s2 = bone.spacing
-    k, i, j = np.meshgrid(np.arange(d), np.arange(h), np.arange(w), indexing="ij")
-    xyz = np.stack([(j - (w - 1) / 2) * s2, (i - (h - 1) / 2) * s1, (k - (d - 1) / 2) * s0, np.ones_like(k, float)])
-    index = np.linalg.inv(affine) @ np.asarray(world) @ xyz.reshape(4, -1)
-    values = ndimage.map_coordinates(np.asarray(hu, np.float32), index[:3], order=1, mode="constant", cval=-1000.0)
-    values = values.reshape(d, h, w).astype(np.float32)
-    mu = torch.from_numpy(np.asarray(hu_to_mu(values), np.float32))
-    whole = warpdrr.Volume(mu, bone.spacing, hu=torch.from_numpy(values))
-    return bone, whole
+    return bone, whole_ct_on_grid(ct, bone, world)
 
 
 def targets(whole: warpdrr.Volume, truth: torch.Tensor, geometry: warpdrr.Geometry, level: str, seed: int,

@@ -3,12 +3,11 @@ kept as it was (CPU, small: a 32 x 32 detector and a coarse CT)."""
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 import warpdrr
-from warpdrr.io import TOTALSEGMENTATOR_PELVIS, hu_to_mu, read_image
+from warpdrr.io import TOTALSEGMENTATOR_PELVIS, whole_ct_on_grid
 from warpdrr.metrics import bone_points, pose_errors
 from warpdrr.register import DEFAULT_METHOD, RegistrationOptions, Schedule, get_method
 from warpdrr.register.xray_method import DEFAULT_LEVELS, Level, XrayMethod, downsample
@@ -18,20 +17,9 @@ CT, SEG = DATA / "example_ct.nii.gz", DATA / "example_seg_fast_force_split.nii.g
 
 
 def _real_ct(shape):
-    """(bone-only volume, whole CT with HU) of the real CT on one grid (as bench.xray_cases does)."""
-    from scipy import ndimage
-
+    """(bone-only volume, whole CT with HU) of the real CT on one grid."""
     bone, world = warpdrr.load_ct(CT, labels=SEG, keep=TOTALSEGMENTATOR_PELVIS, shape=shape, return_affine=True)
-    hu, affine = read_image(CT)
-    d, h, w = bone.shape
-    s0, s1, s2 = bone.spacing
-    k, i, j = np.meshgrid(np.arange(d), np.arange(h), np.arange(w), indexing="ij")
-    xyz = np.stack([(j - (w - 1) / 2) * s2, (i - (h - 1) / 2) * s1, (k - (d - 1) / 2) * s0, np.ones_like(k, float)])
-    index = np.linalg.inv(affine) @ np.asarray(world) @ xyz.reshape(4, -1)
-    values = ndimage.map_coordinates(np.asarray(hu, np.float32), index[:3], order=1, mode="constant", cval=-1000.0)
-    values = values.reshape(d, h, w).astype(np.float32)
-    mu = torch.from_numpy(np.asarray(hu_to_mu(values), np.float32))
-    return bone, warpdrr.Volume(mu, bone.spacing, hu=torch.from_numpy(values))
+    return bone, whole_ct_on_grid(CT, bone, world)
 
 
 @pytest.fixture(scope="module")

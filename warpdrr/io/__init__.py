@@ -16,6 +16,7 @@ from .ct import (
     hu_to_mu,
     label_ids,
     load_ct,
+    whole_ct_on_grid,
 )
 from .readers import read_dicom_series, read_image, read_nifti, verify_compressed
 from .totalsegmentator import TOTALSEGMENTATOR_IDS, TOTALSEGMENTATOR_NAMES
@@ -23,6 +24,7 @@ from .xray import read_xray, resample_xray
 
 __all__ = [
     "load_ct",
+    "whole_ct_on_grid",
     "read_xray",
     "resample_xray",
     "hu_to_mu",

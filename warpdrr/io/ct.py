@@ -38,6 +38,7 @@ from .totalsegmentator import TOTALSEGMENTATOR_IDS, TOTALSEGMENTATOR_PELVIS
 
 __all__ = [
     "load_ct",
+    "whole_ct_on_grid",
     "hu_to_mu",
     "label_ids",
     "estimate_load_bytes",
@@ -490,3 +491,21 @@ def load_ct(
         result.append(LabelMap(occupancy, volume.spacing, ids,
                                [n if n is not None else f"label {i}" for i, n in zip(ids, names)]))
     return result[0] if len(result) == 1 else tuple(result)
+
+
+def whole_ct_on_grid(path, grid: Volume, world_from_volume) -> Volume:
+    """The whole CT at ``path`` (soft tissue, table and all), resampled trilinearly onto the voxel
+    grid of ``grid``: ``grid`` and ``world_from_volume`` (4 x 4, mm) as ``load_ct(...,
+    return_affine=True)`` returned them, e.g. for a bone-only volume. Voxels outside the scan get
+    -1000 HU (air). The result carries ``hu`` and mu from :func:`hu_to_mu`, so a radiograph of the
+    whole CT and a DRR of the bone-only volume share one frame."""
+    hu, affine = read_image(path)
+    d, h, w = grid.shape
+    s0, s1, s2 = grid.spacing
+    k, i, j = np.meshgrid(np.arange(d), np.arange(h), np.arange(w), indexing="ij")
+    xyz = np.stack([(j - (w - 1) / 2) * s2, (i - (h - 1) / 2) * s1, (k - (d - 1) / 2) * s0, np.ones_like(k, float)])
+    index = np.linalg.inv(affine) @ np.asarray(world_from_volume) @ xyz.reshape(4, -1)
+    values = ndimage.map_coordinates(np.asarray(hu, np.float32), index[:3], order=1, mode="constant", cval=-1000.0)
+    values = values.reshape(d, h, w).astype(np.float32)
+    mu = torch.from_numpy(np.asarray(hu_to_mu(values), np.float32))
+    return Volume(mu, grid.spacing, hu=torch.from_numpy(values))
