@@ -13,8 +13,9 @@ each case's pose and tests its stopping rule. This times, at one detector size a
   CPU smoke run exercises it) with a tolerance no case meets, so every case does ``--iters``
   iterations (the device loop's whole-batch rate, graph capture included);
 * ``register``, paper's stopping rule: the default schedule (stop when the std of the last 10 losses
-  is below 1e-4, at most 300 iterations) from the zero start, where cases stop at different times and
-  the batch's stopped cases still take part in each replay (rendered at a pose that shows nothing);
+  is below 1e-4, at most 300 iterations) from the zero start, where cases stop at different times
+  (stopped cases are rendered at a pose that shows nothing, and once at most half of a step's cases
+  run, the loop captures a step over the running ones);
 * ``register``, host loop: as the second, with ``loop="host"`` (render() and autograd for the running
   cases at each iteration), at fewer iterations.
 

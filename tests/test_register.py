@@ -364,6 +364,31 @@ def test_the_device_loop_gives_the_host_loops_result(volume, schedule):
     _assert_same(host, device)
 
 
+def test_the_device_loop_gathers_the_running_cases_as_others_stop(volume, monkeypatch):
+    # Four cases start at their truth and stop at iteration 10; from then on the loop renders only
+    # the two still running, and every number still equals the host loop's.
+    from warpdrr.register import device as device_module
+
+    rendered = []
+    original = device_module.DeviceStep.__init__
+
+    def counting(self, stage, param, state, rows=None):
+        original(self, stage, param, state, rows)
+        rendered.append(state.x.shape[0] if rows is None else rows.tolist())
+
+    monkeypatch.setattr(device_module.DeviceStep, "__init__", counting)
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [2.0, 1.0, -1.0, -4.0, 3.0, 2.0]] * 3)
+    init = truth.clone()
+    init[[1, 4]] += torch.tensor([3.0, -2.0, 2.0, 6.0, -5.0, 4.0])
+    target = render(volume, truth, GEOMETRY)
+    schedule = Schedule(max_iters=30)
+    host = register(volume, target, GEOMETRY, init, schedule=schedule, loop="host")
+    device = register(volume, target, GEOMETRY, init, schedule=schedule, loop="device")
+    assert host.iterations[[0, 2, 3, 5]].tolist() == [10] * 4 and bool((host.iterations[[1, 4]] > 10).all())
+    assert rendered == [6, [1, 4]]
+    _assert_same(host, device)
+
+
 @pytest.mark.parametrize("similarity", ["ncc", "multiscale_ncc"])
 def test_the_device_loop_gives_the_host_loops_result_for_other_similarities(volume, similarity):
     truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
@@ -529,21 +554,65 @@ def _cuda_cases(n: int, size: int = 64, seed: int = 0):
     return volume, geometry, target, init.to("cuda"), truth.to("cuda")
 
 
-def _assert_close(host, device, atol_pose=1e-3, atol_loss=1e-5):
-    """``device`` equals ``host`` to float rounding. The images of the two loops add the same samples
-    in another order (the graphs split small batches' rays into segments), so a case whose spread of
-    losses sits within rounding of the tolerance may stop an iteration or two apart: at most one case
-    in eight may, and only by that; every other case must match in iterations, pose and losses."""
-    same = (device.stage_iterations == host.stage_iterations).all(-1)
-    apart = (device.stage_iterations - host.stage_iterations).abs().amax(-1)
-    assert int((~same).sum()) <= max(1, len(host) // 8), (host.stage_iterations, device.stage_iterations)
-    assert int(apart.max()) <= 2, (host.stage_iterations, device.stage_iterations)
-    rows = same.nonzero().flatten()
-    assert [device.status[b] for b in rows.tolist()] == [host.status[b] for b in rows.tolist()]
-    torch.testing.assert_close(device.pose[rows], host.pose[rows], atol=atol_pose, rtol=0)
-    for b in rows.tolist():
-        torch.testing.assert_close(device.losses[b], host.losses[b], atol=atol_loss, rtol=1e-4)
-    torch.testing.assert_close(device.final_loss[rows], host.final_loss[rows], atol=atol_loss, rtol=1e-4)
+def _perturbed(target, seed: int):
+    """``target`` times (1 + 1e-6 noise): a change of the size of the float32 rounding by which the two
+    loops' images differ (they add the same samples in another order)."""
+    gen = torch.Generator(device=target.device).manual_seed(seed)
+    return target * (1 + 1e-6 * torch.randn(target.shape, generator=gen, device=target.device))
+
+
+def _rounding_spread(run, target, seeds=(11, 12)):
+    """``run(target)``'s results on two rounding-perturbed copies of ``target``."""
+    return [run(_perturbed(target, seed)) for seed in seeds]
+
+
+def _assert_same_iterates(reference, other, atol_pose=1e-4):
+    """Over a few iterations, before the loss landscape can amplify rounding, ``other`` follows
+    ``reference`` iterate by iterate: the same iteration counts, the same poses and losses to float
+    rounding."""
+    assert torch.equal(other.stage_iterations, reference.stage_iterations)
+    torch.testing.assert_close(other.pose, reference.pose, atol=atol_pose, rtol=0)
+    for mine, theirs in zip(other.losses, reference.losses):
+        torch.testing.assert_close(mine, theirs, atol=1e-5, rtol=1e-4)
+
+
+def _assert_within_rounding(reference, other, spread):
+    """Over a whole registration ``other`` is as close to ``reference`` as ``reference``'s own loop is
+    to itself when its target changes by float rounding (``spread``: its results on perturbed
+    targets). A whole run cannot be compared to a fixed tolerance: near the optimum Adam's normalised
+    steps and SGD's momentum amplify a 1e-7 change of the images into hundredths of a mm of pose and
+    several iterations of stopping time (measured on the CPU, where both loops agree bit for bit:
+    up to 0.04 mm and 4 iterations with SGD, 0.4 mm and 11 iterations with Adam and NCC)."""
+    def gap(a, b):
+        return {
+            "pose": float((a.pose - b.pose).abs().amax()),
+            "iterations": int((a.stage_iterations - b.stage_iterations).abs().amax()),
+            "final_loss": float((a.final_loss - b.final_loss).abs().amax()),
+            "status": sum(x != y for x, y in zip(a.status, b.status)),
+        }
+
+    seen = gap(other, reference)
+    allowed = {key: max(gap(s, reference)[key] for s in spread) for key in seen}
+    assert seen["pose"] <= 3 * allowed["pose"] + 1e-3, (seen, allowed)
+    assert seen["iterations"] <= 2 * allowed["iterations"] + 2, (seen, allowed)
+    assert seen["final_loss"] <= 3 * allowed["final_loss"] + 1e-5, (seen, allowed)
+    assert seen["status"] <= 2 * allowed["status"] + max(1, len(reference) // 8), (seen, allowed)
+
+
+def _compare_loops(volume, geometry, target, init, stage_loops: int = 1, short_atol: float = 1e-4, **options):
+    """The device loop (loop="auto" on CUDA) against the host loop: iterate by iterate over 6
+    iterations of each stage, then within rounding over the whole registration."""
+    def run(loop, target, **override):
+        return register(volume, target, geometry, init, loop=loop, **(options | override))
+
+    short = Schedule(**(dataclasses.asdict(options.get("schedule", Schedule())) | {"max_iters": 6}))
+    host, device = run("host", target, schedule=short), run("auto", target, schedule=short)
+    assert host.stage_loops == ["host"] * stage_loops and device.stage_loops == ["device"] * stage_loops
+    _assert_same_iterates(host, device, atol_pose=short_atol)
+    host, device = run("host", target), run("auto", target)
+    assert device.stage_loops == ["device"] * stage_loops
+    _assert_within_rounding(host, device, _rounding_spread(lambda t: run("host", t), target))
+    return host, device
 
 
 @pytest.mark.cuda
@@ -551,53 +620,67 @@ def _assert_close(host, device, atol_pose=1e-3, atol_loss=1e-5):
                                       Schedule(rotation="euler", max_iters=120)])
 def test_cuda_graphs_give_the_host_loops_result(schedule):
     volume, geometry, target, init, _ = _cuda_cases(12)
-    host = register(volume, target, geometry, init, schedule=schedule, loop="host")
-    device = register(volume, target, geometry, init, schedule=schedule)  # loop="auto": graphs on CUDA
-    assert host.stage_loops == ["host"] and device.stage_loops == ["device"]
-    _assert_close(host, device)
+    _compare_loops(volume, geometry, target, init, schedule=schedule)
 
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("similarity", ["ncc", "multiscale_ncc", "grad_ncc_standard"])
 def test_cuda_graphs_capture_the_other_similarities(similarity):
     volume, geometry, target, init, _ = _cuda_cases(8, seed=5)
-    schedule = Schedule(optimizer="adam", max_iters=80)
-    host = register(volume, target, geometry, init, similarity=similarity, schedule=schedule, loop="host")
-    device = register(volume, target, geometry, init, similarity=similarity, schedule=schedule)
-    assert host.stage_loops == ["host"] and device.stage_loops == ["device"]
-    _assert_close(host, device)
+    _compare_loops(volume, geometry, target, init, similarity=similarity,
+                   schedule=Schedule(optimizer="adam", max_iters=80))
 
 
 @pytest.mark.cuda
 def test_cuda_graphs_keep_cases_independent_of_their_batch():
     volume, geometry, target, init, _ = _cuda_cases(6, seed=1)
-    batched = register(volume, target, geometry, init)
-    assert batched.stage_loops == ["device"]
-    for rows in ([0], [2, 5], [1, 3, 4]):
-        alone = register(volume, target[rows], geometry, init[rows])
-        index = torch.tensor(rows)
-        part = dataclasses.replace(
-            alone, status=[batched.status[r] for r in rows], losses=[batched.losses[r] for r in rows],
-            **{name: getattr(batched, name)[index.to(getattr(batched, name).device)]
-               for name in ("pose", "iterations", "stage_iterations", "final_loss", "initial_loss")})
-        _assert_close(part, alone, atol_pose=1e-4)
+
+    def run(rows, target, **options):
+        return register(volume, target[rows], geometry, init[rows], **options)
+
+    everything = list(range(len(init)))
+    for options, check in (({"schedule": Schedule(max_iters=6)}, _assert_same_iterates), ({}, None)):
+        batched = run(everything, target, **options)
+        assert batched.stage_loops == ["device"]
+        spread = [] if check else _rounding_spread(lambda t: run(everything, t), target)
+        for rows in ([0], [2, 5], [1, 3, 4]):
+            alone = run(rows, target, **options)
+            index = torch.tensor(rows)
+
+            def part(result):
+                return dataclasses.replace(
+                    result, status=[result.status[r] for r in rows], losses=[result.losses[r] for r in rows],
+                    **{name: getattr(result, name)[index.to(getattr(result, name).device)]
+                       for name in ("pose", "iterations", "stage_iterations", "final_loss", "initial_loss")})
+
+            if check:
+                check(part(batched), alone)
+            else:
+                _assert_within_rounding(part(batched), alone, [part(s) for s in spread])
 
 
 @pytest.mark.cuda
 def test_cuda_graphs_run_stages_with_hooks_and_channel_stacks_as_the_host_loop():
     volume, geometry, target, init, _ = _cuda_cases(6, seed=6)
-    results, calls = {}, {}
-    for loop in ("host", "auto"):
-        method = _ChannelsWithHook()
-        results[loop] = register(volume, target, geometry, init, method=method, schedule=Schedule(max_iters=60),
-                                 loop=loop)
-        calls[loop] = [c for c in method.calls if bool(c[1].any())]
-    assert results["auto"].stage_loops == ["device", "device"]
-    _assert_close(results["host"], results["auto"])
-    assert len(calls["host"]) == len(calls["auto"]) >= 4
-    for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["auto"]):
-        assert torch.equal(active_a, active_b)
-        torch.testing.assert_close(pose_b, pose_a, atol=1e-3, rtol=0)
+    for max_iters in (6, 60):
+        results, calls = {}, {}
+        for loop in ("host", "auto"):
+            method = _ChannelsWithHook()
+            results[loop] = register(volume, target, geometry, init, method=method,
+                                     schedule=Schedule(max_iters=max_iters), loop=loop)
+            calls[loop] = [c for c in method.calls if bool(c[1].any())]
+        assert results["auto"].stage_loops == ["device", "device"]
+        if max_iters == 6:
+            # Iterate by iterate: the hook sees the same poses and running cases in both loops.
+            _assert_same_iterates(results["host"], results["auto"])
+            assert len(calls["host"]) == len(calls["auto"]) >= 4
+            for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["auto"]):
+                assert torch.equal(active_a, active_b)
+                torch.testing.assert_close(pose_b, pose_a, atol=1e-4, rtol=0)
+        else:
+            spread = _rounding_spread(lambda t: register(volume, t, geometry, init, method=_ChannelsWithHook(),
+                                                         schedule=Schedule(max_iters=60), loop="host"), target)
+            _assert_within_rounding(results["host"], results["auto"], spread)
 
 
 @pytest.mark.cuda
@@ -607,19 +690,23 @@ def test_cuda_the_xray_method_runs_every_stage_as_graphs():
     if "xray" not in METHODS:
         pytest.skip("the 'xray' method is not in this tree")
     volume, geometry, target, init, _ = _cuda_cases(6, seed=7)
-    host = register(volume, target, geometry, init, method="xray", loop="host")
-    device = register(volume, target, geometry, init, method="xray")
-    assert device.stage_loops == ["device"] * len(device.stage_names)
-    _assert_close(host, device, atol_pose=1e-2, atol_loss=1e-4)
+    stages = len(register(volume, target, geometry, init, method="xray", schedule=Schedule(max_iters=1)).stage_names)
+    _compare_loops(volume, geometry, target, init, stage_loops=stages, short_atol=1e-3, method="xray")
 
 
 @pytest.mark.cuda
 def test_cuda_graphs_stop_non_finite_cases_without_raising():
     volume, geometry, target, init, _ = _cuda_cases(3, seed=2)
+    schedule = Schedule(lr_trans=1e39, max_iters=30)
     with pytest.warns(RuntimeWarning, match="non-finite"):
-        result = register(volume, target, geometry, init, schedule=Schedule(lr_trans=1e39, max_iters=30))
-    assert result.stage_loops == ["device"]
-    assert result.status == ["non_finite"] * 3 and torch.equal(result.pose, init)
+        result = register(volume, target, geometry, init, schedule=schedule)
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        host = register(volume, target, geometry, init, schedule=schedule, loop="host")
+    assert result.stage_loops == ["device"] and result.status == ["non_finite"] * 3
+    # The pose before the update that overflowed: the start, through the parameterisation's
+    # Euler -> matrix -> Euler round trip (exact on the CPU, within an ulp or so on CUDA).
+    assert torch.equal(result.pose, host.pose) and host.status == result.status
+    torch.testing.assert_close(result.pose, init, atol=1e-4, rtol=0)
 
 
 def _reads_the_host(moving, target):
@@ -646,11 +733,8 @@ def test_cuda_an_uncapturable_similarity_falls_back_to_the_host_loop():
 @pytest.mark.parametrize("method", ["miccai", "tmi"])
 def test_cuda_learned_methods_run_both_stages_as_graphs(method):
     volume, geometry, target, init, _ = _cuda_cases(6, seed=4)
-    schedule = Schedule(max_iters=60)
-    host = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule, loop="host")
-    device = register(volume, target, geometry, init, method, similarity="grad_ncc", schedule=schedule)
-    assert host.stage_loops == ["host", "host"] and device.stage_loops == ["device", "device"]
-    _assert_close(host, device, atol_pose=1e-2, atol_loss=1e-4)
+    _compare_loops(volume, geometry, target, init, stage_loops=2, short_atol=1e-3, method=method,
+                   similarity="grad_ncc", schedule=Schedule(max_iters=60))
 
 
 # ------------------------------------------------------------------------------------------ tracing

@@ -7,11 +7,14 @@ pose adjoint, the parameterisation's chain rule, and :meth:`CaseState.advance` (
 stopping rule). On CUDA it captures that into one ``torch.cuda.CUDAGraph``, so an iteration costs the
 host one replay; on the CPU the same step runs eagerly (what the tests compare with the host loop).
 
-Cases that take no part in an iteration (stopped, or with a non-finite pose) are rendered at a pose
-that puts the volume beside the field of view (:func:`park_pose`): no ray meets its box, so the march
-does no sampling for them, and :meth:`CaseState.advance` ignores their values. The graph reads every
-tensor at a fixed address: the state's buffers, the stage's target and mask (a stage hook may refresh
-them in place between replays) and the renderers' buffers.
+A step renders the cases ``rows`` of the batch (all of them, or those still running when the loop
+last gathered them: :func:`warpdrr.register.optimize.run_device_stage` captures a smaller step when
+at most half its cases still run). Cases of ``rows`` that take no part in an iteration (stopped, or
+with a non-finite pose) are rendered at a pose that puts the volume beside the field of view
+(:func:`park_pose`): no ray meets its box, so the march does no sampling for them, and
+:meth:`CaseState.advance` ignores their values. The graph reads every tensor at a fixed address: the
+state's buffers, the stage's target and mask (a stage hook may refresh them in place between
+replays) and the renderers' buffers.
 
 Capture follows ``GraphedLoss``: a warm-up on the renderer's capture stream, a second one in which
 torch's synchronising operations raise (an uncapturable similarity is refused here, before any
@@ -72,16 +75,20 @@ class DeviceStep:
         stage: a :class:`warpdrr.register.Stage` with ``volume`` and ``geometry`` (backend "warp").
         param: the registration's :class:`~warpdrr.register.optimize.Parameterisation`.
         state: the stage's :class:`CaseState` (its buffers are what the step reads and writes).
+        rows: (b,) int64 indices (on the state's device) of the cases to render, every case still
+            running among them; None for the whole batch. The others take no part.
 
     Raises:
         UncapturableStep: on CUDA, when the step synchronises with the host (state left as it was).
     """
 
-    def __init__(self, stage, param, state: CaseState):
+    def __init__(self, stage, param, state: CaseState, rows: torch.Tensor | None = None):
         if not stage.volumes or stage.backend != "warp":
             raise ValueError(f"stage {stage.name!r} does not render volumes with the warp backend")
-        self.stage, self.param, self.state = stage, param, state
-        batch = state.x.shape[0]
+        self.stage, self.param, self.state, self.rows = stage, param, state, rows
+        batch = state.x.shape[0] if rows is None else int(rows.numel())
+        if batch < 1:
+            raise ValueError("a device step needs at least one case to render")
         # One renderer per volume, used for its buffers and launches only (its own calls and graphs
         # are not): the step queues them itself, inside its one graph.
         self.renderers = [GraphedRenderer(volume, stage.geometry, batch) for volume in stage.volumes]
@@ -92,13 +99,13 @@ class DeviceStep:
             self._capture()
 
     def _step(self) -> None:
-        state, stage = self.state, self.stage
-        xs = state.x.detach().requires_grad_(True)
+        state, stage, rows = self.state, self.stage, self.rows
+        xs = (state.x if rows is None else state.x[rows]).detach().requires_grad_(True)
         with torch.enable_grad():
-            pose = self.param.pose(xs)
+            pose = self.param.pose(xs, rows)
         pose32 = pose.detach().to(torch.float32)
         pose_ok = torch.isfinite(pose32).all(-1)
-        ran = state.active & pose_ok
+        ran = (state.active if rows is None else state.active[rows]) & pose_ok
         shown = torch.where(ran[:, None], pose32, self.park)
         images = []
         for renderer in self.renderers:
@@ -107,7 +114,7 @@ class DeviceStep:
                 images.append(renderer.march_image())
         moving = (torch.stack(images, 1) if self.stacked else images[0]).detach().requires_grad_(True)
         with torch.enable_grad():
-            loss = stage.loss(moving)
+            loss = stage.loss(moving, rows)
             (grad_image,) = torch.autograd.grad(loss.sum(), moving)
         grad_image = grad_image.to(torch.float32)
         grad_pose = None
@@ -118,7 +125,15 @@ class DeviceStep:
             grad_pose = part if grad_pose is None else grad_pose + part
         with torch.enable_grad():
             (grad,) = torch.autograd.grad(pose, xs, grad_pose.to(pose.dtype))
-        state.advance(loss.detach(), grad.detach(), ran, pose_ok)
+        loss, grad = loss.detach(), grad.detach()
+        if rows is not None:
+            # Back to the whole batch: the cases outside rows have stopped, so they did not run.
+            B = state.x.shape[0]
+            loss = torch.zeros(B, dtype=loss.dtype, device=loss.device).index_copy(0, rows, loss)
+            grad = torch.zeros((B, 6), dtype=grad.dtype, device=grad.device).index_copy(0, rows, grad)
+            ran = torch.zeros(B, dtype=torch.bool, device=ran.device).index_copy(0, rows, ran)
+            pose_ok = torch.ones(B, dtype=torch.bool, device=pose_ok.device).index_copy(0, rows, pose_ok)
+        state.advance(loss, grad, ran, pose_ok)
 
     def _capture(self) -> None:
         state = self.state

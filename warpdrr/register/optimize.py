@@ -30,7 +30,11 @@ at that iteration; one whose update made its pose non-finite (in float32, what t
 in) stops likewise at the next iteration, with the pose before that update. Either way the other
 cases go on, and later stages skip the case.
 
-Two loops apply these rules, with the same result (to float rounding on CUDA; exactly on the CPU):
+Two loops apply these rules, with the same result: exactly on the CPU; on CUDA, where the two add
+an image's samples in another order, to float rounding iterate by iterate. Over a whole run the
+optimiser amplifies rounding near the optimum (Adam's normalised steps most), as it would any 1e-7
+change of the target: on the CPU such a change moves final poses by up to ~0.05 mm (SGD) or ~0.4 mm
+(Adam, NCC) and stopping times by a few iterations, and the CUDA tests allow the loops that much.
 
 * the **host loop** renders, at each iteration, the cases still running (a batch that shrinks as
   cases stop) through the stage's renderer and autograd; it traces, and it runs any stage;
@@ -38,8 +42,9 @@ Two loops apply these rules, with the same result (to float rounding on CUDA; ex
   iteration over the whole batch without the host: on CUDA one CUDA graph replay of the ray march, the
   similarity, its backward, the pose adjoint, the parameterisation's chain rule, the optimiser
   update and the stopping rule (:mod:`warpdrr.register.device`). The host only checks every
-  ``check_every`` iterations whether any case is still running. Cases that have stopped are rendered
-  at a pose that shows nothing, so their rays cost next to nothing, and their state is masked.
+  ``check_every`` iterations how many cases still run. Cases that have stopped are rendered at a pose
+  that shows nothing, so their rays cost next to nothing, and their state is masked; once at most
+  half of the rendered cases still run, the loop captures a step over those alone.
 
 ``loop="auto"`` takes the device loop on CUDA for every stage that renders DRRs of volumes with the
 "warp" backend and whose similarity can be captured (it falls back to the host loop, with a
@@ -188,12 +193,17 @@ def run_host_stage(stage: Stage, param: Parameterisation, state: CaseState, trac
 
 def run_device_stage(step, stage: Stage, param: Parameterisation, state: CaseState, bar, check_every: int) -> None:
     """Run ``stage`` as replays of ``step`` (a :class:`warpdrr.register.device.DeviceStep`). The host
-    reads the device (whether a case is still running) only every ``check_every`` iterations; a hook
-    is called between replays at its own interval, with the state's tensors, without a read. (A hook
-    that itself reads the device, as one that calls :func:`warpdrr.render` does, synchronises at each
-    call: a hook_every below check_every then sets the rate.) A hook call after every case has
-    stopped, which the host loop would not make, changes nothing: no case runs."""
+    reads the device (how many cases still run) only every ``check_every`` iterations; when at most
+    half of the cases the step renders still run, it captures a step over those alone, so stopped
+    cases stop costing similarity and backward work. A hook is called between replays at its own
+    interval, with the state's tensors, without a read. (A hook that itself reads the device, as one
+    that calls :func:`warpdrr.render` does, synchronises at each call: a hook_every below check_every
+    then sets the rate.) A hook call after every case has stopped, which the host loop would not
+    make, changes nothing: no case runs."""
+    from .device import DeviceStep
+
     k, check = 0, check_every
+    rendered = state.x.shape[0] if step.rows is None else int(step.rows.numel())
     while k < stage.max_iters:
         _call_hook(stage, param, state, k)
         n = min(check, stage.max_iters) - k
@@ -204,8 +214,12 @@ def run_device_stage(step, stage: Stage, param: Parameterisation, state: CaseSta
         bar.update(n)
         if k == check:
             check += check_every
-            if not bool(state.active.any()):
+            running = int(state.active.sum())
+            if running == 0:
                 break
+            if running <= rendered // 2 and k < stage.max_iters:
+                step = DeviceStep(stage, param, state, rows=state.active.nonzero().flatten())
+                rendered = running
 
 
 def _choose_loop(loop: str, stage: Stage, device: torch.device, tracing: bool) -> str:

@@ -1,10 +1,11 @@
 """Per-case optimiser state of one stage, on the cases' device, and the update after an iteration.
 
 Both loops of :mod:`warpdrr.register.optimize` use :class:`CaseState`: the host loop, which renders
-the cases still running, and the device loop, which renders every case at every iteration inside a
-CUDA graph. Everything here is therefore whole-batch tensor arithmetic on fixed buffers, updated in
-place, with the cases that take no part in an iteration masked out: no host synchronisation, no
-data-dependent shapes, the same result for a case whatever its batch mates do.
+the cases still running, and the device loop, which renders a fixed set of cases (those running, and
+some that have stopped) inside a CUDA graph. Everything here is therefore whole-batch tensor
+arithmetic on fixed buffers, updated in place, with the cases that take no part in an iteration
+masked out: no host synchronisation, no data-dependent shapes, the same result for a case whatever
+its batch mates do.
 
 The rules (the module docstring of :mod:`warpdrr.register.optimize` has them in words) are applied in
 :meth:`CaseState.advance`, once per iteration, to the loss and gradient of the cases that ran.
