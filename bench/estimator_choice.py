@@ -2,8 +2,11 @@
 
 Every configuration registers the same cases: simulated radiographs (``warpdrr.simulate_xray`` at
 ``warpdrr.simulate.REALISM_LEVELS``) of the real CT in ``../shared/data/pelvis-ct/`` (or of a training
-phantom, ``--volume phantom-N``) at poses uniform in the Gao range, from near starts (truth + up to
-10 deg / 15 mm per axis) and / or from the zero pose. A configuration names the moving volume (the
+phantom, ``--volume phantom-N``) at poses uniform in ``--range`` (default Gao's), from near starts
+(truth + up to 10 deg / 15 mm per axis), from the zero pose, and / or from the truth itself (which
+tells a biased objective from a narrow capture range: a case that leaves the truth has its minimum
+elsewhere). Besides the named realism levels, ``--levels`` takes the ablations of ``ABLATIONS``
+("full" less one effect). A configuration names the moving volume (the
 bone-only segmentation, the paper's, or the whole CT), the method and its options; see ``CONFIGS``.
 Success: mTRE < 10 mm over bone points of the bone-only volume (``warpdrr.metrics``).
 
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import sys
 import time
 
@@ -33,8 +37,8 @@ TITLE = "Choosing the default estimator for X-ray-like targets"
 HOW_MEASURED = """\
 Made by `python -m bench.estimator_choice` (its module docstring says what is measured); one section
 per configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the whole CT at the
-named realism level, poses uniform in the Gao range; near starts: truth + uniform +-10 deg / +-15 mm
-per axis; zero: the zero pose. Success: mTRE < 10 mm on bone points. RMSE: mean of per-case RMSE.
+named realism level (or an ablation of "full"), poses uniform in the named range; near starts: truth
++ uniform +-10 deg / +-15 mm per axis; zero: the zero pose; truth: the truth pose. Success: mTRE < 10 mm on bone points. RMSE: mean of per-case RMSE.
 """
 
 
@@ -62,8 +66,26 @@ CONFIGS = {
     "xray-msncc-whole-lr2": _xray("whole", lr=(0.02, 2.0)),
     "xray-msncc-whole-lr05": _xray("whole", lr=(0.005, 0.5)),
     "xray-default-whole": ("whole", dict(method="xray")),
+    "xray-local5-whole": ("whole", dict(method="xray", similarity=functools.partial(
+        warpdrr.similarity.multiscale_ncc, patch_sizes=(5,), weights=(1.0,)))),
+    "xray-local9-5-whole": ("whole", dict(method="xray", similarity=functools.partial(
+        warpdrr.similarity.multiscale_ncc, patch_sizes=(9, 5), weights=(1.0, 1.0)))),
     "xray-default-bone": ("bone", dict(method="xray")),
 }
+
+
+_FULL = warpdrr.simulate.REALISM_LEVELS["full"]
+# "full" less one effect: which of them defeats an estimator.
+ABLATIONS = {
+    "full-no-scatter": {k: v for k, v in _FULL.items() if k not in ("spr", "scatter_mm")},
+    "full-no-tone": {k: v for k, v in _FULL.items() if k != "tone"},
+    "full-mono": {**{k: v for k, v in _FULL.items() if k not in ("kvp", "al_mm")}, "energy_kev": 70.0},
+}
+
+
+def level_options(name: str) -> dict:
+    """``simulate_xray`` options of a realism level or of an ablation."""
+    return dict(warpdrr.simulate.REALISM_LEVELS[name] if name in warpdrr.simulate.REALISM_LEVELS else ABLATIONS[name])
 
 
 def parse_args(argv=None):
@@ -75,16 +97,18 @@ def parse_args(argv=None):
     p.add_argument("--step", type=float, default=2.5, help="ray-march step, mm")
     p.add_argument("--volume", default="real-ct", help="real-ct or phantom-N (a training phantom)")
     p.add_argument("--levels", nargs="+", default=list(warpdrr.simulate.REALISM_LEVELS))
-    p.add_argument("--starts", nargs="+", default=["near", "zero"], choices=["near", "zero"])
+    p.add_argument("--range", default="gao", choices=sorted(warpdrr.geometry.POSE_RANGES), help="pose range")
+    p.add_argument("--starts", nargs="+", default=["near", "zero"], choices=["near", "zero", "truth"])
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(report.ROOT / "bench" / "results" / "estimator_choice.md"))
     p.add_argument("--csv", default=None, help="also write the summary rows to this CSV")
     a = p.parse_args(argv)
-    unknown = sorted(set(a.levels) - set(warpdrr.simulate.REALISM_LEVELS))
+    known = [*warpdrr.simulate.REALISM_LEVELS, *ABLATIONS]
+    unknown = sorted(set(a.levels) - set(known))
     if unknown:
-        p.error(f"--levels: unknown realism levels {unknown}: choose from {list(warpdrr.simulate.REALISM_LEVELS)}")
+        p.error(f"--levels: unknown realism levels {unknown}: choose from {known}")
     return a
 
 
@@ -110,11 +134,11 @@ def main(argv=None) -> int:
     points = points_of(bone)
     geometry = warpdrr.Geometry.paper(step=a.step).with_detector(a.detector)
     gen = torch.Generator().manual_seed(a.seed)
-    truth = warpdrr.sample_poses(a.cases, "gao", generator=gen)
-    starts = {"near": near_starts(truth, gen), "zero": torch.zeros_like(truth)}
+    truth = warpdrr.sample_poses(a.cases, a.range, generator=gen)
+    starts = {"near": near_starts(truth, gen), "zero": torch.zeros_like(truth), "truth": truth.clone()}
     rows = []
     for level in a.levels:
-        target = targets(whole.to(device), truth.to(device), geometry, level, a.seed)
+        target = targets(whole.to(device), truth.to(device), geometry, level_options(level), a.seed)
         for start in a.starts:
             base = initializer_errors(starts[start], truth, points)
             rows.append([level, start, "start only", summary(base)])
@@ -134,10 +158,10 @@ def main(argv=None) -> int:
               f"{s['rot_rmse']:.2f}", f"{s['trans_rmse']:.1f}", f"{s['iters_median']:.0f}",
               f"{s['seconds_per_case']:.2f}"] for lv, st, lab, s in rows]
     lines = report.run_header(device, report.command("bench.estimator_choice", argv), seconds=elapsed)
-    lines += ["", f"Volume {a.volume}, {a.shape}^3 voxels; detector {a.detector} x {a.detector} (paper field of "
-              f"view), step {a.step} mm; {a.cases} cases per level and start, seed {a.seed}.", "",
+    lines += ["", f"Volume {a.volume}, {a.range} range, {a.shape}^3 voxels; detector {a.detector} x {a.detector} "
+              f"(paper field of view), step {a.step} mm; {a.cases} cases per level and start, seed {a.seed}.", "",
               *report.table(columns, cells)]
-    heading = f"{device.type.upper()}, {a.volume}, {a.detector} x {a.detector}, {'/'.join(a.levels)}"
+    heading = f"{device.type.upper()}, {a.volume}, {a.range}, {a.detector} x {a.detector}, {'/'.join(a.levels)}"
     report.write_section(out, TITLE, HOW_MEASURED, heading,
                          report.configuration("estimator_choice", a, ignore=("out", "csv", "batch", "device")), lines)
     if a.csv:

@@ -34,10 +34,11 @@ def load_real_ct(shape: int, ct=DEFAULT_CT, labels=DEFAULT_LABELS) -> tuple[warp
     return bone, whole_ct_on_grid(ct, bone, world)
 
 
-def targets(whole: warpdrr.Volume, truth: torch.Tensor, geometry: warpdrr.Geometry, level: str, seed: int,
+def targets(whole: warpdrr.Volume, truth: torch.Tensor, geometry: warpdrr.Geometry, level, seed: int,
             batch: int = 256) -> torch.Tensor:
-    """(B, H, W) simulated radiographs of ``whole`` at ``truth`` at realism ``level`` (seeded per batch)."""
-    options = warpdrr.simulate.REALISM_LEVELS[level]
+    """(B, H, W) simulated radiographs of ``whole`` at ``truth`` at realism ``level`` (a name in
+    ``warpdrr.simulate.REALISM_LEVELS`` or a dict of ``simulate_xray`` options), seeded per batch."""
+    options = warpdrr.simulate.REALISM_LEVELS[level] if isinstance(level, str) else level
     out = [warpdrr.simulate_xray(whole, truth[i:i + batch], geometry, seed=seed + i, **options)
            for i in range(0, truth.shape[0], batch)]
     return torch.cat(out)

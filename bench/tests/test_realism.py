@@ -29,3 +29,15 @@ def test_a_bad_patient_checkpoint_is_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         realism.parse_args(["--patient-checkpoint", f"sideways={tmp_path / 'x.safetensors'}"])
     assert "unknown pose range 'sideways'" in capsys.readouterr().err
+
+
+def test_estimator_choice_takes_ablations_ranges_and_truth_starts():
+    from bench import estimator_choice
+
+    a = estimator_choice.parse_args(["--range", "extended", "--levels", "full", "full-no-scatter", "--starts", "truth"])
+    assert a.range == "extended" and a.starts == ["truth"]
+    ablated = estimator_choice.level_options("full-no-scatter")
+    full = estimator_choice.level_options("full")
+    assert "spr" not in ablated and full["spr"] > 0 and {k: v for k, v in full.items() if k not in ("spr", "scatter_mm")} == ablated
+    with pytest.raises(SystemExit):
+        estimator_choice.parse_args(["--levels", "full-no-everything"])
