@@ -6,8 +6,8 @@ phantom, ``--volume phantom-N``) at poses uniform in ``--range`` (default Gao's)
 (truth + up to 10 deg / 15 mm per axis), from the zero pose, and / or from the truth itself (which
 tells a biased objective from a narrow capture range: a case that leaves the truth has its minimum
 elsewhere). Besides the named realism levels, ``--levels`` takes the ablations of ``ABLATIONS``
-("full" less one effect). A configuration names the moving volume (the
-bone-only segmentation, the paper's, or the whole CT), the method and its options; see ``CONFIGS``.
+("full" less one effect). A configuration names the moving volume (the bone-only segmentation, the
+paper's, or the whole CT), the method and its options; see ``CONFIGS``.
 Success: mTRE < 10 mm over bone points of the bone-only volume (``warpdrr.metrics``).
 
     python -m bench.estimator_choice --device cpu --cases 20 --detector 32 --shape 64 --step 2.5 \\
@@ -38,7 +38,8 @@ HOW_MEASURED = """\
 Made by `python -m bench.estimator_choice` (its module docstring says what is measured); one section
 per configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the whole CT at the
 named realism level (or an ablation of "full"), poses uniform in the named range; near starts: truth
-+ uniform +-10 deg / +-15 mm per axis; zero: the zero pose; truth: the truth pose. Success: mTRE < 10 mm on bone points. RMSE: mean of per-case RMSE.
++ uniform +-10 deg / +-15 mm per axis; zero: the zero pose; truth: the truth pose. Success: mTRE < 10
+mm on bone points. RMSE: mean of per-case RMSE.
 """
 
 

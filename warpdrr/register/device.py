@@ -86,12 +86,12 @@ class DeviceStep:
         if not stage.volumes or stage.backend != "warp":
             raise ValueError(f"stage {stage.name!r} does not render volumes with the warp backend")
         self.stage, self.param, self.state, self.rows = stage, param, state, rows
-        batch = state.x.shape[0] if rows is None else int(rows.numel())
-        if batch < 1:
+        self.batch = state.x.shape[0] if rows is None else int(rows.numel())  # the cases it renders
+        if self.batch < 1:
             raise ValueError("a device step needs at least one case to render")
         # One renderer per volume, used for its buffers and launches only (its own calls and graphs
         # are not): the step queues them itself, inside its one graph.
-        self.renderers = [GraphedRenderer(volume, stage.geometry, batch) for volume in stage.volumes]
+        self.renderers = [GraphedRenderer(volume, stage.geometry, self.batch) for volume in stage.volumes]
         self.stacked = isinstance(stage.volume, tuple)
         self.park = torch.tensor(park_pose(stage.volumes, stage.geometry), dtype=torch.float32, device=state.x.device)
         self.graph = None
@@ -125,15 +125,11 @@ class DeviceStep:
             grad_pose = part if grad_pose is None else grad_pose + part
         with torch.enable_grad():
             (grad,) = torch.autograd.grad(pose, xs, grad_pose.to(pose.dtype))
-        loss, grad = loss.detach(), grad.detach()
-        if rows is not None:
-            # Back to the whole batch: the cases outside rows have stopped, so they did not run.
-            B = state.x.shape[0]
-            loss = torch.zeros(B, dtype=loss.dtype, device=loss.device).index_copy(0, rows, loss)
-            grad = torch.zeros((B, 6), dtype=grad.dtype, device=grad.device).index_copy(0, rows, grad)
-            ran = torch.zeros(B, dtype=torch.bool, device=ran.device).index_copy(0, rows, ran)
-            pose_ok = torch.ones(B, dtype=torch.bool, device=pose_ok.device).index_copy(0, rows, pose_ok)
-        state.advance(loss, grad, ran, pose_ok)
+        state.advance(loss.detach(), grad.detach(), ran, pose_ok, rows)
+
+    def over(self, rows: torch.Tensor) -> "DeviceStep":
+        """A step of the same stage over the cases ``rows`` alone (captured anew on CUDA)."""
+        return DeviceStep(self.stage, self.param, self.state, rows)
 
     def _capture(self) -> None:
         state = self.state

@@ -158,7 +158,6 @@ def _call_hook(stage: Stage, param: Parameterisation, state: CaseState, k: int) 
 
 def run_host_stage(stage: Stage, param: Parameterisation, state: CaseState, tracer, offset: list, bar, progress: bool):
     """Run ``stage`` by rendering, at each iteration, the cases still running (see the module docstring)."""
-    B, device = state.x.shape[0], state.x.device
     for k in range(stage.max_iters):
         _call_hook(stage, param, state, k)
         rows = state.active.nonzero().flatten()
@@ -169,23 +168,19 @@ def run_host_stage(stage: Stage, param: Parameterisation, state: CaseState, trac
         pose_ok = torch.isfinite(pose.detach().to(torch.float32)).all(-1)
         fine = bool(pose_ok.all())
         shown = rows if fine else rows[pose_ok]
-        loss = torch.full((B,), float("nan"), dtype=pose.dtype, device=device)
-        grad = torch.zeros((B, 6), dtype=xs.dtype, device=device)
+        loss = torch.full((rows.numel(),), float("nan"), dtype=pose.dtype, device=xs.device)
+        grad = torch.zeros_like(xs)
         if shown.numel():
             moving = stage.moving(pose if fine else pose[pose_ok])
             value = stage.loss(moving, shown)
             (grad_rows,) = torch.autograd.grad(value.sum(), xs)
-            loss[shown] = value.detach().to(loss.dtype)
-            grad[rows] = grad_rows.detach()
+            loss[pose_ok] = value.detach().to(loss.dtype)
+            grad = grad_rows.detach()
             if tracer is not None:
                 cases = shown.tolist()
                 tracer.log_iteration(cases, [offset[b] + k for b in cases], (pose if fine else pose[pose_ok]).detach(),
                                      value.detach().double().cpu(), moving.detach())
-        ran = torch.zeros(B, dtype=torch.bool, device=device)
-        ran[shown] = True
-        pose_ok_all = torch.ones(B, dtype=torch.bool, device=device)
-        pose_ok_all[rows] = pose_ok
-        state.advance(loss, grad, ran, pose_ok_all)
+        state.advance(loss, grad, pose_ok, pose_ok, rows)  # every row is active: those with a finite pose ran
         bar.update(1)
         if progress:
             bar.set_postfix(stage=stage.name, active=int(state.active.sum()), refresh=False)
@@ -200,10 +195,7 @@ def run_device_stage(step, stage: Stage, param: Parameterisation, state: CaseSta
     that calls :func:`warpdrr.render` does, synchronises at each call: a hook_every below check_every
     then sets the rate.) A hook call after every case has stopped, which the host loop would not
     make, changes nothing: no case runs."""
-    from .device import DeviceStep
-
     k, check = 0, check_every
-    rendered = state.x.shape[0] if step.rows is None else int(step.rows.numel())
     while k < stage.max_iters:
         _call_hook(stage, param, state, k)
         n = min(check, stage.max_iters) - k
@@ -217,9 +209,8 @@ def run_device_stage(step, stage: Stage, param: Parameterisation, state: CaseSta
             running = int(state.active.sum())
             if running == 0:
                 break
-            if running <= rendered // 2 and k < stage.max_iters:
-                step = DeviceStep(stage, param, state, rows=state.active.nonzero().flatten())
-                rendered = running
+            if running <= step.batch // 2 and k < stage.max_iters:
+                step = step.over(state.active.nonzero().flatten())
 
 
 def _choose_loop(loop: str, stage: Stage, device: torch.device, tracing: bool) -> str:

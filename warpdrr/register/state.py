@@ -72,16 +72,25 @@ class CaseState:
         for name in self._BUFFERS:
             getattr(self, name).copy_(saved[name])
 
-    def advance(self, loss: torch.Tensor, grad: torch.Tensor, ran: torch.Tensor, pose_ok: torch.Tensor) -> None:
+    def advance(self, loss: torch.Tensor, grad: torch.Tensor, ran: torch.Tensor, pose_ok: torch.Tensor,
+                rows: torch.Tensor | None = None) -> None:
         """Apply iteration ``k``'s outcome and move to ``k + 1``.
 
         Args:
-            loss: (B,) the loss of each case that ran (any value elsewhere).
-            grad: (B, 6) d loss / d x of each case that ran (any value elsewhere).
-            ran: (B,) bool, the active cases whose pose was finite and that were rendered.
-            pose_ok: (B,) bool, False for an active case whose pose was not finite (in float32):
+            loss: (b,) the loss of each case that ran (any value elsewhere).
+            grad: (b, 6) d loss / d x of each case that ran (any value elsewhere).
+            ran: (b,) bool, the active cases whose pose was finite and that were rendered.
+            pose_ok: (b,) bool, False for an active case whose pose was not finite (in float32):
                 it stops ("non_finite") with the parameters before its last update.
+            rows: (b,) int64 indices of the cases these values are of, every active case among
+                them (the others did not run); None when they are of all B cases.
         """
+        if rows is not None:
+            B = self.x.shape[0]
+            loss = loss.new_zeros(B).index_copy(0, rows, loss)
+            grad = grad.new_zeros((B, 6)).index_copy(0, rows, grad)
+            ran = ran.new_zeros(B).index_copy(0, rows, ran)
+            pose_ok = torch.ones_like(ran).index_copy(0, rows, pose_ok)
         k = self.k
         B = loss.shape[0]
         bad_pose = self.active & ~pose_ok
