@@ -59,8 +59,10 @@ def test_grad_ncc_is_the_authors_formula():
 @pytest.mark.parametrize("name", sorted(S.SIMILARITIES))
 def test_identical_images_give_zero_and_shift_increases_loss(name):
     fn = S.SIMILARITIES[name]
-    img = _blobs(2)
-    assert torch.all(fn(img, img).abs() < 1e-6)
+    # A faint ramp under the blobs leaves no window flat (local NCC counts a flat window as uncorrelated),
+    # and eps=0 keeps nearly flat windows from counting less than fully.
+    img = _blobs(2) + 1e-3 * torch.arange(32, dtype=torch.float64)[None, :]
+    assert torch.all(fn(img, img, eps=0.0).abs() < 1e-6)
     shifted = [fn(torch.roll(img, s, dims=-1), img) for s in (1, 3, 6)]
     assert torch.all(shifted[0] > 1e-4)
     assert torch.all(shifted[0] < shifted[1]) and torch.all(shifted[1] < shifted[2])
@@ -75,7 +77,7 @@ def test_invariant_to_positive_scaling(name):
     torch.testing.assert_close(fn(a, 0.01 * b, **kwargs), fn(a, b, **kwargs), rtol=1e-9, atol=1e-10)
 
 
-@pytest.mark.parametrize("name", ["ncc", "multiscale_ncc"])
+@pytest.mark.parametrize("name", ["ncc", "local_ncc", "multiscale_ncc"])
 def test_ncc_invariant_to_offset(name):
     fn = S.SIMILARITIES[name]
     a, b = _blobs(2, seed=3), _blobs(2, seed=4)
@@ -97,6 +99,27 @@ def test_gradient_losses_offset_invariant_only_with_replicate_padding(fn):
 def test_inverted_contrast_gives_two(name):
     img = _blobs(1)
     torch.testing.assert_close(S.SIMILARITIES[name](-img, img), torch.tensor([2.0], dtype=img.dtype), rtol=0, atol=1e-6)
+
+
+def test_local_ncc_is_multiscale_ncc_of_one_window_size():
+    a, b = _blobs(3, seed=10), _blobs(3, seed=11)
+    mask = _box_mask(3, 32, 3, 29, 1, 25)
+    for patch in (3, 9):
+        torch.testing.assert_close(S.local_ncc(a, b, patch=patch, mask=mask),
+                                   S.multiscale_ncc(a, b, patch_sizes=(patch,), weights=(1.0,), mask=mask),
+                                   rtol=0, atol=0)
+
+
+def test_local_ncc_forgives_an_intensity_map_that_varies_across_the_image():
+    # A gain and an offset that change smoothly across the image (as scatter and a tone curve's local
+    # slope do) leave every small window a near-linear map of the original, not the whole image.
+    noise = torch.randn(2, 1, 36, 36, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
+    texture = torch.nn.functional.avg_pool2d(noise, 5, stride=1)[:, 0]
+    texture = texture / texture.std()
+    x = torch.linspace(0, 1, 32, dtype=torch.float64)
+    changed = texture * (0.3 + 1.7 * x)[None, :] + 3.0 * x[:, None]
+    local, whole = S.local_ncc(changed, texture, patch=5), S.ncc(changed, texture)
+    assert torch.all(whole > 0.15) and torch.all(local < 0.2 * whole)
 
 
 def test_authors_denominator_differs_from_textbook():
@@ -137,6 +160,10 @@ def test_bad_inputs_are_named():
         S.ncc(img.long(), img.long())
     with pytest.raises(ValueError, match="patch size"):
         S.multiscale_ncc(img, img, patch_sizes=(None, 64))
+    with pytest.raises(ValueError, match="local_ncc: patch size"):
+        S.local_ncc(img, img, patch=1)
+    with pytest.raises(ValueError, match="local_ncc: patch size"):
+        S.local_ncc(img, img, patch=True)
     with pytest.raises(ValueError, match="one weight per patch size"):
         S.multiscale_ncc(img, img, patch_sizes=(None, 5), weights=(1.0,))
     with pytest.raises(ValueError, match="unknown padding"):
@@ -193,7 +220,7 @@ def test_masked_gradient_losses_read_gradients_inside_the_mask_only(fn):
     torch.testing.assert_close(fn(a, b, mask=mask), expected, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["ncc", "multiscale_ncc"])
+@pytest.mark.parametrize("name", ["ncc", "local_ncc", "multiscale_ncc"])
 def test_full_mask_is_the_unmasked_loss(name):
     fn = S.SIMILARITIES[name]
     a, b = _blobs(3, seed=16), _blobs(3, seed=17)

@@ -10,7 +10,7 @@ import warpdrr
 from warpdrr.io import TOTALSEGMENTATOR_PELVIS, whole_ct_on_grid
 from warpdrr.metrics import bone_points, pose_errors
 from warpdrr.register import DEFAULT_METHOD, RegistrationOptions, Schedule, get_method
-from warpdrr.register.xray_method import DEFAULT_LEVELS, Level, XrayMethod, downsample
+from warpdrr.register.xray_method import DEFAULT_LEVELS, REFINE_LEVELS, Level, XrayMethod, downsample
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pelvis-ct"
 CT, SEG = DATA / "example_ct.nii.gz", DATA / "example_seg_fast_force_split.nii.gz"
@@ -57,6 +57,25 @@ def test_default_recovers_radiograph_cases_the_paper_settings_miss(real_ct, geom
     default_ok = int((pose_errors(default.pose, truth, points)["mtre"] < 10).sum())
     assert default_ok >= 5 and default_ok >= paper_ok + 3, (default_ok, paper_ok)
     assert default.stage_names == ["multiscale_ncc@16x16", "multiscale_ncc@32x32"]
+
+
+def test_refine_levels_recover_near_starts_the_paper_settings_miss(real_ct, geometry):
+    """The same "full" radiographs from near starts (the truth + up to 10 deg / 15 mm per axis, where an
+    initializer leaves a case), with levels=REFINE_LEVELS. On this CPU it recovered 8 of these 8 cases,
+    the paper's settings 6."""
+    bone, whole = real_ct
+    generator = torch.Generator().manual_seed(3)
+    truth = warpdrr.sample_poses(8, "gao", generator=generator)
+    offset = (2 * torch.rand(8, 6, generator=generator, dtype=truth.dtype) - 1) * torch.tensor([10.0] * 3 + [15.0] * 3)
+    start = truth + offset
+    target = warpdrr.simulate_xray(whole, truth, geometry, seed=0, **warpdrr.simulate.REALISM_LEVELS["full"])
+    points = bone_points(bone, generator=torch.Generator().manual_seed(0))
+    paper = warpdrr.register(bone, target, geometry, start, method="intensity", similarity="grad_ncc")
+    refined = warpdrr.register(whole, target, geometry, start, levels=REFINE_LEVELS)
+    paper_ok = int((pose_errors(paper.pose, truth, points)["mtre"] < 10).sum())
+    refined_ok = int((pose_errors(refined.pose, truth, points)["mtre"] < 10).sum())
+    assert refined_ok >= 7 and refined_ok > paper_ok, (refined_ok, paper_ok)
+    assert refined.stage_names == ["local_ncc@16x16", "local_ncc@32x32"]
 
 
 def test_paper_estimator_is_unchanged_by_the_default(real_ct, geometry):

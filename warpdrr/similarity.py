@@ -16,6 +16,9 @@ so a case gives the same value alone or inside a batch.
 * :func:`grad_ncc_standard` -- textbook gradient correlation (Penney et al. 1998): the same Sobel
   gradients, Pearson correlation of each gradient image, averaged.
 * :func:`ncc` -- ``1 - `` Pearson correlation of the two images over all pixels.
+* :func:`local_ncc` -- ``1 - `` the mean windowed (patch) correlation: invariant to a different
+  linear intensity map in every window, so a smoothly varying gain or offset (scatter, a tone curve's
+  local slope) moves it much less than global NCC. The default estimator's similarity.
 * :func:`multiscale_ncc` -- weighted mean of global NCC and local (patch) NCC losses, the way DiffDRR's
   ``MultiscaleNormalizedCrossCorrelation2d`` combines them.
 
@@ -29,8 +32,8 @@ with a mask the zero padding's edge along the image border is never read. ``mask
 unmasked function exactly. A case whose mask leaves nothing has correlation 0 (loss 1).
 
 All of them are invariant to a positive scaling of either image (``a I``, ``a > 0``), so DRR line
-integrals and normalised X-rays can be compared directly. :func:`ncc` and :func:`multiscale_ncc` are
-also invariant to an offset (``a I + b``). The gradient losses are offset-invariant only with
+integrals and normalised X-rays can be compared directly. :func:`ncc`, :func:`local_ncc` and
+:func:`multiscale_ncc` are also invariant to an offset (``a I + b``). The gradient losses are offset-invariant only with
 ``padding="replicate"``: with the authors' zero padding (the default, ``padding="zeros"``) a constant
 offset turns the image border into an edge. DRRs have a zero background, where the two agree.
 """
@@ -42,7 +45,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["grad_ncc", "grad_ncc_standard", "ncc", "multiscale_ncc", "sobel", "SIMILARITIES", "get_similarity"]
+__all__ = ["grad_ncc", "grad_ncc_standard", "ncc", "local_ncc", "multiscale_ncc", "sobel", "SIMILARITIES", "get_similarity"]
 
 
 def _pair(moving: torch.Tensor, target: torch.Tensor, name: str, mask=None):
@@ -231,6 +234,31 @@ def _local_ncc(
     return (fraction * corr).sum(dim=(1, 2, 3)) / fraction.sum(dim=(1, 2, 3)).clamp_min(eps)
 
 
+def _check_patch(name: str, patch, height: int, width: int) -> None:
+    if not isinstance(patch, int) or isinstance(patch, bool) or patch < 2 or patch > min(height, width):
+        raise ValueError(
+            f"{name}: patch size must be an integer in [2, {min(height, width)}] for "
+            f"{height} x {width} images, got {patch!r}"
+        )
+
+
+def local_ncc(moving: torch.Tensor, target: torch.Tensor, patch: int = 5, eps: float = 1e-10, mask=None) -> torch.Tensor:
+    """``1 - `` the mean over all ``patch x patch`` windows (stride 1, fully inside the image) of
+    their Pearson correlation, per case: (B,) in [0, 2].
+
+    Args:
+        patch: window side in pixels (an integer from 2 to the image's shorter side; default 5, the
+            default estimator's, chosen by measurement in ``docs/estimator.md``).
+        mask: optional (B, H, W) pixels to use (see the module docstring); a window's statistics run
+            over its masked pixels and it counts by the fraction of them.
+
+    Flat windows (zero variance in either image, e.g. air around the anatomy) contribute correlation 0.
+    """
+    moving, target, weight = _pair(moving, target, "local_ncc", mask)
+    _check_patch("local_ncc", patch, *moving.shape[-2:])
+    return 1 - _local_ncc(moving, target, patch, eps, weight)
+
+
 def multiscale_ncc(
     moving: torch.Tensor,
     target: torch.Tensor,
@@ -268,11 +296,7 @@ def multiscale_ncc(
         if patch is None:
             corr = _pearson(moving, target, eps, weight)
         else:
-            if not isinstance(patch, int) or patch < 2 or patch > min(height, width):
-                raise ValueError(
-                    f"multiscale_ncc: patch size must be an integer in [2, {min(height, width)}] for "
-                    f"{height} x {width} images, got {patch!r}"
-                )
+            _check_patch("multiscale_ncc", patch, height, width)
             corr = _local_ncc(moving, target, patch, eps, weight)
         total = total + scale_weight * (1 - corr)
     return total
@@ -282,6 +306,7 @@ SIMILARITIES: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = 
     "grad_ncc": grad_ncc,
     "grad_ncc_standard": grad_ncc_standard,
     "ncc": ncc,
+    "local_ncc": local_ncc,
     "multiscale_ncc": multiscale_ncc,
 }
 

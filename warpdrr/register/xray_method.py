@@ -23,6 +23,7 @@ Options (``warpdrr.register(..., method="xray", **options)``):
   :class:`Level`'s other defaults); default :data:`DEFAULT_LEVELS` less the coarse levels that
   would leave fewer than :data:`MIN_DEFAULT_SIDE` pixels a side or do not divide the detector. A
   given factor must divide the detector's height and width and leave at least 3 x 3 pixels.
+  :data:`REFINE_LEVELS` is the measured choice for starts near the truth.
 * ``cut_mask``: mask the rays beyond the moving volume's cut faces (default True).
 * ``faces``: which faces :func:`~warpdrr.register.masks.cut_faces` considers (default superior and
   inferior).
@@ -44,7 +45,8 @@ from ..similarity import get_similarity
 from .masks import FACES, cut_faces
 from .methods import Method, Schedule, Stage, accepts_mask, check_settings, register_method
 
-__all__ = ["XrayMethod", "Level", "DEFAULT_LEVELS", "DEFAULT_HOOK_EVERY", "MIN_DEFAULT_SIDE", "downsample"]
+__all__ = ["XrayMethod", "Level", "DEFAULT_LEVELS", "REFINE_LEVELS", "DEFAULT_HOOK_EVERY", "MIN_DEFAULT_SIDE",
+           "downsample"]
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,13 @@ class Level:
 # The measured default (docs/estimator.md): multiscale NCC on a detector 4 times, then 2 times coarser,
 # then the target's own, Adam.
 DEFAULT_LEVELS = (Level(factor=4, max_iters=60), Level(factor=2, max_iters=60), Level(factor=1, max_iters=100))
+
+# For starts already near the truth (an initializer's, within about 10 deg / 15 mm): 5 x 5 local NCC on a
+# detector 2 times coarser, then on the target's own. Global NCC and the coarser levels widen the capture
+# range but, where scatter and the tone curve change the contrast across the image (oblique views), pull
+# cases away from the truth; docs/estimator.md has the measurements, from far starts it captures less.
+REFINE_LEVELS = (Level(factor=2, similarity="local_ncc", max_iters=60),
+                 Level(factor=1, similarity="local_ncc", max_iters=100))
 
 # The default pyramid keeps a coarse level only where its detector has at least this many pixels a side
 # (multiscale_ncc's 9-pixel windows need room).
