@@ -42,7 +42,7 @@ class Toy:
         return loss.detach()
 
     def validate(self):
-        w = float(self.model.weight)
+        w = float(self.model.weight.detach())
         return {"loss": (w - 3) ** 2, "summary": f"w={w:.3f}"}
 
     def begin_final_phase(self):
