@@ -16,7 +16,8 @@ Starts:
 Estimators: ``paper`` (``method="intensity", similarity="grad_ncc"`` on the bone-only volume, the
 paper's Intensity), ``default`` (``warpdrr.register``'s ``DEFAULT_METHOD`` with its defaults on
 the whole CT, see docs/estimator.md) and, at the "clean" level only (bone-only targets),
-``default-bone``: the default on the bone-only volume. Each start also gets an initializer-only row. Reported per
+``default-bone``: the default on the bone-only volume; ``refine`` (only when named) the default with
+``levels=REFINE_LEVELS`` on the whole CT. Each start also gets an initializer-only row. Reported per
 range, level, start and estimator: success (mTRE < 10 mm on bone points, ``warpdrr.metrics``),
 rotation and translation RMSE (mean of per-case RMSE), median mTRE, median iterations, registration
 seconds per case (batches of ``--batch`` cases together, so a case's share of the batch's wall time).
@@ -45,6 +46,7 @@ import warpdrr
 from bench import report
 from bench.xray_cases import DEFAULT_CT, DEFAULT_LABELS, initializer_errors, load_real_ct, near_starts, points_of, run_estimator, summary, targets
 from warpdrr.outputs import atomic_write, atomic_write_text, check_output
+from warpdrr.register.xray_method import REFINE_LEVELS
 
 TITLE = "Registration against simulated radiographs of the real CT"
 HOW_MEASURED = """\
@@ -64,7 +66,10 @@ ESTIMATORS = {
     "paper": ("bone", dict(method="intensity", similarity="grad_ncc"), None),
     "default": ("whole", dict(), None),
     "default-bone": ("bone", dict(), ("clean",)),
+    # Not run unless named: the levels offered for starts near the truth.
+    "refine": ("whole", dict(levels=REFINE_LEVELS), None),
 }
+DEFAULT_ESTIMATORS = ["paper", "default", "default-bone"]
 _RANGE_SEED = {"gao": 2124, "extended": 2125}
 
 
@@ -87,7 +92,8 @@ def parse_args(argv=None):
     p.add_argument("--levels", nargs="+", default=list(warpdrr.simulate.REALISM_LEVELS),
                    choices=list(warpdrr.simulate.REALISM_LEVELS))
     p.add_argument("--starts", nargs="+", default=list(STARTS), choices=list(STARTS))
-    p.add_argument("--estimators", nargs="+", default=list(ESTIMATORS), choices=list(ESTIMATORS))
+    p.add_argument("--estimators", nargs="+", default=DEFAULT_ESTIMATORS, choices=list(ESTIMATORS),
+                   help=f"default {' '.join(DEFAULT_ESTIMATORS)}; refine: levels=REFINE_LEVELS")
     p.add_argument("--patient-checkpoint", type=_patient, action="append", default=[], metavar="RANGE=PATH",
                    help="a patient-specific initializer (init_net.fit) for RANGE; repeat for each range")
     p.add_argument("--detector", type=int, default=128, help="detector pixels per side (paper field of view)")
