@@ -5,8 +5,8 @@ Every configuration registers the same cases: simulated radiographs (``warpdrr.s
 phantom, ``--volume phantom-N``) at poses uniform in ``--range`` (default Gao's), from near starts
 (truth + up to 10 deg / 15 mm per axis), from the zero pose, and / or from the truth itself (which
 tells a biased objective from a narrow capture range: a case that leaves the truth met, at some
-pyramid level, an objective whose minimum is elsewhere). Besides the named realism levels, ``--levels`` takes the ablations of ``ABLATIONS``
-("full" less one effect). A configuration names the moving volume (the bone-only segmentation, the
+pyramid level, an objective whose minimum is elsewhere). Besides the named realism levels,
+``--levels`` takes the ablations of ``ABLATIONS`` ("full" less one effect). A configuration names the moving volume (the bone-only segmentation, the
 paper's, or the whole CT), the method and its options; see ``CONFIGS``.
 Success: mTRE < 10 mm over bone points of the bone-only volume (``warpdrr.metrics``).
 
@@ -67,8 +67,7 @@ CONFIGS = {
     "xray-msncc-whole-lr2": _xray("whole", lr=(0.02, 2.0)),
     "xray-msncc-whole-lr05": _xray("whole", lr=(0.005, 0.5)),
     "xray-default-whole": ("whole", dict(method="xray")),
-    "xray-local5-whole": ("whole", dict(method="xray", similarity=functools.partial(
-        warpdrr.similarity.multiscale_ncc, patch_sizes=(5,), weights=(1.0,)))),
+    "xray-local5-whole": ("whole", dict(method="xray", similarity="local_ncc")),
     "xray-local9-5-whole": ("whole", dict(method="xray", similarity=functools.partial(
         warpdrr.similarity.multiscale_ncc, patch_sizes=(9, 5), weights=(1.0, 1.0)))),
     "xray-default-bone": ("bone", dict(method="xray")),

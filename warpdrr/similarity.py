@@ -18,7 +18,8 @@ so a case gives the same value alone or inside a batch.
 * :func:`ncc` -- ``1 - `` Pearson correlation of the two images over all pixels.
 * :func:`local_ncc` -- ``1 - `` the mean windowed (patch) correlation: invariant to a different
   linear intensity map in every window, so a smoothly varying gain or offset (scatter, a tone curve's
-  local slope) moves it much less than global NCC. The default estimator's similarity.
+  local slope) moves it much less than global NCC. The similarity of
+  :data:`warpdrr.register.xray_method.REFINE_LEVELS`.
 * :func:`multiscale_ncc` -- weighted mean of global NCC and local (patch) NCC losses, the way DiffDRR's
   ``MultiscaleNormalizedCrossCorrelation2d`` combines them.
 
@@ -33,9 +34,9 @@ unmasked function exactly. A case whose mask leaves nothing has correlation 0 (l
 
 All of them are invariant to a positive scaling of either image (``a I``, ``a > 0``), so DRR line
 integrals and normalised X-rays can be compared directly. :func:`ncc`, :func:`local_ncc` and
-:func:`multiscale_ncc` are also invariant to an offset (``a I + b``). The gradient losses are offset-invariant only with
-``padding="replicate"``: with the authors' zero padding (the default, ``padding="zeros"``) a constant
-offset turns the image border into an edge. DRRs have a zero background, where the two agree.
+:func:`multiscale_ncc` are also invariant to an offset (``a I + b``). The gradient losses are
+offset-invariant only with ``padding="replicate"``: with the authors' zero padding (the default,
+``padding="zeros"``) a constant offset turns the image border into an edge. DRRs have a zero background, where the two agree.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ from typing import Callable
 
 import torch
 
-__all__ = ["grad_ncc", "grad_ncc_standard", "ncc", "local_ncc", "multiscale_ncc", "sobel", "SIMILARITIES", "get_similarity"]
+__all__ = ["grad_ncc", "grad_ncc_standard", "ncc", "local_ncc", "multiscale_ncc", "sobel", "SIMILARITIES",
+           "get_similarity"]
 
 
 def _pair(moving: torch.Tensor, target: torch.Tensor, name: str, mask=None):
@@ -248,7 +250,8 @@ def local_ncc(moving: torch.Tensor, target: torch.Tensor, patch: int = 5, eps: f
 
     Args:
         patch: window side in pixels (an integer from 2 to the image's shorter side; default 5, the
-            default estimator's, chosen by measurement in ``docs/estimator.md``).
+            size :data:`~warpdrr.register.xray_method.REFINE_LEVELS` uses, chosen by measurement in
+            ``docs/estimator.md``).
         mask: optional (B, H, W) pixels to use (see the module docstring); a window's statistics run
             over its masked pixels and it counts by the fraction of them.
 

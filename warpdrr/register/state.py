@@ -85,14 +85,13 @@ class CaseState:
             rows: (b,) int64 indices of the cases these values are of, every active case among
                 them (the others did not run); None when they are of all B cases.
         """
+        B = self.x.shape[0]
         if rows is not None:
-            B = self.x.shape[0]
             loss = loss.new_zeros(B).index_copy(0, rows, loss)
             grad = grad.new_zeros((B, 6)).index_copy(0, rows, grad)
             ran = ran.new_zeros(B).index_copy(0, rows, ran)
             pose_ok = torch.ones_like(ran).index_copy(0, rows, pose_ok)
         k = self.k
-        B = loss.shape[0]
         bad_pose = self.active & ~pose_ok
         good = ran & torch.isfinite(loss) & torch.isfinite(grad).all(-1)
         bad = bad_pose | (ran & ~good)
