@@ -6,8 +6,9 @@ phantom, ``--volume phantom-N``) at poses uniform in ``--range`` (default Gao's)
 (truth + up to 10 deg / 15 mm per axis), from the zero pose, and / or from the truth itself (which
 tells a biased objective from a narrow capture range: a case that leaves the truth met, at some
 pyramid level, an objective whose minimum is elsewhere). Besides the named realism levels,
-``--levels`` takes the ablations of ``ABLATIONS`` ("full" less one effect). A configuration names the moving volume (the bone-only segmentation, the
-paper's, or the whole CT), the method and its options; see ``CONFIGS``.
+``--levels`` takes the ablations of ``ABLATIONS`` ("full" less one effect). A configuration names
+the moving volume (the bone-only segmentation, the paper's, or the whole CT), the method and its
+options; see ``CONFIGS``.
 Success: mTRE < 10 mm over bone points of the bone-only volume (``warpdrr.metrics``).
 
     python -m bench.estimator_choice --device cpu --cases 20 --detector 32 --shape 64 --step 2.5 \\
@@ -31,6 +32,7 @@ import warpdrr
 from bench import report
 from bench.xray_cases import (initializer_errors, load_real_ct, near_starts, points_of, run_estimator, summary,
                               targets)
+from warpdrr.register.best_of import DEFAULT_CANDIDATES
 from warpdrr.register.xray_method import REFINE_LEVELS, Level
 
 TITLE = "Choosing the default estimator for X-ray-like targets"
@@ -73,6 +75,8 @@ CONFIGS = {
     "xray-default-bone": ("bone", dict(method="xray")),
     # REFINE_LEVELS: 5 x 5 local NCC at 2x and 1x; the same with 9 x 9 windows.
     "xray-refine-whole": ("whole", dict(method="xray", levels=REFINE_LEVELS)),
+    # register_best_of: both the default pyramid and REFINE_LEVELS, the lower full-resolution local NCC kept.
+    "xray-best-of-whole": ("whole", dict(candidates=DEFAULT_CANDIDATES)),
     "xray-local9-21-whole": ("whole", dict(method="xray", levels=tuple(
         Level(factor=f, similarity=functools.partial(warpdrr.similarity.local_ncc, patch=9),
               max_iters=100 if f == 1 else 60) for f in (2, 1)))),

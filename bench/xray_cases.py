@@ -53,16 +53,20 @@ def near_starts(truth: torch.Tensor, generator: torch.Generator) -> torch.Tensor
 
 def run_estimator(volume: warpdrr.Volume, target: torch.Tensor, geometry: warpdrr.Geometry, start: torch.Tensor,
                   truth: torch.Tensor, points: torch.Tensor, batch: int, **register_kwargs) -> dict:
-    """``warpdrr.register`` over the cases in batches of ``batch``; per-case CPU tensors
-    (``pose_errors`` keys, ``iterations``) and ``seconds`` (wall time of all batches)."""
+    """``warpdrr.register`` over the cases in batches of ``batch`` (``warpdrr.register_best_of`` when
+    the keyword arguments name ``candidates``); per-case CPU tensors (``pose_errors`` keys,
+    ``iterations``: of every run together for best-of) and ``seconds`` (wall time of all batches)."""
     device = volume.device
+    best_of = "candidates" in register_kwargs
+    call = warpdrr.register_best_of if best_of else warpdrr.register
     rows, seconds = [], 0.0
     for i in range(0, target.shape[0], batch):
         t0 = time.perf_counter()
-        result = warpdrr.register(volume, target[i:i + batch].to(device), geometry, start[i:i + batch].to(device),
-                                  **register_kwargs)
+        result = call(volume, target[i:i + batch].to(device), geometry, start[i:i + batch].to(device),
+                      **register_kwargs)
         seconds += time.perf_counter() - t0
-        rows.append((result.pose.cpu(), result.iterations.cpu()))
+        iterations = sum(r.iterations.cpu() for r in result.results) if best_of else result.iterations.cpu()
+        rows.append((result.pose.cpu(), iterations))
     pose = torch.cat([r[0] for r in rows])
     errors = pose_errors(pose.to(truth.dtype), truth.cpu(), points.cpu())
     errors = {k: v.cpu() for k, v in errors.items()}

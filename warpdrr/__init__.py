@@ -24,7 +24,7 @@ from .labels import LabelMap, label_mask, project_labels
 from .phantom import TEST_SUBJECTS, TRAIN_SUBJECTS, pelvis_phantom
 from . import geometry, interchange, metrics, similarity, simulate
 from .simulate import simulate_xray
-from .register import register
+from .register import register, register_best_of
 
 __version__ = "0.1.0"
 
@@ -47,6 +47,7 @@ __all__ = [
     "render_reference",
     "ray_directions",
     "register",
+    "register_best_of",
     "similarity",
     "metrics",
     "interchange",

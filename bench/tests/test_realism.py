@@ -25,17 +25,17 @@ def test_a_tiny_run_writes_the_report_csv_and_figure(tmp_path):
     assert (tmp_path / "realism_gao_near_patient.png").stat().st_size > 1000
 
 
-def test_the_refine_estimator_runs_only_when_named(tmp_path):
+def test_the_refine_and_best_of_estimators_run_only_when_named(tmp_path):
     if not (DEFAULT_CT.is_file() and DEFAULT_LABELS.is_file()):
         pytest.skip("the real CT is not in ../shared/data/pelvis-ct/")
-    assert "refine" not in realism.parse_args([]).estimators
+    assert not {"refine", "best-of"} & set(realism.parse_args([]).estimators)
     out = tmp_path / "realism.md"
     argv = ["--device", "cpu", "--cases", "2", "--detector", "16", "--shape", "24", "--step", "6", "--levels",
-            "full", "--ranges", "gao", "--starts", "near", "--estimators", "refine", "--batch", "2", "--out", str(out)]
+            "full", "--ranges", "gao", "--starts", "near", "--estimators", "refine", "best-of", "--batch", "2", "--out", str(out)]
     assert realism.main(argv) == 0
     with open(tmp_path / "realism_gao_near.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert {r["estimator"] for r in rows} == {"start only", "refine"}
+    assert {r["estimator"] for r in rows} == {"start only", "refine", "best-of"}
 
 
 def test_a_bad_patient_checkpoint_is_refused(tmp_path, capsys):

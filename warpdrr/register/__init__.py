@@ -39,7 +39,7 @@ from . import learned_methods  # noqa: F401,E402  registers "miccai" and "tmi" (
 
 # The estimators' names are what warpdrr.register.methods exports.
 __all__ = ["register", "RegistrationResult", "STATUSES", "DEFAULT_METHOD", *methods.__all__,
-           "LOOPS", "LoopResult", "Parameterisation", "run_stages"]
+           "LOOPS", "LoopResult", "Parameterisation", "run_stages", "BestOf", "register_best_of"]
 
 # A case's status: the stopping rule fired in every stage / some stage hit its cap / not credible
 # (see warpdrr.register.credibility) / stopped on a NaN or infinity.
@@ -344,3 +344,6 @@ def register(
         errors=errors,
         trace_path=trace_path,
     )
+
+
+from .best_of import BestOf, register_best_of  # noqa: E402  (it calls register, defined above)

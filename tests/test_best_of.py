@@ -1,0 +1,92 @@
+"""register_best_of: several runs from the same starts, the judge's choice per case (CPU, small)."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import warpdrr
+from warpdrr.geometry import Geometry
+from warpdrr.io import TOTALSEGMENTATOR_PELVIS, whole_ct_on_grid
+from warpdrr.metrics import bone_points, pose_errors
+from warpdrr.register import Schedule, register_best_of
+from warpdrr.register.masks import cut_faces
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pelvis-ct"
+CT, SEG = DATA / "example_ct.nii.gz", DATA / "example_seg_fast_force_split.nii.gz"
+
+
+@pytest.fixture(scope="module")
+def phantom_case():
+    volume = warpdrr.pelvis_phantom(20, shape=32)
+    geometry = Geometry.paper(step=4.0).with_detector(32)
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0],
+                          [2.0, 1.0, -1.0, -4.0, 3.0, 2.0]])
+    return volume, geometry, warpdrr.render(volume, truth, geometry), torch.zeros(3, 6)
+
+
+def test_each_case_keeps_the_run_the_judge_rates_best(phantom_case):
+    volume, geometry, target, init = phantom_case
+    candidates = ({"schedule": Schedule(max_iters=2)}, {"schedule": Schedule(max_iters=40)})
+    best = register_best_of(volume, target, geometry, init, candidates=candidates, levels=(2, 1))
+    assert len(best.results) == 2 and best.judged.shape == (3, 2)
+    cuts = cut_faces(volume)
+    for k, result in enumerate(best.results):
+        expected = warpdrr.similarity.local_ncc(warpdrr.render(volume, result.pose, geometry), target,
+                                                mask=cuts.mask(result.pose, geometry))
+        torch.testing.assert_close(best.judged[:, k], expected.to(torch.float64), rtol=0, atol=0)
+    assert torch.equal(best.choice, best.judged.argmin(1))
+    for b, k in enumerate(best.choice.tolist()):
+        assert torch.equal(best.pose[b], best.results[k].pose[b]) and best.status[b] == best.results[k].status[b]
+        assert bool(best.credible[b]) == bool(best.results[k].credible[b])
+    # The longer run lowers the judge's loss from the zero start in every case here.
+    assert best.choice.tolist() == [1, 1, 1]
+
+
+def test_a_run_that_is_not_credible_is_never_kept(phantom_case):
+    volume, geometry, target, init = phantom_case
+    overflowing = {"schedule": Schedule(lr_trans=1e39, max_iters=5)}
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        best = register_best_of(volume, target, geometry, init, candidates=(overflowing, {}), levels=(1,))
+    assert not bool(best.results[0].credible.any())
+    assert torch.isinf(best.judged[:, 0]).all() and best.choice.tolist() == [1, 1, 1]
+
+
+@pytest.mark.parametrize("candidates, error, message", [
+    ((), ValueError, "non-empty sequence of dicts"),
+    ({"levels": (1,)}, ValueError, "non-empty sequence of dicts"),
+    (({}, "refine"), TypeError, "candidate 1 must be a dict"),
+])
+def test_bad_candidates_are_named(phantom_case, candidates, error, message):
+    volume, geometry, target, init = phantom_case
+    with pytest.raises(error, match=message):
+        register_best_of(volume, target, geometry, init, candidates=candidates)
+
+
+def test_an_unknown_judge_is_named(phantom_case):
+    volume, geometry, target, init = phantom_case
+    with pytest.raises(ValueError, match="unknown similarity"):
+        register_best_of(volume, target, geometry, init, judge="mutual_information")
+    with pytest.raises(TypeError, match="takes no mask keyword"):
+        register_best_of(volume, target, geometry, init, judge=lambda moving, target: moving.mean((1, 2)))
+
+
+def test_on_oblique_radiographs_it_recovers_what_either_level_set_does():
+    """Extended-range "full" radiographs of the real CT from near starts: the kept pose succeeds
+    wherever the default pyramid or REFINE_LEVELS does (on this CPU the default recovered 1 of these
+    8 cases, REFINE_LEVELS 4, the kept poses the same 4)."""
+    if not (CT.is_file() and SEG.is_file()):
+        pytest.skip(f"the real CT is not in {DATA}")
+    bone, world = warpdrr.load_ct(CT, labels=SEG, keep=TOTALSEGMENTATOR_PELVIS, shape=48, return_affine=True)
+    whole = whole_ct_on_grid(CT, bone, world)
+    geometry = Geometry.paper(step=3.0).with_detector(32)
+    generator = torch.Generator().manual_seed(5)
+    truth = warpdrr.sample_poses(8, "extended", generator=generator)
+    offset = (2 * torch.rand(8, 6, generator=generator, dtype=truth.dtype) - 1) * torch.tensor([10.0] * 3 + [15.0] * 3)
+    target = warpdrr.simulate_xray(whole, truth, geometry, seed=0, **warpdrr.simulate.REALISM_LEVELS["full"])
+    best = register_best_of(whole, target, geometry, truth + offset)
+    points = bone_points(bone, generator=torch.Generator().manual_seed(0))
+    ok = [pose_errors(p, truth, points)["mtre"] < 10 for p in (best.results[0].pose, best.results[1].pose, best.pose)]
+    either = ok[0] | ok[1]
+    assert bool((ok[2] | ~either).all()), [o.tolist() for o in ok]
+    assert best.results[1].stage_names == [f"local_ncc@{s}x{s}" for s in (16, 32)]

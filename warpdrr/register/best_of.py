@@ -1,0 +1,116 @@
+"""Several registrations of the same cases from the same starts, keeping per case the pose a judge prefers.
+
+Level sets trade capture range against accuracy: the default pyramid (global and local NCC from a
+detector 4 times coarser) captures far starts, :data:`~warpdrr.register.xray_method.REFINE_LEVELS`
+(local NCC only) holds the truth on oblique views where scatter changes the contrast across the
+image. :func:`register_best_of` runs each set of options with :func:`warpdrr.register`, renders the
+volume at every run's final pose on the target's detector and keeps, per case, the pose whose image
+the ``judge`` similarity (default :func:`warpdrr.similarity.local_ncc`, over the pixels whose rays
+see no anatomy beyond the CT's cut faces, and the caller's ``mask``) rates best. ``docs/estimator.md``
+has the measurements. It costs the runs together plus one DRR per run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..geometry import Geometry, Volume
+from ..render import render
+from ..similarity import get_similarity
+from .masks import cut_faces
+from .methods import accepts_mask
+from .xray_method import REFINE_LEVELS
+
+__all__ = ["BestOf", "register_best_of", "DEFAULT_CANDIDATES"]
+
+# The default pyramid for its capture range, REFINE_LEVELS for its accuracy near the truth.
+DEFAULT_CANDIDATES = ({}, {"levels": REFINE_LEVELS})
+
+
+@dataclass
+class BestOf:
+    """The outcome of :func:`register_best_of`.
+
+    Attributes:
+        pose: (B, 6) the kept poses (rx, ry, rz deg; tx, ty, tz mm).
+        choice: (B,) int64, the index in ``results`` of the run each case's pose comes from.
+        judged: (B, K) float64, the judge's loss of each run's final pose (inf for a run whose case
+            is not credible).
+        results: the K :class:`~warpdrr.register.RegistrationResult`, one per candidate.
+    """
+
+    pose: torch.Tensor
+    choice: torch.Tensor
+    judged: torch.Tensor
+    results: list
+
+    @property
+    def status(self) -> list:
+        """Per case the status of the run it was taken from."""
+        return [self.results[k].status[b] for b, k in enumerate(self.choice.tolist())]
+
+    @property
+    def credible(self) -> torch.Tensor:
+        """(B,) bool, whether the kept run of each case is credible."""
+        flags = torch.stack([r.credible.to(self.choice.device) for r in self.results], 1)
+        return flags.gather(1, self.choice[:, None])[:, 0]
+
+
+def register_best_of(
+    volume: Volume,
+    target: torch.Tensor,
+    geometry: Geometry,
+    init_pose: torch.Tensor,
+    candidates=DEFAULT_CANDIDATES,
+    judge="local_ncc",
+    mask: torch.Tensor | None = None,
+    **options,
+) -> BestOf:
+    """Register with each of ``candidates`` and keep per case the pose ``judge`` rates best.
+
+    Args:
+        volume, target, geometry, init_pose, mask: as for :func:`warpdrr.register`.
+        candidates: a non-empty sequence of dicts of :func:`warpdrr.register` keyword arguments, one
+            run each (default: the default pyramid, then ``levels=REFINE_LEVELS``).
+        judge: a similarity name in :data:`warpdrr.similarity.SIMILARITIES` or a callable taking
+            ``mask=``; it compares each run's DRR at the target's detector with the target. On a tie
+            the earlier candidate is kept.
+        **options: passed to every run (a candidate's own keys take precedence).
+
+    Raises:
+        ValueError / TypeError naming the problem for bad ``candidates`` or ``judge``, and whatever
+        :func:`warpdrr.register` raises for the runs' arguments.
+    """
+    from . import register  # the package defines register before it imports this module
+
+    if isinstance(candidates, dict) or not isinstance(candidates, (list, tuple)) or not candidates:
+        raise ValueError(f"register_best_of: candidates must be a non-empty sequence of dicts, got {candidates!r}")
+    for i, candidate in enumerate(candidates):
+        if not isinstance(candidate, dict):
+            raise TypeError(f"register_best_of: candidate {i} must be a dict of register keyword arguments, "
+                            f"got {type(candidate).__name__}")
+    loss_of = get_similarity(judge)
+    if not accepts_mask(loss_of):
+        raise TypeError(f"register_best_of: judge {getattr(loss_of, '__name__', judge)!r} takes no mask keyword")
+    results = [register(volume, target, geometry, init_pose, mask=mask, **{**options, **candidate})
+               for candidate in candidates]
+    device = volume.device
+    images = (target if target.ndim == 3 else target[None]).to(device)
+    cuts = cut_faces(volume)
+    judged = []
+    with torch.no_grad():
+        for result in results:
+            pose = result.pose.to(device)
+            seen = cuts.mask(pose, geometry)
+            if mask is not None:
+                seen = seen & mask.to(device=device, dtype=torch.bool)
+            moving = render(volume, pose, geometry)
+            loss = loss_of(moving, images.to(moving.dtype), mask=seen).to(torch.float64)
+            judged.append(torch.where(result.credible.to(device), loss, torch.full_like(loss, float("inf"))))
+    judged = torch.stack(judged, 1)
+    choice = judged.argmin(1)  # the first of equal minima
+    poses = torch.stack([r.pose.to(device) for r in results], 1)
+    pose = poses.gather(1, choice[:, None, None].expand(-1, 1, poses.shape[-1]))[:, 0]
+    return BestOf(pose=pose, choice=choice, judged=judged, results=results)
