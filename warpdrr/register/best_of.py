@@ -37,7 +37,7 @@ class BestOf:
         pose: (B, 6) the kept poses (rx, ry, rz deg; tx, ty, tz mm).
         choice: (B,) int64, the index in ``results`` of the run each case's pose comes from.
         judged: (B, K) float64, the judge's loss of each run's final pose (inf for a run whose case
-            is not credible).
+            is not credible or whose loss is not finite).
         results: the K :class:`~warpdrr.register.RegistrationResult`, one per candidate.
     """
 
@@ -108,7 +108,8 @@ def register_best_of(
                 seen = seen & mask.to(device=device, dtype=torch.bool)
             moving = render(volume, pose, geometry)
             loss = loss_of(moving, images.to(moving.dtype), mask=seen).to(torch.float64)
-            judged.append(torch.where(result.credible.to(device), loss, torch.full_like(loss, float("inf"))))
+            usable = result.credible.to(device) & torch.isfinite(loss)
+            judged.append(torch.where(usable, loss, torch.full_like(loss, float("inf"))))
     judged = torch.stack(judged, 1)
     choice = judged.argmin(1)  # the first of equal minima
     poses = torch.stack([r.pose.to(device) for r in results], 1)
