@@ -170,7 +170,8 @@ def main(argv=None) -> int:
     lines += ["", f"Volume {a.volume}, {a.range} range, {a.shape}^3 voxels; detector {a.detector} x {a.detector} "
               f"(paper field of view), step {a.step} mm; {a.cases} cases per level and start, seed {a.seed}.", "",
               *report.table(columns, cells)]
-    heading = f"{device.type.upper()}, {a.volume}, {a.range}, {a.detector} x {a.detector}, {'/'.join(a.levels)}"
+    heading = (f"{device.type.upper()}, {a.volume}, {a.range}, {a.detector} x {a.detector}, {'/'.join(a.levels)}: "
+               f"{', '.join(a.configs)}")
     report.write_section(out, TITLE, HOW_MEASURED, heading,
                          report.configuration("estimator_choice", a, ignore=("out", "csv", "batch", "device")), lines)
     if a.csv:
