@@ -1,10 +1,14 @@
 """Masks for registration against radiographs: cut faces of a CT, detector borders."""
 
+import math
+
 import pytest
 import torch
 
 import warpdrr
+from warpdrr.register import masks
 from warpdrr.register.masks import FACES, border_mask, cut_faces
+from warpdrr.register.xray_method import Level
 
 SPACING = 4.0
 
@@ -99,6 +103,55 @@ def test_mask_of_a_tilted_view_masks_rays_entering_through_a_face():
     assert (mask & (drr > 0)).any()
 
 
+def _slab(n=24):
+    """Water filling the whole grid (cut at every face), with three bone-dense balls to register by."""
+    k, i, j = torch.meshgrid(*(torch.arange(n, dtype=torch.float32) - (n - 1) / 2,) * 3, indexing="ij")
+    values = torch.full((n, n, n), 0.0192)
+    for centre in ((3.0, -4.0, 2.0), (-4.0, 3.0, -3.0), (2.0, 5.0, 5.0)):
+        values += 0.05 * (((k - centre[0]) ** 2 + (i - centre[1]) ** 2 + (j - centre[2]) ** 2) <= 9).float()
+    return warpdrr.Volume(values, (SPACING,) * 3)
+
+
+def _oblique():
+    """A small detector looking 75 deg down the slab's superior-inferior axis: every ray crosses a cut face."""
+    return warpdrr.Geometry(sdd=1020.0, sid=800.0, height=16, width=16, pixel_size=2.0, step=1.0)
+
+
+def test_mask_keeps_the_least_affected_pixels_where_no_ray_is_clear():
+    volume, geometry = _slab(), _oblique()
+    pose = torch.tensor([[75.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    assert not cut_faces(volume, min_fraction=0.0).mask(pose, geometry).any()
+    cuts = cut_faces(volume, min_fraction=0.25)
+    mask, path = cuts.mask(pose, geometry), cuts.path_length(pose, geometry)
+    assert int(mask.sum()) >= math.ceil(0.25 * 16 * 16)
+    assert (~mask).any() and float(path[mask].max()) <= float(path[~mask].min())
+    assert cut_faces(volume).min_fraction == masks.DEFAULT_MIN_FRACTION > 0
+
+
+def test_mask_floor_changes_nothing_where_enough_rays_are_clear():
+    volume, geometry = _cylinder(cut=True), _ap_geometry()
+    poses = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 30.0, 0.0]])
+    clear = cut_faces(volume, min_fraction=0.0).mask(poses, geometry)
+    assert clear.float().mean((1, 2)).min() > 0.25
+    assert torch.equal(cut_faces(volume, min_fraction=0.25).mask(poses, geometry), clear)
+
+
+def test_registration_moves_from_a_view_where_no_ray_is_clear(monkeypatch):
+    # Without the floor the mask is empty, the similarity reads nothing and the case stalls at its
+    # start; with it the registration has pixels to follow.
+    volume, geometry = _slab(), _oblique()
+    truth = torch.tensor([[75.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    start = truth + torch.tensor([[2.0, 0.0, 0.0, 4.0, -4.0, 0.0]])
+    target = warpdrr.render(volume, truth, geometry)
+    options = dict(method="xray", levels=(Level(1, "local_ncc", max_iters=60),))
+    moved = warpdrr.register(volume, target, geometry, start, **options)
+    error = lambda pose: float((pose - truth)[:, 3:].norm())
+    assert error(moved.pose) < 0.5 * error(start)
+    monkeypatch.setattr(masks, "DEFAULT_MIN_FRACTION", 0.0)
+    stalled = warpdrr.register(volume, target, geometry, start, **options)
+    assert stalled.status == ["diverged"] and torch.allclose(stalled.pose, start)
+
+
 def test_no_cut_faces_masks_nothing():
     cuts = cut_faces(_cylinder(cut=False))
     assert cuts.extrusion is None
@@ -117,6 +170,9 @@ def test_cut_faces_bad_input():
         cut_faces(volume, extend_mm=-1.0)
     with pytest.raises(ValueError, match="depth"):
         cut_faces(volume, depth=0)
+    for bad in (-0.1, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match="min_fraction"):
+            cut_faces(volume, min_fraction=bad)
 
 
 def test_border_mask():

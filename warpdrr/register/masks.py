@@ -12,6 +12,12 @@ path length of each ray through it is one forward DRR of it; :meth:`CutFaces.mas
 usable when that path is shorter than ``min_path_mm``. That covers both the rays that enter or leave
 the CT through a cut face and the rays that miss the CT but cross where the anatomy continues.
 
+On an oblique view nearly every ray can cross a cut face (on the extended pose range, 6 % of poses
+leave under 5 % of a 32 x 32 detector, some none). A mask that empty leaves a similarity nothing to
+read, so its gradient is zero and the registration stalls where it started. The mask therefore keeps
+at least ``min_fraction`` of the pixels: where too few rays are clear of the continued anatomy, those
+with the shortest paths through it, the least affected.
+
 :func:`border_mask` drops a band of pixels along the detector's edges (a collimated border, or the
 zero padding a Sobel filter sees there).
 
@@ -28,7 +34,7 @@ import torch
 from ..geometry import Geometry, Volume
 from ..render import render
 
-__all__ = ["FACES", "CutFaces", "cut_faces", "border_mask"]
+__all__ = ["FACES", "DEFAULT_MIN_FRACTION", "CutFaces", "cut_faces", "border_mask"]
 
 # Face name -> (storage axis, end): axis 0 runs anterior -> posterior, axis 1 superior -> inferior,
 # axis 2 from the patient's right to the left (see warpdrr.Volume); end 0 is the low index side.
@@ -45,23 +51,28 @@ FACES = {
 # about -750 HU, so fat (-100 HU) and lung (-500 HU) count and air does not.
 DEFAULT_TISSUE = 0.0048
 
+# The least fraction of the detector a cut-face mask keeps: below the 0.14 of the most oblique truth
+# pose among 24 extended-range cases, so it changes nothing where the clear rays suffice.
+DEFAULT_MIN_FRACTION = 0.1
+
 
 class CutFaces:
     """The cut faces of a volume and the extrusion of their tissue (see the module docstring).
 
     Build it with :func:`cut_faces`. Attributes: ``faces`` (names of the faces that hold tissue),
     ``extrusion`` (a :class:`warpdrr.Volume` of 1 inside the extruded tissue, same frame as the
-    volume it was made from; None when no face holds tissue), ``min_path_mm``.
+    volume it was made from; None when no face holds tissue), ``min_path_mm``, ``min_fraction``.
     """
 
-    def __init__(self, faces: tuple, extrusion: Volume | None, min_path_mm: float):
+    def __init__(self, faces: tuple, extrusion: Volume | None, min_path_mm: float, min_fraction: float = 0.0):
         self.faces = tuple(faces)
         self.extrusion = extrusion
         self.min_path_mm = float(min_path_mm)
+        self.min_fraction = float(min_fraction)
 
     def to(self, device) -> "CutFaces":
         extrusion = None if self.extrusion is None else self.extrusion.to(device)
-        return CutFaces(self.faces, extrusion, self.min_path_mm)
+        return CutFaces(self.faces, extrusion, self.min_path_mm, self.min_fraction)
 
     def path_length(self, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
         """(B, H, W) mm each pixel's ray travels through the extruded tissue (no gradient)."""
@@ -73,11 +84,21 @@ class CutFaces:
             return render(self.extrusion, pose.detach(), march)
 
     def mask(self, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
-        """(B, H, W) bool, True where the ray of a pixel sees no anatomy beyond the cut faces."""
-        return self.path_length(pose, geometry) < self.min_path_mm
+        """(B, H, W) bool, True where the ray of a pixel sees no anatomy beyond the cut faces; in a
+        case where that leaves fewer than ``min_fraction`` of the pixels, True on the
+        ``ceil(min_fraction * H * W)`` pixels with the shortest paths through the extrusion (and on
+        any that tie with the longest of them)."""
+        path = self.path_length(pose, geometry)
+        clear = path < self.min_path_mm
+        keep = math.ceil(self.min_fraction * path.shape[-2] * path.shape[-1])
+        if keep == 0:
+            return clear
+        shortest = path.flatten(1).kthvalue(keep, dim=1).values[:, None, None]
+        return clear | (path <= shortest)
 
     def __repr__(self) -> str:
-        return f"CutFaces(faces={self.faces}, extrusion={self.extrusion!r}, min_path_mm={self.min_path_mm})"
+        return (f"CutFaces(faces={self.faces}, extrusion={self.extrusion!r}, min_path_mm={self.min_path_mm}, "
+                f"min_fraction={self.min_fraction})")
 
 
 def _with_step(geometry: Geometry, step: float) -> Geometry:
@@ -96,6 +117,7 @@ def cut_faces(
     min_ratio: float = 0.6,
     extend_mm: float | None = None,
     min_path_mm: float | None = None,
+    min_fraction: float | None = None,
 ) -> CutFaces:
     """Find where ``volume``'s tissue is cut by its field of view and build its extrusion.
 
@@ -121,6 +143,9 @@ def cut_faces(
         min_path_mm: a pixel is masked when its ray runs at least this far through the extrusion;
             default the volume's largest voxel side (a ray that grazes the extrusion's trilinear
             edge is not masked).
+        min_fraction: the least fraction of the detector :meth:`CutFaces.mask` keeps, in [0, 1]
+            (the module docstring says why); default :data:`DEFAULT_MIN_FRACTION`; 0 keeps only the
+            clear rays, however few.
 
     Returns:
         :class:`CutFaces` (on the volume's device).
@@ -141,6 +166,11 @@ def cut_faces(
             raise ValueError(f"{name} must be a non-negative number, got {value!r}")
     if extend_mm is not None and not (isinstance(extend_mm, (int, float)) and math.isfinite(extend_mm) and extend_mm > 0):
         raise ValueError(f"extend_mm must be a positive number of mm or None, got {extend_mm!r}")
+    if min_fraction is None:
+        min_fraction = DEFAULT_MIN_FRACTION
+    if not (isinstance(min_fraction, (int, float)) and not isinstance(min_fraction, bool)
+            and math.isfinite(min_fraction) and 0 <= min_fraction <= 1):
+        raise ValueError(f"min_fraction must be a fraction of the detector in [0, 1], got {min_fraction!r}")
     if min_path_mm is not None and not (
         isinstance(min_path_mm, (int, float)) and math.isfinite(min_path_mm) and min_path_mm > 0
     ):
@@ -183,9 +213,9 @@ def cut_faces(
             region |= face_map.expand_as(region)
         default_path = max(spacing)
         if not found:
-            return CutFaces((), None, min_path_mm if min_path_mm is not None else default_path)
+            return CutFaces((), None, min_path_mm if min_path_mm is not None else default_path, min_fraction)
         extrusion = Volume(grid.to(torch.float32).contiguous(), spacing)
-    return CutFaces(tuple(found), extrusion, min_path_mm if min_path_mm is not None else default_path)
+    return CutFaces(tuple(found), extrusion, min_path_mm if min_path_mm is not None else default_path, min_fraction)
 
 
 def border_mask(geometry: Geometry, pixels: int = 1, batch: int = 1, device=None) -> torch.Tensor:
