@@ -82,6 +82,8 @@ def main(argv=None) -> int:
     volume = load_ct(a.ct, shape=a.shape)
     record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape})
     rows, records = [], []
+    # Each run's resumable training state lives only as long as this run (two runs never share one).
+    scratch = tempfile.TemporaryDirectory(prefix="patient-state-")
     for pose_range in a.ranges:
         # The zero pose on poses drawn as fit draws its validation poses (seed 0, salt 2).
         poses = sample_poses(a.val_samples, pose_range, seeded_generator(0, 2))
@@ -93,7 +95,7 @@ def main(argv=None) -> int:
                 volume, ct=record, variant=a.variant, pose_range=pose_range, geometry=geometry.to_dict(), init=init,
                 time_budget=a.time_budget, batch_size=a.batch_size, val_samples=a.val_samples, val_every=a.val_every,
                 level_samples=a.level_samples, storage=a.storage, device=a.device, out_dir=str(folders[init]),
-                state_path=str(Path(tempfile.gettempdir()) / f"patient-{pose_range}-{init}.state.pt"), overwrite=a.overwrite,
+                state_path=str(Path(scratch.name) / f"{pose_range}-{init}.state.pt"), overwrite=a.overwrite,
                 command=report.command("bench.patient_initializer", argv),
             )
             m = net.metadata
@@ -111,6 +113,7 @@ def main(argv=None) -> int:
                            f"{m['best_step']}; storage {m['storage']['format']} "
                            f"({'bound met' if m['storage']['bound_met'] else 'bound NOT met'}).")
             print(f"{pose_range}/{init}: {rows[-1]}", flush=True)
+    scratch.cleanup()
     lines = report.run_header(a.device, report.command("bench.patient_initializer", argv),
                               seconds=time.perf_counter() - started, load_at_start=load)
     lines += [

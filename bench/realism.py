@@ -131,6 +131,15 @@ def _initializer(start: str, pose_range: str, patients: dict, device):
     return init_net.Initializer.load(patients[pose_range], device=device), None
 
 
+def _patient_note(pose_range: str, path: str, metadata: dict) -> str:
+    """The line saying how a patient-specific checkpoint was trained (its own record)."""
+    m = metadata
+    return (f"patient start, {pose_range} range: `{Path(path).name}` (`init_net.fit`, variant {m.get('variant')}, "
+            f"from {m.get('init')}), {m.get('steps')} steps on {m.get('samples_seen')} simulated radiographs in "
+            f"{m.get('train_seconds')} s on {m.get('device')}; validation RMSE {m.get('val_rot_rmse_deg', float('nan')):.2f} "
+            f"deg / {m.get('val_trans_rmse_mm', float('nan')):.2f} mm.")
+
+
 def _predict(net, whole, truth, level, seed, batch) -> torch.Tensor:
     """The initializer's poses on the targets simulated at its own geometry."""
     out = []
@@ -196,6 +205,8 @@ def main(argv=None) -> int:
                     notes.append(f"{start} start, {pose_range} range: rows left out ({why}).")
                 else:
                     nets[start] = net
+                    if start == "patient":
+                        notes.append(_patient_note(pose_range, patients[pose_range], net.metadata))
         for level in a.levels:
             seed = a.seed + 1000 * list(warpdrr.simulate.REALISM_LEVELS).index(level)
             target = targets(whole_dev, truth.to(device), geometry, level, seed, a.batch)

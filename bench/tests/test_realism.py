@@ -54,3 +54,27 @@ def test_estimator_choice_takes_ablations_ranges_and_truth_starts():
     assert "spr" not in ablated and full["spr"] > 0 and {k: v for k, v in full.items() if k not in ("spr", "scatter_mm")} == ablated
     with pytest.raises(SystemExit):
         estimator_choice.parse_args(["--levels", "full-no-everything"])
+
+
+def test_patient_rows_come_from_the_checkpoint_and_say_how_it_was_trained(tmp_path):
+    if not (DEFAULT_CT.is_file() and DEFAULT_LABELS.is_file()):
+        pytest.skip("the real CT is not in ../shared/data/pelvis-ct/")
+    from bench import patient_initializer
+
+    checkpoints = tmp_path / "patient"
+    assert patient_initializer.main([
+        "--ct", str(DEFAULT_CT), "--ranges", "gao", "--inits", "cohort", "--shape", "24", "--detector", "16",
+        "--step", "6", "--time-budget", "2", "--batch-size", "4", "--val-samples", "4", "--val-every", "2",
+        "--level-samples", "2", "--device", "cpu", "--checkpoint-dir", str(checkpoints),
+        "--out", str(tmp_path / "patient.md")]) == 0
+    checkpoint = next(checkpoints.glob("initializer-1-gao-ct*.safetensors"))
+    out = tmp_path / "realism.md"
+    argv = ["--device", "cpu", "--cases", "2", "--detector", "16", "--shape", "24", "--step", "6", "--levels",
+            "full", "--ranges", "gao", "--starts", "patient", "--estimators", "default", "--batch", "2",
+            "--patient-checkpoint", f"gao={checkpoint}", "--out", str(out)]
+    assert realism.main(argv) == 0
+    text = out.read_text()
+    assert f"patient start, gao range: `{checkpoint.name}` (`init_net.fit`, variant 1, from cohort)" in text
+    with open(tmp_path / "realism_gao_patient.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["start"], r["estimator"]) for r in rows} == {("patient", "start only"), ("patient", "default")}
