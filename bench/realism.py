@@ -29,7 +29,8 @@ seconds per case (batches of ``--batch`` cases together, so a case's share of th
 
 The run's section replaces the section of the same configuration in ``--out`` (``bench.report``); the
 CSV (one row per range, level, start, estimator) and the figure are written beside it, named after
-``--out``, the ranges and (when not all of them) the starts, e.g. ``realism_gao.csv``.
+``--out``, the ranges and (when not all of them) the starts and the levels, e.g. ``realism_gao.csv``,
+``realism_extended_full.csv``.
 """
 
 from __future__ import annotations
@@ -182,6 +183,7 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     out = report.check_output(a.out, TITLE)
     tag = "_".join(a.ranges) + ("" if list(a.starts) == list(STARTS) else "_" + "_".join(a.starts))
+    tag += "" if list(a.levels) == list(warpdrr.simulate.REALISM_LEVELS) else "_" + "_".join(a.levels)
     csv_path = check_output(out.with_name(f"{out.stem}_{tag}.csv"), suffixes=(".csv",), overwrite=True, what="CSV")
     png_path = check_output(out.with_name(f"{out.stem}_{tag}.png"), suffixes=(".png",), overwrite=True, what="figure")
     device = torch.device(a.device)
@@ -253,6 +255,13 @@ def main(argv=None) -> int:
     lines += [f"- {note}" for note in notes] + ([""] if notes else [])
     lines += report.table(columns, cells)
     heading = f"{device.type.upper()}, {', '.join(a.ranges)}, {a.detector} x {a.detector}, {a.cases} cases"
+    # Name what a section leaves out or adds, so that no two sections read the same.
+    for name, chosen, default in (("levels", a.levels, list(warpdrr.simulate.REALISM_LEVELS)),
+                                  ("starts", a.starts, list(STARTS)), ("estimators", a.estimators, DEFAULT_ESTIMATORS)):
+        if list(chosen) != list(default):
+            heading += f", {name} {'/'.join(chosen)}"
+    if a.patient_checkpoint:
+        heading += ", patient checkpoint"
     report.write_section(out, TITLE, HOW_MEASURED, heading,
                          report.configuration("realism", a, ignore=("out", "batch", "device", "ct", "ct_labels")), lines)
     print(f"wrote {out}, {csv_path.name}, {png_path.name} ({elapsed:.0f} s)")

@@ -17,12 +17,12 @@ def test_a_tiny_run_writes_the_report_csv_and_figure(tmp_path):
     assert realism.main(argv) == 0
     text = out.read_text()
     assert text.startswith(f"# {realism.TITLE}\n") and "patient start, gao range: rows left out" in text
-    with open(tmp_path / "realism_gao_near_patient.csv", newline="") as f:
+    with open(tmp_path / "realism_gao_near_patient_noisy.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert {(r["start"], r["estimator"]) for r in rows} == {
         (s, e) for s in ("near",) for e in ("start only", "paper", "default")}
     assert all(r["cases"] == "2" and 0 <= float(r["success"]) <= 1 for r in rows)
-    assert (tmp_path / "realism_gao_near_patient.png").stat().st_size > 1000
+    assert (tmp_path / "realism_gao_near_patient_noisy.png").stat().st_size > 1000
 
 
 def test_the_refine_and_best_of_estimators_run_only_when_named(tmp_path):
@@ -33,7 +33,7 @@ def test_the_refine_and_best_of_estimators_run_only_when_named(tmp_path):
     argv = ["--device", "cpu", "--cases", "2", "--detector", "16", "--shape", "24", "--step", "6", "--levels",
             "full", "--ranges", "gao", "--starts", "near", "--estimators", "refine", "best-of", "--batch", "2", "--out", str(out)]
     assert realism.main(argv) == 0
-    with open(tmp_path / "realism_gao_near.csv", newline="") as f:
+    with open(tmp_path / "realism_gao_near_full.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert {r["estimator"] for r in rows} == {"start only", "refine", "best-of"}
 
@@ -75,6 +75,6 @@ def test_patient_rows_come_from_the_checkpoint_and_say_how_it_was_trained(tmp_pa
     assert realism.main(argv) == 0
     text = out.read_text()
     assert f"patient start, gao range: `{checkpoint.name}` (`init_net.fit`, variant 1, from cohort)" in text
-    with open(tmp_path / "realism_gao_patient.csv", newline="") as f:
+    with open(tmp_path / "realism_gao_patient_full.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert {(r["start"], r["estimator"]) for r in rows} == {("patient", "start only"), ("patient", "default")}
