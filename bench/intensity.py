@@ -55,8 +55,7 @@ def make_cases(subjects, per_subject: int, start: str, seed: int, pose_range: st
         if start == "identity":
             init = torch.zeros_like(truth)
         else:
-            half = torch.tensor([NEAR_ROT_DEG] * 3 + [NEAR_TRANS_MM] * 3)
-            init = truth + (torch.rand(truth.shape, generator=g) * 2 - 1) * half
+            init = warpdrr.perturb_poses(truth, NEAR_ROT_DEG, NEAR_TRANS_MM, g)
         cases[int(subject)] = (truth, init)
     return cases
 

@@ -46,9 +46,7 @@ def targets(whole: warpdrr.Volume, truth: torch.Tensor, geometry: warpdrr.Geomet
 
 def near_starts(truth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """truth + uniform offsets within +-10 deg per rotation axis and +-15 mm per translation axis."""
-    u = 2 * torch.rand(truth.shape, generator=generator, dtype=truth.dtype) - 1
-    scale = torch.tensor([NEAR_ROT_DEG] * 3 + [NEAR_TRANS_MM] * 3, dtype=truth.dtype)
-    return truth + u.to(truth.device) * scale.to(truth.device)
+    return warpdrr.perturb_poses(truth, NEAR_ROT_DEG, NEAR_TRANS_MM, generator)
 
 
 def run_estimator(volume: warpdrr.Volume, target: torch.Tensor, geometry: warpdrr.Geometry, start: torch.Tensor,

@@ -82,9 +82,9 @@ def test_on_oblique_radiographs_it_recovers_what_either_level_set_does():
     geometry = Geometry.paper(step=3.0).with_detector(32)
     generator = torch.Generator().manual_seed(5)
     truth = warpdrr.sample_poses(8, "extended", generator=generator)
-    offset = (2 * torch.rand(8, 6, generator=generator, dtype=truth.dtype) - 1) * torch.tensor([10.0] * 3 + [15.0] * 3)
+    start = warpdrr.perturb_poses(truth, 10.0, 15.0, generator)
     target = warpdrr.simulate_xray(whole, truth, geometry, seed=0, **warpdrr.simulate.REALISM_LEVELS["full"])
-    best = register_best_of(whole, target, geometry, truth + offset)
+    best = register_best_of(whole, target, geometry, start)
     points = bone_points(bone, generator=torch.Generator().manual_seed(0))
     ok = [pose_errors(p, truth, points)["mtre"] < 10 for p in (best.results[0].pose, best.results[1].pose, best.pose)]
     either = ok[0] | ok[1]

@@ -208,3 +208,24 @@ def test_geometry_beyond_float32_range_is_an_error(kwargs, words):
 def test_with_detector_names_the_detector_size(args, word):
     with pytest.raises(ValueError, match=f"with_detector: {word} must be a positive integer number of pixels"):
         wd.Geometry.paper().with_detector(*args)
+
+
+def test_perturb_poses_stays_within_its_bounds_and_repeats_with_its_seed():
+    poses = wd.sample_poses(400, "gao", generator=torch.Generator().manual_seed(0)).double()
+    near = wd.perturb_poses(poses, 10.0, 15.0, torch.Generator().manual_seed(1))
+    offsets = near - poses
+    assert near.dtype == torch.float64 and near.shape == poses.shape
+    assert offsets[:, :3].abs().max() <= 10.0 and offsets[:, 3:].abs().max() <= 15.0
+    # Uniform over the whole box, not a corner of it: every parameter reaches past 80 % of its bound.
+    assert (offsets.abs().amax(0) / torch.tensor([10.0] * 3 + [15.0] * 3, dtype=torch.float64) > 0.8).all()
+    assert torch.equal(near, wd.perturb_poses(poses, 10.0, 15.0, torch.Generator().manual_seed(1)))
+    assert torch.equal(wd.perturb_poses(poses, 0.0, 0.0), poses)
+
+
+@pytest.mark.parametrize("rot, trans, message", [(-1.0, 5.0, "rot_deg"), (5.0, float("nan"), "trans_mm"),
+                                                 (True, 5.0, "rot_deg")])
+def test_perturb_poses_bad_bounds(rot, trans, message):
+    with pytest.raises(ValueError, match=message):
+        wd.perturb_poses(torch.zeros(2, 6), rot, trans)
+    with pytest.raises(ValueError, match=r"shape \(B, 6\)"):
+        wd.perturb_poses(torch.zeros(2, 5), 1.0, 1.0)

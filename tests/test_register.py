@@ -549,7 +549,7 @@ def _cuda_cases(n: int, size: int = 64, seed: int = 0):
     geometry = Geometry.paper().with_detector(size)
     gen = torch.Generator().manual_seed(seed)
     truth = warpdrr.sample_poses(n, "gao", generator=gen)
-    init = truth + (torch.rand(truth.shape, generator=gen) * 2 - 1) * torch.tensor([6.0] * 3 + [8.0] * 3)
+    init = warpdrr.perturb_poses(truth, 6.0, 8.0, gen)
     target = render(volume, truth.to("cuda"), geometry)
     return volume, geometry, target, init.to("cuda"), truth.to("cuda")
 

@@ -66,8 +66,7 @@ def test_refine_levels_recover_near_starts_the_paper_settings_miss(real_ct, geom
     bone, whole = real_ct
     generator = torch.Generator().manual_seed(3)
     truth = warpdrr.sample_poses(8, "gao", generator=generator)
-    offset = (2 * torch.rand(8, 6, generator=generator, dtype=truth.dtype) - 1) * torch.tensor([10.0] * 3 + [15.0] * 3)
-    start = truth + offset
+    start = warpdrr.perturb_poses(truth, 10.0, 15.0, generator)
     target = warpdrr.simulate_xray(whole, truth, geometry, seed=0, **warpdrr.simulate.REALISM_LEVELS["full"])
     points = bone_points(bone, generator=torch.Generator().manual_seed(0))
     paper = warpdrr.register(bone, target, geometry, start, method="intensity", similarity="grad_ncc")

@@ -12,6 +12,7 @@ from .geometry import (
     euler_to_matrix,
     matrix_to_axis_angle,
     matrix_to_euler,
+    perturb_poses,
     pose_to_rt,
     sample_poses,
 )

@@ -37,6 +37,7 @@ __all__ = [
     "check_pose",
     "POSE_RANGES",
     "sample_poses",
+    "perturb_poses",
 ]
 
 
@@ -491,3 +492,20 @@ def sample_poses(
     rot, trans = POSE_RANGES[pose_range]
     half = torch.tensor([rot] * 3 + [trans] * 3, dtype=dtype)
     return (torch.rand((n, 6), generator=generator, dtype=dtype) * 2 - 1) * half
+
+
+def perturb_poses(
+    poses: torch.Tensor, rot_deg: float, trans_mm: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """(B, 6) ``poses`` plus offsets drawn uniformly and independently per parameter, within
+    +-``rot_deg`` for each rotation (deg) and +-``trans_mm`` for each translation (mm): starts near
+    a known pose, where an initializer leaves a case. The offsets are drawn on the CPU in the poses'
+    dtype (pass a seeded CPU ``generator`` for reproducible draws) and moved to their device.
+    """
+    check_pose(poses, "poses")
+    for name, value in (("rot_deg", rot_deg), ("trans_mm", trans_mm)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+    offsets = 2 * torch.rand(poses.shape, generator=generator, dtype=poses.dtype) - 1
+    half = torch.tensor([float(rot_deg)] * 3 + [float(trans_mm)] * 3, dtype=poses.dtype)
+    return poses + (offsets * half).to(poses.device)
