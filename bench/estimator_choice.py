@@ -75,11 +75,9 @@ CONFIGS = {
     "xray-default-bone": ("bone", dict(method="xray")),
     # REFINE_LEVELS: 5 x 5 local NCC at 2x and 1x; the same with 9 x 9 windows.
     "xray-refine-whole": ("whole", dict(method="xray", levels=REFINE_LEVELS)),
+    "xray-local9-21-whole": _xray("whole", similarity=functools.partial(warpdrr.similarity.local_ncc, patch=9)),
     # register_best_of: both the default pyramid and REFINE_LEVELS, the lower full-resolution local NCC kept.
     "xray-best-of-whole": ("whole", dict(candidates=DEFAULT_CANDIDATES)),
-    "xray-local9-21-whole": ("whole", dict(method="xray", levels=tuple(
-        Level(factor=f, similarity=functools.partial(warpdrr.similarity.local_ncc, patch=9),
-              max_iters=100 if f == 1 else 60) for f in (2, 1)))),
 }
 
 
