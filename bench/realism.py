@@ -182,8 +182,11 @@ def _figure(rows, path: Path) -> None:
 def main(argv=None) -> int:
     a = parse_args(argv)
     out = report.check_output(a.out, TITLE)
-    tag = "_".join(a.ranges) + ("" if list(a.starts) == list(STARTS) else "_" + "_".join(a.starts))
-    tag += "" if list(a.levels) == list(warpdrr.simulate.REALISM_LEVELS) else "_" + "_".join(a.levels)
+    # What the run leaves out or adds: named in the files' names (starts, levels) and in the heading.
+    narrowed = {name: chosen for name, chosen, default in (
+        ("starts", a.starts, STARTS), ("levels", a.levels, warpdrr.simulate.REALISM_LEVELS),
+        ("estimators", a.estimators, DEFAULT_ESTIMATORS)) if list(chosen) != list(default)}
+    tag = "_".join([*a.ranges, *narrowed.get("starts", []), *narrowed.get("levels", [])])
     csv_path = check_output(out.with_name(f"{out.stem}_{tag}.csv"), suffixes=(".csv",), overwrite=True, what="CSV")
     png_path = check_output(out.with_name(f"{out.stem}_{tag}.png"), suffixes=(".png",), overwrite=True, what="figure")
     device = torch.device(a.device)
@@ -255,11 +258,9 @@ def main(argv=None) -> int:
     lines += [f"- {note}" for note in notes] + ([""] if notes else [])
     lines += report.table(columns, cells)
     heading = f"{device.type.upper()}, {', '.join(a.ranges)}, {a.detector} x {a.detector}, {a.cases} cases"
-    # Name what a section leaves out or adds, so that no two sections read the same.
-    for name, chosen, default in (("levels", a.levels, list(warpdrr.simulate.REALISM_LEVELS)),
-                                  ("starts", a.starts, list(STARTS)), ("estimators", a.estimators, DEFAULT_ESTIMATORS)):
-        if list(chosen) != list(default):
-            heading += f", {name} {'/'.join(chosen)}"
+    for name in ("levels", "starts", "estimators"):  # so that no two sections read the same
+        if name in narrowed:
+            heading += f", {name} {'/'.join(narrowed[name])}"
     if a.patient_checkpoint:
         heading += ", patient checkpoint"
     report.write_section(out, TITLE, HOW_MEASURED, heading,
