@@ -90,3 +90,30 @@ def test_on_oblique_radiographs_it_recovers_what_either_level_set_does():
     either = ok[0] | ok[1]
     assert bool((ok[2] | ~either).all()), [o.tolist() for o in ok]
     assert best.results[1].stage_names == [f"local_ncc@{s}x{s}" for s in (16, 32)]
+
+
+def test_the_judge_sees_the_pixels_the_shared_mask_options_ask_for():
+    """cut_mask and faces given to every run also decide the judge's pixels."""
+    n = 16
+    k, i, j = torch.meshgrid(*(torch.arange(n, dtype=torch.float32) - (n - 1) / 2,) * 3, indexing="ij")
+    values = torch.full((n, n, n), 0.0192)  # water cut at every face, with a bone ball to register by
+    values += 0.05 * (((k - 2.0) ** 2 + (i + 3.0) ** 2 + (j - 1.0) ** 2) <= 9).float()
+    volume = warpdrr.Volume(values, (4.0,) * 3)
+    geometry = Geometry(sdd=1020.0, sid=800.0, height=16, width=16, pixel_size=4.0, step=2.0)
+    truth = torch.tensor([[30.0, 0.0, 0.0, 0.0, 0.0, 0.0], [-25.0, 10.0, 0.0, 0.0, 0.0, 0.0]])
+    target, init = warpdrr.render(volume, truth, geometry), truth + torch.tensor([3.0, 0, 0, 4.0, 0, 0])
+    candidates = ({"schedule": Schedule(max_iters=1)}, {"schedule": Schedule(max_iters=3)})
+    judged = {}
+    for label, options, cuts in (("default", {}, cut_faces(volume)),
+                                 ("superior", {"faces": "superior"}, cut_faces(volume, ("superior",))),
+                                 ("no cut mask", {"cut_mask": False}, None)):
+        best = register_best_of(volume, target, geometry, init, candidates=candidates, levels=(1,), **options)
+        for k, result in enumerate(best.results):
+            seen = None if cuts is None else cuts.mask(result.pose, geometry)
+            expected = warpdrr.similarity.local_ncc(warpdrr.render(volume, result.pose, geometry), target, mask=seen)
+            torch.testing.assert_close(best.judged[:, k], expected.to(torch.float64), rtol=0, atol=0, msg=label)
+        judged[label] = best.judged
+    # The three settings mask different pixels here, so a judge that ignored them would fail above.
+    assert not torch.equal(judged["default"], judged["superior"])
+    assert not torch.equal(judged["default"], judged["no cut mask"])
+    assert not torch.equal(judged["superior"], judged["no cut mask"])

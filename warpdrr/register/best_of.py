@@ -19,9 +19,8 @@ import torch
 from ..geometry import Geometry, Volume
 from ..render import render
 from ..similarity import get_similarity
-from .masks import cut_faces
 from .methods import accepts_mask
-from .xray_method import REFINE_LEVELS
+from .xray_method import REFINE_LEVELS, cut_faces_from_options
 
 __all__ = ["BestOf", "register_best_of", "DEFAULT_CANDIDATES"]
 
@@ -75,8 +74,10 @@ def register_best_of(
         candidates: a non-empty sequence of dicts of :func:`warpdrr.register` keyword arguments, one
             run each (default: the default pyramid, then ``levels=REFINE_LEVELS``).
         judge: a similarity name in :data:`warpdrr.similarity.SIMILARITIES` or a callable taking
-            ``mask=``; it compares each run's DRR at the target's detector with the target. On a tie
-            the earlier candidate is kept.
+            ``mask=``; it compares each run's DRR at the target's detector with the target, over
+            the pixels of ``mask`` and of the cut-face mask that ``options``' ``cut_mask`` and
+            ``faces`` ask for (defaults as for method 'xray'), the same pixels for every run. On a
+            tie the earlier candidate is kept.
         **options: passed to every run (a candidate's own keys take precedence).
 
     Raises:
@@ -94,18 +95,20 @@ def register_best_of(
     loss_of = get_similarity(judge)
     if not accepts_mask(loss_of):
         raise TypeError(f"register_best_of: judge {getattr(loss_of, '__name__', judge)!r} takes no mask keyword")
+    cuts = cut_faces_from_options(volume, options)
     results = [register(volume, target, geometry, init_pose, mask=mask, **{**options, **candidate})
                for candidate in candidates]
     device = volume.device
     images = (target if target.ndim == 3 else target[None]).to(device)
-    cuts = cut_faces(volume)
+    shared = None if mask is None else mask.to(device=device, dtype=torch.bool)
     judged = []
     with torch.no_grad():
         for result in results:
             pose = result.pose.to(device)
-            seen = cuts.mask(pose, geometry)
-            if mask is not None:
-                seen = seen & mask.to(device=device, dtype=torch.bool)
+            seen = shared
+            if cuts is not None:
+                clear = cuts.mask(pose, geometry)
+                seen = clear if seen is None else clear & seen
             moving = render(volume, pose, geometry)
             loss = loss_of(moving, images.to(moving.dtype), mask=seen).to(torch.float64)
             usable = result.credible.to(device) & torch.isfinite(loss)

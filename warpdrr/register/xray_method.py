@@ -41,8 +41,9 @@ from dataclasses import dataclass
 
 import torch
 
+from ..geometry import Volume
 from ..similarity import get_similarity
-from .masks import FACES, cut_faces
+from .masks import FACES, CutFaces, cut_faces
 from .methods import Method, Schedule, Stage, accepts_mask, check_settings, register_method
 
 __all__ = ["XrayMethod", "Level", "DEFAULT_LEVELS", "REFINE_LEVELS", "DEFAULT_HOOK_EVERY", "MIN_DEFAULT_SIDE",
@@ -137,6 +138,27 @@ def _levels(value) -> tuple:
     return tuple(out)
 
 
+def cut_faces_from_options(volume: Volume, options: dict) -> CutFaces | None:
+    """The :class:`~warpdrr.register.masks.CutFaces` of ``volume`` that ``options`` (``cut_mask``,
+    ``faces``, as :func:`warpdrr.register` takes them for method 'xray') ask for; None when they turn
+    the mask off or no requested face of the volume is cut.
+
+    Raises:
+        ValueError naming the option for a ``cut_mask`` that is not a bool or unknown ``faces``.
+    """
+    use_mask = options.get("cut_mask", True)
+    if not isinstance(use_mask, bool):
+        raise ValueError(f"method 'xray': cut_mask must be True or False, got {use_mask!r}")
+    faces = options.get("faces", ("superior", "inferior"))
+    faces = (faces,) if isinstance(faces, str) else faces
+    if not isinstance(faces, (tuple, list)) or not faces or any(f not in FACES for f in faces):
+        raise ValueError(f"method 'xray': faces must be names from {sorted(FACES)}, got {faces!r}")
+    if not use_mask:
+        return None
+    cuts = cut_faces(volume, tuple(faces))
+    return None if cuts.extrusion is None else cuts
+
+
 class XrayMethod(Method):
     """Coarse-to-fine masked-similarity registration for radiograph targets (module docstring)."""
 
@@ -155,13 +177,6 @@ class XrayMethod(Method):
             levels = tuple(lv for lv in DEFAULT_LEVELS if lv.factor == 1 or (
                 side // lv.factor >= MIN_DEFAULT_SIDE and geometry.height % lv.factor == 0
                 and geometry.width % lv.factor == 0))
-        use_mask = extra.get("cut_mask", True)
-        if not isinstance(use_mask, bool):
-            raise ValueError(f"method 'xray': cut_mask must be True or False, got {use_mask!r}")
-        faces = extra.get("faces", ("superior", "inferior"))
-        faces = (faces,) if isinstance(faces, str) else faces
-        if not isinstance(faces, (tuple, list)) or not faces or any(f not in FACES for f in faces):
-            raise ValueError(f"method 'xray': faces must be names from {sorted(FACES)}, got {faces!r}")
         hook_every = extra.get("hook_every", DEFAULT_HOOK_EVERY)
         if not isinstance(hook_every, int) or isinstance(hook_every, bool) or hook_every < 1:
             raise ValueError(f"method 'xray': hook_every must be a positive integer, got {hook_every!r}")
@@ -171,9 +186,7 @@ class XrayMethod(Method):
                 raise ValueError(f"method 'xray': levels: factor {f} does not divide the "
                                  f"{geometry.height} x {geometry.width} detector into images of at least 3 x 3")
         user = options.schedule
-        cuts = cut_faces(volume, tuple(faces)) if use_mask else None
-        if cuts is not None and cuts.extrusion is None:
-            cuts = None
+        cuts = cut_faces_from_options(volume, extra)
         B = target.shape[0]
         stages = []
         for level in levels:
