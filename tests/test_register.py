@@ -631,56 +631,76 @@ def test_cuda_graphs_capture_the_other_similarities(similarity):
                    schedule=Schedule(optimizer="adam", max_iters=80))
 
 
-@pytest.mark.cuda
-def test_cuda_graphs_keep_cases_independent_of_their_batch():
-    volume, geometry, target, init, _ = _cuda_cases(6, seed=1)
+def _rows_of(result, rows):
+    """The cases ``rows`` of a batched result, as a result of those cases alone."""
+    index = torch.tensor(rows)
+    return dataclasses.replace(
+        result, status=[result.status[r] for r in rows], losses=[result.losses[r] for r in rows],
+        **{name: getattr(result, name)[index.to(getattr(result, name).device)]
+           for name in ("pose", "iterations", "stage_iterations", "final_loss", "initial_loss")})
 
-    def run(rows, target, **options):
-        return register(volume, target[rows], geometry, init[rows], **options)
 
-    everything = list(range(len(init)))
-    for options, check in (({"schedule": Schedule(max_iters=6)}, _assert_same_iterates), ({}, None)):
-        batched = run(everything, target, **options)
-        assert batched.stage_loops == ["device"]
-        spread = [] if check else _rounding_spread(lambda t: run(everything, t), target)
-        for rows in ([0], [2, 5], [1, 3, 4]):
-            alone = run(rows, target, **options)
-            index = torch.tensor(rows)
+_SUBSETS = ([0], [2, 5], [1, 3, 4])
 
-            def part(result):
-                return dataclasses.replace(
-                    result, status=[result.status[r] for r in rows], losses=[result.losses[r] for r in rows],
-                    **{name: getattr(result, name)[index.to(getattr(result, name).device)]
-                       for name in ("pose", "iterations", "stage_iterations", "final_loss", "initial_loss")})
 
-            if check:
-                check(part(batched), alone)
-            else:
-                _assert_within_rounding(part(batched), alone, [part(s) for s in spread])
+def _register_rows(seed, **options):
+    volume, geometry, target, init, _ = _cuda_cases(6, seed=seed)
+    return target, lambda rows, target: register(volume, target[rows], geometry, init[rows], **options)
 
 
 @pytest.mark.cuda
-def test_cuda_graphs_run_stages_with_hooks_and_channel_stacks_as_the_host_loop():
+def test_cuda_graphs_keep_the_iterates_of_cases_independent_of_their_batch():
+    target, run = _register_rows(1, schedule=Schedule(max_iters=6))
+    batched = run(list(range(6)), target)
+    assert batched.stage_loops == ["device"]
+    for rows in _SUBSETS:
+        _assert_same_iterates(_rows_of(batched, rows), run(rows, target))
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_keep_the_results_of_cases_independent_of_their_batch():
+    target, run = _register_rows(1)
+    everything = list(range(6))
+    batched = run(everything, target)
+    assert batched.stage_loops == ["device"]
+    spread = _rounding_spread(lambda t: run(everything, t), target)
+    for rows in _SUBSETS:
+        _assert_within_rounding(_rows_of(batched, rows), run(rows, target), [_rows_of(s, rows) for s in spread])
+
+
+def _hooked_channel_runs(max_iters):
+    """register with _ChannelsWithHook in both loops: results and the hook's calls that had running cases."""
     volume, geometry, target, init, _ = _cuda_cases(6, seed=6)
-    for max_iters in (6, 60):
-        results, calls = {}, {}
-        for loop in ("host", "auto"):
-            method = _ChannelsWithHook()
-            results[loop] = register(volume, target, geometry, init, method=method,
-                                     schedule=Schedule(max_iters=max_iters), loop=loop)
-            calls[loop] = [c for c in method.calls if bool(c[1].any())]
-        assert results["auto"].stage_loops == ["device", "device"]
-        if max_iters == 6:
-            # Iterate by iterate: the hook sees the same poses and running cases in both loops.
-            _assert_same_iterates(results["host"], results["auto"])
-            assert len(calls["host"]) == len(calls["auto"]) >= 4
-            for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["auto"]):
-                assert torch.equal(active_a, active_b)
-                torch.testing.assert_close(pose_b, pose_a, atol=1e-4, rtol=0)
-        else:
-            spread = _rounding_spread(lambda t: register(volume, t, geometry, init, method=_ChannelsWithHook(),
-                                                         schedule=Schedule(max_iters=60), loop="host"), target)
-            _assert_within_rounding(results["host"], results["auto"], spread)
+    results, calls = {}, {}
+    for loop in ("host", "auto"):
+        method = _ChannelsWithHook()
+        results[loop] = register(volume, target, geometry, init, method=method,
+                                 schedule=Schedule(max_iters=max_iters), loop=loop)
+        calls[loop] = [c for c in method.calls if bool(c[1].any())]
+    assert results["auto"].stage_loops == ["device", "device"]
+
+    def host_run(target):
+        return register(volume, target, geometry, init, method=_ChannelsWithHook(),
+                        schedule=Schedule(max_iters=max_iters), loop="host")
+
+    return results, calls, host_run, target
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_run_hooked_channel_stages_iterate_by_iterate_as_the_host_loop():
+    results, calls, _, _ = _hooked_channel_runs(6)
+    _assert_same_iterates(results["host"], results["auto"])
+    # The hook sees the same poses and running cases in both loops.
+    assert len(calls["host"]) == len(calls["auto"]) >= 4
+    for (pose_a, active_a), (pose_b, active_b) in zip(calls["host"], calls["auto"]):
+        assert torch.equal(active_a, active_b)
+        torch.testing.assert_close(pose_b, pose_a, atol=1e-4, rtol=0)
+
+
+@pytest.mark.cuda
+def test_cuda_graphs_run_hooked_channel_stages_to_the_host_loops_result():
+    results, _, host_run, target = _hooked_channel_runs(60)
+    _assert_within_rounding(results["host"], results["auto"], _rounding_spread(host_run, target))
 
 
 @pytest.mark.cuda
