@@ -117,3 +117,43 @@ def test_the_judge_sees_the_pixels_the_shared_mask_options_ask_for():
     assert not torch.equal(judged["default"], judged["superior"])
     assert not torch.equal(judged["default"], judged["no cut mask"])
     assert not torch.equal(judged["superior"], judged["no cut mask"])
+
+
+def test_restarts_keep_per_case_the_offset_start_the_judge_prefers():
+    volume = warpdrr.pelvis_phantom(20, shape=32)
+    geometry = Geometry.paper(step=4.0).with_detector(32)
+    truth = torch.tensor([[30.0, 0, 0, 0, 0, 0], [0, -30.0, 0, 5.0, 0, 0], [2.0, 3.0, 0, 0, 0, 0]])
+    target, init = warpdrr.render(volume, truth, geometry), torch.zeros(3, 6)
+    offsets = torch.tensor([[25.0, 0, 0, 0, 0, 0], [0, -25.0, 0, 0, 0, 0]])
+    # 15 iterations cannot cover 30 deg (Adam moves about 0.6 deg per iteration), 5 deg they can.
+    short = ({"schedule": Schedule(max_iters=15)},)
+    best = register_best_of(volume, target, geometry, init, candidates=short, offsets=offsets, truth=truth, levels=(1,))
+    assert len(best.results) == 3 and best.judged.shape == (3, 3)
+    for s, result in enumerate(best.results):
+        expected_start = init if s == 0 else init + offsets[s - 1]
+        assert torch.equal(result.init_pose, expected_start) and len(result) == 3
+    mtre = torch.stack([r.errors["mtre"] for r in best.results], 1)
+    alone = register_best_of(volume, target, geometry, init, candidates=short, truth=truth, levels=(1,))
+    assert torch.equal(alone.results[0].pose, best.results[0].pose)  # start 0 is the run without restarts
+    assert (mtre[:2, 0] > 10).all(), "the first two cases should be out of reach from the start itself"
+    assert best.choice.tolist() == mtre.argmin(1).tolist() == [1, 2, 0]
+    kept = warpdrr.metrics.pose_errors(best.pose, truth, bone_points(volume))["mtre"]
+    assert (kept < 10).all(), kept
+
+
+@pytest.mark.parametrize("offsets, message", [
+    (torch.zeros(0, 6), r"\(K, 6\) tensor with K >= 1"),
+    (torch.zeros(2, 5), r"\(K, 6\) tensor with K >= 1"),
+    ([[10.0, 0, 0, 0, 0, 0]], r"\(K, 6\) tensor with K >= 1"),
+    (torch.tensor([[float("nan"), 0, 0, 0, 0, 0]]), "finite floating-point"),
+])
+def test_bad_offsets_are_named(phantom_case, offsets, message):
+    volume, geometry, target, init = phantom_case
+    with pytest.raises(ValueError, match=message):
+        register_best_of(volume, target, geometry, init, offsets=offsets)
+
+
+def test_restarts_need_one_start_per_case(phantom_case):
+    volume, geometry, target, init = phantom_case
+    with pytest.raises(ValueError, match=r"init_pose must be \(6,\), \(1, 6\) or \(3, 6\)"):
+        register_best_of(volume, target, geometry, init[:2], offsets=torch.ones(1, 6))

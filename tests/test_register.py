@@ -17,6 +17,7 @@ from warpdrr.register import (
     Method,
     Parameterisation,
     RegistrationOptions,
+    RegistrationResult,
     Schedule,
     Stage,
     register_method,
@@ -108,6 +109,28 @@ def test_a_case_does_not_depend_on_its_batch(volume):
         assert alone.iterations.tolist() == batched.iterations[b : b + 1].tolist()
         assert torch.equal(alone.pose[0], batched.pose[b])
         assert torch.equal(alone.losses[0], batched.losses[b])
+
+
+def test_select_gives_cases_as_registered_alone_and_concatenate_undoes_it(volume):
+    truth = torch.tensor([[4.0, -3.0, 5.0, 6.0, -5.0, 8.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [-6.0, 4.0, 2.0, 9.0, 7.0, -9.0]])
+    init = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 2.0, 2.0, 2.0], [-3.0, 0.0, 0.0, 5.0, 5.0, 0.0]])
+    target, schedule = render(volume, truth, GEOMETRY), Schedule(max_iters=30)
+    batched = register(volume, target, GEOMETRY, init, truth=truth, schedule=schedule)
+    picked, rows = batched.select([2, 0]), [2, 0]
+    alone = register(volume, target[rows], GEOMETRY, init[rows], truth=truth[rows], schedule=schedule)
+    for name in ("pose", "init_pose", "iterations", "converged", "credible", "initial_loss", "final_loss",
+                 "stage_iterations"):
+        assert torch.equal(getattr(picked, name), getattr(alone, name)), name
+    assert picked.status == alone.status and len(picked) == 2
+    assert all(torch.equal(a, b) for a, b in zip(picked.losses, alone.losses))
+    assert picked.errors.keys() == alone.errors.keys()
+    assert all(torch.equal(picked.errors[k], alone.errors[k]) for k in alone.errors)
+    joined = RegistrationResult.concatenate([batched.select([0]), batched.select([1, 2])])
+    assert torch.equal(joined.pose, batched.pose) and joined.status == batched.status
+    assert torch.equal(joined.errors["mtre"], batched.errors["mtre"])
+    for bad in ([], [3], [-1]):
+        with pytest.raises(ValueError, match="rows must be a non-empty sequence of indices below 3"):
+            batched.select(bad)
 
 
 @pytest.mark.parametrize("rotation", ["increment", "axis_angle", "euler"])

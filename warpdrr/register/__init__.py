@@ -10,6 +10,7 @@ documented in :mod:`warpdrr.register.optimize`, what makes a result credible in
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 
 import torch
@@ -93,6 +94,25 @@ class RegistrationResult:
 
     def __len__(self) -> int:
         return self.pose.shape[0]
+
+    def select(self, rows) -> "RegistrationResult":
+        """The result of the cases ``rows`` (a sequence of indices, in that order), as if they had been
+        registered alone; ``wall_time`` stays the whole call's. :meth:`concatenate` undoes it."""
+        rows = [int(r) for r in rows]
+        if not rows or any(not 0 <= r < len(self) for r in rows):
+            raise ValueError(f"select: rows must be a non-empty sequence of indices below {len(self)}, got {rows}")
+
+        def take(tensor):
+            return tensor[torch.tensor(rows, device=tensor.device)]
+
+        return dataclasses.replace(
+            self, pose=take(self.pose), init_pose=take(self.init_pose), iterations=take(self.iterations),
+            status=[self.status[r] for r in rows], converged=take(self.converged), credible=take(self.credible),
+            initial_loss=take(self.initial_loss), final_loss=take(self.final_loss),
+            losses=[self.losses[r] for r in rows], stage_iterations=take(self.stage_iterations),
+            errors=None if self.errors is None else {key: take(value) for key, value in self.errors.items()},
+            trace_path=None,
+        )
 
     @classmethod
     def concatenate(cls, parts: list["RegistrationResult"]) -> "RegistrationResult":

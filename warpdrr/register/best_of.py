@@ -22,10 +22,34 @@ from ..similarity import get_similarity
 from .methods import accepts_mask
 from .xray_method import REFINE_LEVELS, cut_faces_from_options
 
-__all__ = ["BestOf", "register_best_of", "DEFAULT_CANDIDATES"]
+__all__ = ["BestOf", "register_best_of", "DEFAULT_CANDIDATES", "RESTART_OFFSETS"]
 
 # The default pyramid for its capture range, REFINE_LEVELS for its accuracy near the truth.
 DEFAULT_CANDIDATES = ({}, {"levels": REFINE_LEVELS})
+
+# Restarts 10 deg about x (cranio-caudal tilt) and y (LAO / RAO) either way: the axes along which an
+# oblique view's wrong minima lie in docs/estimator.md, at the size of a near start's error.
+RESTART_OFFSETS = torch.tensor([[10.0, 0, 0, 0, 0, 0], [-10.0, 0, 0, 0, 0, 0],
+                                [0, 10.0, 0, 0, 0, 0], [0, -10.0, 0, 0, 0, 0]])
+
+
+def _restarts(init_pose: torch.Tensor, offsets, cases: int) -> torch.Tensor:
+    """(cases * (K + 1), 6): the starts, then each offset added to them (K = 0 without offsets)."""
+    starts = init_pose[None] if init_pose.ndim == 1 else init_pose
+    if offsets is None:
+        return starts
+    if not isinstance(offsets, torch.Tensor) or offsets.ndim != 2 or offsets.shape[1] != 6 or not offsets.shape[0]:
+        shape = tuple(offsets.shape) if isinstance(offsets, torch.Tensor) else type(offsets).__name__
+        raise ValueError(f"register_best_of: offsets must be a (K, 6) tensor with K >= 1, got {shape}")
+    if not offsets.is_floating_point() or not bool(torch.isfinite(offsets).all()):
+        raise ValueError("register_best_of: offsets must be finite floating-point poses (deg, mm)")
+    if starts.ndim == 2 and starts.shape[0] == 1:
+        starts = starts.expand(cases, starts.shape[1])
+    if starts.ndim != 2 or tuple(starts.shape) != (cases, 6):
+        raise ValueError(f"register_best_of: init_pose must be (6,), (1, 6) or ({cases}, 6) for {cases} target "
+                         f"images, got {tuple(init_pose.shape)}")
+    shifted = starts[None] + offsets.to(device=starts.device, dtype=starts.dtype)[:, None]
+    return torch.cat([starts, shifted.reshape(-1, 6)])
 
 
 @dataclass
@@ -35,9 +59,11 @@ class BestOf:
     Attributes:
         pose: (B, 6) the kept poses (rx, ry, rz deg; tx, ty, tz mm).
         choice: (B,) int64, the index in ``results`` of the run each case's pose comes from.
-        judged: (B, K) float64, the judge's loss of each run's final pose (inf for a run whose case
-            is not credible or whose loss is not finite).
-        results: the K :class:`~warpdrr.register.RegistrationResult`, one per candidate.
+        judged: (B, len(results)) float64, the judge's loss of each run's final pose (inf for a run
+            whose case is not credible or whose loss is not finite).
+        results: the :class:`~warpdrr.register.RegistrationResult` of every run, one per candidate and
+            start, candidate-major (with K offsets, candidate c from start s is ``results[c * (K + 1) +
+            s]``; start 0 is ``init_pose`` itself).
     """
 
     pose: torch.Tensor
@@ -65,6 +91,7 @@ def register_best_of(
     candidates=DEFAULT_CANDIDATES,
     judge="local_ncc",
     mask: torch.Tensor | None = None,
+    offsets: torch.Tensor | None = None,
     **options,
 ) -> BestOf:
     """Register with each of ``candidates`` and keep per case the pose ``judge`` rates best.
@@ -78,6 +105,10 @@ def register_best_of(
             the pixels of ``mask`` and of the cut-face mask that ``options``' ``cut_mask`` and
             ``faces`` ask for (defaults as for method 'xray'), the same pixels for every run. On a
             tie the earlier candidate is kept.
+        offsets: optional (K, 6) pose offsets (rx, ry, rz deg; tx, ty, tz mm), e.g.
+            :data:`RESTART_OFFSETS`: every candidate also runs from ``init_pose`` plus each offset,
+            in the same batch as the start itself (restarts: a larger batch costs little more on a
+            GPU, proportionally more on a CPU).
         **options: passed to every run (a candidate's own keys take precedence).
 
     Raises:
@@ -95,11 +126,28 @@ def register_best_of(
     loss_of = get_similarity(judge)
     if not accepts_mask(loss_of):
         raise TypeError(f"register_best_of: judge {getattr(loss_of, '__name__', judge)!r} takes no mask keyword")
+    for name, value in (("target", target), ("init_pose", init_pose)):
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"register_best_of: {name} must be a torch tensor, got {type(value).__name__}")
     cuts = cut_faces_from_options(volume, options)
-    results = [register(volume, target, geometry, init_pose, mask=mask, **{**options, **candidate})
-               for candidate in candidates]
     device = volume.device
-    images = (target if target.ndim == 3 else target[None]).to(device)
+    images = target[None] if target.ndim == 2 else target[:, 0] if target.ndim == 4 and target.shape[1] == 1 else target
+    B = images.shape[0]
+    starts = _restarts(init_pose, offsets, B)
+    S = starts.shape[0] // B if offsets is not None else 1
+    shared_options = dict(options)
+    if S > 1:  # the per-case arguments, once per start
+        if isinstance(mask, torch.Tensor):
+            shared_options["mask"] = (mask if mask.ndim == 3 else mask[None].expand(B, *mask.shape)).repeat(S, 1, 1)
+        truth = options.get("truth")
+        if isinstance(truth, torch.Tensor):
+            shared_options["truth"] = (truth[None] if truth.ndim == 1 else truth).repeat(S, 1)
+    shared_options.setdefault("mask", mask)
+    runs = [register(volume, images.repeat(S, *([1] * (images.ndim - 1))), geometry, starts,
+                     **{**shared_options, **candidate}) for candidate in candidates]
+    # One result per candidate and start, candidate-major: start s of the batch holds rows s*B .. s*B+B-1.
+    results = [run.select(range(s * B, (s + 1) * B)) if S > 1 else run for run in runs for s in range(S)]
+    images = images.to(device)
     shared = None if mask is None else mask.to(device=device, dtype=torch.bool)
     judged = []
     with torch.no_grad():
