@@ -32,7 +32,7 @@ import warpdrr
 from bench import report
 from bench.xray_cases import (initializer_errors, load_real_ct, near_starts, points_of, run_estimator, summary,
                               targets)
-from warpdrr.register.best_of import DEFAULT_CANDIDATES
+from warpdrr.register.best_of import DEFAULT_CANDIDATES, RESTART_OFFSETS
 from warpdrr.register.xray_method import REFINE_LEVELS, Level
 
 TITLE = "Choosing the default estimator for X-ray-like targets"
@@ -78,6 +78,8 @@ CONFIGS = {
     "xray-local9-21-whole": _xray("whole", similarity=functools.partial(warpdrr.similarity.local_ncc, patch=9)),
     # register_best_of: both the default pyramid and REFINE_LEVELS, the lower full-resolution local NCC kept.
     "xray-best-of-whole": ("whole", dict(candidates=DEFAULT_CANDIDATES)),
+    # The same from the start and from 4 restarts about it (RESTART_OFFSETS), five times the work.
+    "xray-best-of-restarts-whole": ("whole", dict(candidates=DEFAULT_CANDIDATES, offsets=RESTART_OFFSETS)),
 }
 
 
@@ -168,8 +170,9 @@ def main(argv=None) -> int:
     lines += ["", f"Volume {a.volume}, {a.range} range, {a.shape}^3 voxels; detector {a.detector} x {a.detector} "
               f"(paper field of view), step {a.step} mm; {a.cases} cases per level and start, seed {a.seed}.", "",
               *report.table(columns, cells)]
-    heading = (f"{device.type.upper()}, {a.volume}, {a.range}, {a.detector} x {a.detector}, {'/'.join(a.levels)}: "
-               f"{', '.join(a.configs)}")
+    seed = f", seed {a.seed}" if a.seed else ""
+    heading = (f"{device.type.upper()}, {a.volume}, {a.range}, {a.detector} x {a.detector}, {a.cases} cases{seed}, "
+               f"{'/'.join(a.levels)}: {', '.join(a.configs)}")
     report.write_section(out, TITLE, HOW_MEASURED, heading,
                          report.configuration("estimator_choice", a, ignore=("out", "csv", "batch", "device")), lines)
     if a.csv:

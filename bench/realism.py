@@ -17,11 +17,12 @@ Estimators: ``paper`` (``method="intensity", similarity="grad_ncc"`` on the bone
 paper's Intensity), ``default`` (``warpdrr.register``'s ``DEFAULT_METHOD`` with its defaults on
 the whole CT, see docs/estimator.md) and, at the "clean" level only (bone-only targets),
 ``default-bone``: the default on the bone-only volume; ``refine`` (only when named) the default with
-``levels=REFINE_LEVELS`` on the whole CT, and ``best-of`` (only when named) ``register_best_of`` with
-its default candidates. Each start also gets an initializer-only row. Reported per
-range, level, start and estimator: success (mTRE < 10 mm on bone points, ``warpdrr.metrics``),
-rotation and translation RMSE (mean of per-case RMSE), median mTRE, median iterations, registration
-seconds per case (batches of ``--batch`` cases together, so a case's share of the batch's wall time).
+``levels=REFINE_LEVELS`` on the whole CT, ``best-of`` (only when named) ``register_best_of`` with
+its default candidates, and ``best-of-restarts`` the same from ``RESTART_OFFSETS`` too. Each start
+also gets an initializer-only row. Reported per range, level, start and estimator: success (mTRE <
+10 mm on bone points, ``warpdrr.metrics``), rotation and translation RMSE (mean of per-case RMSE),
+median mTRE, median iterations, registration seconds per case (batches of ``--batch`` cases
+together, so a case's share of the batch's wall time).
 
     python -m bench.realism --device cuda                               # bench/results/realism.md, .csv, .png
     python -m bench.realism --device cpu --cases 8 --detector 32 --shape 48 --step 3 --levels full \\
@@ -48,7 +49,7 @@ import warpdrr
 from bench import report
 from bench.xray_cases import DEFAULT_CT, DEFAULT_LABELS, initializer_errors, load_real_ct, near_starts, points_of, run_estimator, summary, targets
 from warpdrr.outputs import atomic_write, atomic_write_text, check_output
-from warpdrr.register.best_of import DEFAULT_CANDIDATES
+from warpdrr.register.best_of import DEFAULT_CANDIDATES, RESTART_OFFSETS
 from warpdrr.register.xray_method import REFINE_LEVELS
 
 TITLE = "Registration against simulated radiographs of the real CT"
@@ -72,6 +73,7 @@ ESTIMATORS = {
     # Not run unless named: the levels offered for starts near the truth, and register_best_of.
     "refine": ("whole", dict(levels=REFINE_LEVELS), None),
     "best-of": ("whole", dict(candidates=DEFAULT_CANDIDATES), None),
+    "best-of-restarts": ("whole", dict(candidates=DEFAULT_CANDIDATES, offsets=RESTART_OFFSETS), None),
 }
 DEFAULT_ESTIMATORS = ["paper", "default", "default-bone"]
 _RANGE_SEED = {"gao": 2124, "extended": 2125}
@@ -98,7 +100,7 @@ def parse_args(argv=None):
     p.add_argument("--starts", nargs="+", default=list(STARTS), choices=list(STARTS))
     p.add_argument("--estimators", nargs="+", default=DEFAULT_ESTIMATORS, choices=list(ESTIMATORS),
                    help=f"default {' '.join(DEFAULT_ESTIMATORS)}; refine: levels=REFINE_LEVELS; "
-                        "best-of: register_best_of")
+                        "best-of: register_best_of; best-of-restarts: also from RESTART_OFFSETS")
     p.add_argument("--patient-checkpoint", type=_patient, action="append", default=[], metavar="RANGE=PATH",
                    help="a patient-specific initializer (init_net.fit) for RANGE; repeat for each range")
     p.add_argument("--detector", type=int, default=128, help="detector pixels per side (paper field of view)")
