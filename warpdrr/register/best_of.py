@@ -1,4 +1,4 @@
-"""Several registrations of the same cases from the same starts, keeping per case the pose a judge prefers.
+"""Several registrations of the same cases, keeping per case the pose a judge prefers.
 
 Level sets trade capture range against accuracy: the default pyramid (global and local NCC from a
 detector 4 times coarser) captures far starts, :data:`~warpdrr.register.xray_method.REFINE_LEVELS`
@@ -7,7 +7,9 @@ image. :func:`register_best_of` runs each set of options with :func:`warpdrr.reg
 volume at every run's final pose on the target's detector and keeps, per case, the pose whose image
 the ``judge`` similarity (default :func:`warpdrr.similarity.local_ncc`, over the pixels whose rays
 see no anatomy beyond the CT's cut faces, and the caller's ``mask``) rates best. ``docs/estimator.md``
-has the measurements. It costs the runs together plus one DRR per run.
+has the measurements. It costs the runs together plus one DRR per run. With ``offsets`` each
+candidate also runs from restarts about the starts, in the same batch, and the judge chooses among
+every candidate and start.
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ __all__ = ["BestOf", "register_best_of", "DEFAULT_CANDIDATES", "RESTART_OFFSETS"
 # The default pyramid for its capture range, REFINE_LEVELS for its accuracy near the truth.
 DEFAULT_CANDIDATES = ({}, {"levels": REFINE_LEVELS})
 
-# Restarts 10 deg about x (cranio-caudal tilt) and y (LAO / RAO) either way: the axes along which an
-# oblique view's wrong minima lie in docs/estimator.md, at the size of a near start's error.
+# Restarts 10 deg either way about x and y, the axes a C-arm view turns about (cranio-caudal tilt,
+# LAO / RAO), by about a near start's error; docs/estimator.md measures them.
 RESTART_OFFSETS = torch.tensor([[10.0, 0, 0, 0, 0, 0], [-10.0, 0, 0, 0, 0, 0],
                                 [0, 10.0, 0, 0, 0, 0], [0, -10.0, 0, 0, 0, 0]])
 
