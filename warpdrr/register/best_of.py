@@ -54,6 +54,14 @@ def _restarts(init_pose: torch.Tensor, offsets, cases: int) -> torch.Tensor:
     return torch.cat([starts, shifted.reshape(-1, 6)])
 
 
+def _once_per_start(value, case_ndim: int, starts: int):
+    """A per-case tensor of ``case_ndim`` dims repeated for the batch of every start; anything else
+    (None, a mask for every case, a bad argument for register to name) as it is."""
+    if starts == 1 or not isinstance(value, torch.Tensor) or value.ndim != case_ndim:
+        return value
+    return value.repeat(starts, *([1] * (case_ndim - 1)))
+
+
 @dataclass
 class BestOf:
     """The outcome of :func:`register_best_of`.
@@ -133,20 +141,17 @@ def register_best_of(
             raise TypeError(f"register_best_of: {name} must be a torch tensor, got {type(value).__name__}")
     cuts = cut_faces_from_options(volume, options)
     device = volume.device
-    images = target[None] if target.ndim == 2 else target[:, 0] if target.ndim == 4 and target.shape[1] == 1 else target
+    images = target[None] if target.ndim == 2 else target
+    if images.ndim == 4 and images.shape[1] == 1:
+        images = images[:, 0]
     B = images.shape[0]
     starts = _restarts(init_pose, offsets, B)
-    S = starts.shape[0] // B if offsets is not None else 1
-    shared_options = dict(options)
-    if S > 1:  # the per-case arguments, once per start
-        if isinstance(mask, torch.Tensor):
-            shared_options["mask"] = (mask if mask.ndim == 3 else mask[None].expand(B, *mask.shape)).repeat(S, 1, 1)
-        truth = options.get("truth")
-        if isinstance(truth, torch.Tensor):
-            shared_options["truth"] = (truth[None] if truth.ndim == 1 else truth).repeat(S, 1)
-    shared_options.setdefault("mask", mask)
-    runs = [register(volume, images.repeat(S, *([1] * (images.ndim - 1))), geometry, starts,
-                     **{**shared_options, **candidate}) for candidate in candidates]
+    S = 1 if offsets is None else starts.shape[0] // B
+    truth = options.pop("truth", None)
+    if isinstance(truth, torch.Tensor) and truth.ndim == 1:
+        truth = truth[None]
+    runs = [register(volume, _once_per_start(images, 3, S), geometry, starts, mask=_once_per_start(mask, 3, S),
+                     truth=_once_per_start(truth, 2, S), **{**options, **candidate}) for candidate in candidates]
     # One result per candidate and start, candidate-major: start s of the batch holds rows s*B .. s*B+B-1.
     results = [run.select(range(s * B, (s + 1) * B)) if S > 1 else run for run in runs for s in range(S)]
     images = images.to(device)
