@@ -654,15 +654,6 @@ def test_cuda_graphs_capture_the_other_similarities(similarity):
                    schedule=Schedule(optimizer="adam", max_iters=80))
 
 
-def _rows_of(result, rows):
-    """The cases ``rows`` of a batched result, as a result of those cases alone."""
-    index = torch.tensor(rows)
-    return dataclasses.replace(
-        result, status=[result.status[r] for r in rows], losses=[result.losses[r] for r in rows],
-        **{name: getattr(result, name)[index.to(getattr(result, name).device)]
-           for name in ("pose", "iterations", "stage_iterations", "final_loss", "initial_loss")})
-
-
 _SUBSETS = ([0], [2, 5], [1, 3, 4])
 
 
@@ -677,7 +668,7 @@ def test_cuda_graphs_keep_the_iterates_of_cases_independent_of_their_batch():
     batched = run(list(range(6)), target)
     assert batched.stage_loops == ["device"]
     for rows in _SUBSETS:
-        _assert_same_iterates(_rows_of(batched, rows), run(rows, target))
+        _assert_same_iterates(batched.select(rows), run(rows, target))
 
 
 @pytest.mark.cuda
@@ -688,7 +679,7 @@ def test_cuda_graphs_keep_the_results_of_cases_independent_of_their_batch():
     assert batched.stage_loops == ["device"]
     spread = _rounding_spread(lambda t: run(everything, t), target)
     for rows in _SUBSETS:
-        _assert_within_rounding(_rows_of(batched, rows), run(rows, target), [_rows_of(s, rows) for s in spread])
+        _assert_within_rounding(batched.select(rows), run(rows, target), [s.select(rows) for s in spread])
 
 
 def _hooked_channel_runs(max_iters):
