@@ -14,6 +14,7 @@ from PIL import Image
 
 import warpdrr
 from warpdrr.cli import EXIT_BAD_ARGUMENT, EXIT_NOT_CREDIBLE, build_parser, format_table, main
+from warpdrr.register import DEFAULT_METHOD
 
 from dicom_files import write_xray
 
@@ -93,11 +94,13 @@ def test_a_dicom_dx_simulated_from_the_real_ct_registers_through_the_cli(tmp_pat
     out = tmp_path / "result.json"
     start = [f"{v:g}" for v in (truth[0] + torch.tensor([3.0, -2.0, 2.0, 5.0, 4.0, -5.0])).tolist()]
     code = main(["register", "--ct", str(CT), "--shape", "48", "--step", "2", "--xray", str(dx), "--init", *start,
-                 "--similarity", "ncc", "--json", str(out)])
+                 "--json", str(out)])
     assert code == 0, capsys.readouterr().err
     result = json.loads(out.read_text())
     assert result["geometry"]["sdd"] == 1100.0 and result["geometry"]["sid"] == 750.0
-    assert result["status"] == "converged" and result["credible"] is True and result["iterations"] > 0
+    # The CLI registers X-ray files with the package's default estimator, as warpdrr.register does.
+    assert result["method"] == DEFAULT_METHOD == "xray"
+    assert result["status"] in ("converged", "max_iters") and result["credible"] is True and result["iterations"] > 0
     assert result["final_similarity"] < result["initial_similarity"]
     errors = warpdrr.metrics.pose_errors(torch.tensor([result["pose"]]), truth)
     assert float(errors["rot_rmse"][0]) < 2.0 and float(errors["trans_rmse"][0]) < 3.0, result["pose"]

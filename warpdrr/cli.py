@@ -114,9 +114,9 @@ def _default_device() -> str:
 
 
 def _default_method() -> str:
-    from . import register as reg
+    from .register import DEFAULT_METHOD
 
-    return getattr(reg, "DEFAULT_METHOD", "intensity")
+    return DEFAULT_METHOD
 
 
 # ------------------------------------------------------------------ parser
@@ -151,20 +151,23 @@ def _add_registration(p: argparse.ArgumentParser) -> None:
     from .similarity import SIMILARITIES
 
     p.add_argument("--method", choices=sorted(METHODS), default=_default_method(),
-                   help=f"registration method (default {_default_method()})")
+                   help=f"registration method (default {_default_method()}; the paper's estimator is intensity with "
+                        "--similarity grad_ncc)")
     p.add_argument("--similarity", choices=sorted(SIMILARITIES), default=None,
-                   help="similarity of the intensity stage (default: the method's own, grad_ncc for intensity)")
+                   help="similarity of every stage (default: the method's own: multiscale_ncc for xray, grad_ncc for "
+                        "intensity)")
     p.add_argument("--optimizer", choices=("sgd", "adam"), default=None,
-                   help="optimiser (default: the method's own, sgd for intensity, as the authors')")
+                   help="optimiser of every stage (default: the method's own: adam for xray, sgd for intensity, as the "
+                        "authors')")
     p.add_argument("--lr-rot", type=_positive, default=None, metavar="RAD",
                    help="rotation learning rate (radians); default the measured one")
     p.add_argument("--lr-trans", type=_positive, default=None, metavar="MM",
                    help="translation learning rate (mm); default the measured one")
     p.add_argument("--max-iters", type=_int_in(*MAX_ITERS_RANGE), default=None, metavar="N",
-                   help="iteration cap per stage (default: the method's, 300 for intensity)")
-    p.add_argument("--tol", type=_positive, default=None,
-                   help="stop when the std of the last 10 losses is below this (default: the method's, 1e-4 for "
+                   help="iteration cap per stage (default: the method's: 60, 60, 100 for the xray levels, 300 for "
                         "intensity)")
+    p.add_argument("--tol", type=_positive, default=None,
+                   help="stop a stage when the std of its last 10 losses is below this (default 1e-4, the authors')")
 
 
 def build_parser() -> argparse.ArgumentParser:
