@@ -10,8 +10,9 @@ uses the shipped one instead), then for each case draws a Gao-range pose, simula
 ("for processing", PixelIntensityRelationship LIN) DX of the CT at that pose with
 ``warpdrr.simulate_xray`` (tube spectrum, soft tissue, quantum noise, blur), writes it with pydicom
 (geometry in DistanceSourceToDetector / DistanceSourceToPatient / ImagerPixelSpacing), and runs
-``warpdrr register --ct CT --xray DX --initializer CKPT --json`` in-process. A case succeeds when
-the JSON's pose is within 2 deg rotation RMSE and 3 mm translation RMSE of the truth.
+``warpdrr register --ct CT --xray DX --initializer CKPT --method M --json`` in-process for each of
+``--methods`` (default: the package's default method), on the same DXs from the same start. A case
+succeeds when the JSON's pose is within 2 deg rotation RMSE and 3 mm translation RMSE of the truth.
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ def write_dx(path: Path, line_integrals: np.ndarray, geometry, i0: float = 40000
 def main(argv=None) -> int:
     import warpdrr
     from warpdrr.cli import main as warpdrr_main
+    from warpdrr.register import DEFAULT_METHOD, METHODS
 
     p = argparse.ArgumentParser(prog="python -m bench.dicom_cli", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -71,6 +73,8 @@ def main(argv=None) -> int:
     p.add_argument("--fit-seconds", type=float, default=240.0, help="init_net.fit's time budget (default 240)")
     p.add_argument("--cases", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--methods", nargs="+", default=[DEFAULT_METHOD], choices=sorted(METHODS),
+                   help=f"warpdrr register --method, each on the same cases (default {DEFAULT_METHOD})")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", required=True, help="results markdown (bench.report)")
     args = p.parse_args(argv)
@@ -88,31 +92,37 @@ def main(argv=None) -> int:
     else:
         initializer = args.initializer
     truths = warpdrr.geometry.sample_poses(args.cases, "gao", generator=torch.Generator().manual_seed(args.seed))
-    rows, successes = [], 0
+    dxs = []
     for i, truth in enumerate(truths):
         with torch.no_grad():
             image = warpdrr.simulate_xray(volume.to(args.device), truth[None].to(args.device), geometry,
                                           photons=1e4, blur_mm=1.0, seed=args.seed + i)[0].double().cpu().numpy()
-        dx = write_dx(work / f"case{i}.dcm", image, geometry)
-        result = work / f"case{i}.json"
-        code = warpdrr_main(["register", "--ct", args.ct, "--shape", str(args.shape), "--step", "2", "--xray", str(dx),
-                             "--initializer", initializer, "--device", args.device, "--json", str(result)])
-        r = json.loads(result.read_text()) if result.exists() else None
-        if r is None:
-            rows.append([i, code, "-", "-", "-", "-"])
-            continue
-        e = warpdrr.metrics.pose_errors(torch.tensor([r["pose"]]), truth[None])
-        s = warpdrr.metrics.pose_errors(torch.tensor([r["init_pose"]]), truth[None])
-        rot, trans = float(e["rot_rmse"][0]), float(e["trans_rmse"][0])
-        ok = rot < 2.0 and trans < 3.0
-        successes += ok
-        rows.append([i, code, f"{float(s['rot_rmse'][0]):.2f} / {float(s['trans_rmse'][0]):.2f}",
-                     f"{rot:.2f} / {trans:.2f}", r["status"], "yes" if ok else "no"])
+        dxs.append(write_dx(work / f"case{i}.dcm", image, geometry))
+    rows, successes = [], {method: 0 for method in args.methods}
+    for method in args.methods:  # the same DXs and the same initializer for every method
+        for i, (truth, dx) in enumerate(zip(truths, dxs)):
+            result = work / f"case{i}-{method}.json"
+            code = warpdrr_main(["register", "--ct", args.ct, "--shape", str(args.shape), "--step", "2", "--xray",
+                                 str(dx), "--initializer", initializer, "--method", method, "--device", args.device,
+                                 "--json", str(result)])
+            r = json.loads(result.read_text()) if result.exists() else None
+            if r is None:
+                rows.append([method, i, code, "-", "-", "-", "-"])
+                continue
+            e = warpdrr.metrics.pose_errors(torch.tensor([r["pose"]]), truth[None])
+            s = warpdrr.metrics.pose_errors(torch.tensor([r["init_pose"]]), truth[None])
+            rot, trans = float(e["rot_rmse"][0]), float(e["trans_rmse"][0])
+            ok = rot < 2.0 and trans < 3.0
+            successes[method] += ok
+            rows.append([method, i, code, f"{float(s['rot_rmse'][0]):.2f} / {float(s['trans_rmse'][0]):.2f}",
+                         f"{rot:.2f} / {trans:.2f}", r["status"], "yes" if ok else "no"])
     elapsed = time.perf_counter() - start
     lines = report.run_header(args.device, report.command("bench.dicom_cli", argv or sys.argv[1:]), seconds=elapsed)
-    lines += ["", f"{successes} of {args.cases} cases within 2 deg / 3 mm (initializer: "
-              f"{'init_net.fit, %g s' % args.fit_seconds if args.initializer is None else args.initializer}).", ""]
-    lines += report.table(["case", "exit", "start rot / trans RMSE", "final rot / trans RMSE", "status", "success"], rows)
+    started = 'init_net.fit, %g s' % args.fit_seconds if args.initializer is None else args.initializer
+    lines += [""] + [f"- `--method {method}`: {count} of {args.cases} cases within 2 deg / 3 mm (initializer: {started})."
+                     for method, count in successes.items()] + [""]
+    lines += report.table(["method", "case", "exit", "start rot / trans RMSE", "final rot / trans RMSE", "status",
+                           "success"], rows)
     heading = f"{args.device}, CT {args.shape}^3, DX {args.detector} px"
     report.write_section(out, TITLE, HOW, heading, report.configuration("dicom_cli", args, ignore=("out",)), lines)
     print("\n".join(lines))
