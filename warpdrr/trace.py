@@ -475,8 +475,8 @@ class RegistrationTracer:
         import rerun as rr
 
         pitch_x = g.pixel_size
-        pitch_y = getattr(g, "pixel_size_y", None) or g.pixel_size  # row pitch: Geometry (issue 23.2)
-        x0, y0 = getattr(g, "x0", 0.0), getattr(g, "y0", 0.0)  # detector centre offset, mm
+        pitch_y = g.pixel_size_y
+        x0, y0 = g.x0, g.y0
         # Pixel j's centre is at x = x0 + (j - (W-1)/2) * pitch_x, i.e. at image coordinate j + 0.5.
         principal = [g.width / 2 - x0 / pitch_x, g.height / 2 - y0 / pitch_y]
         return rr.Pinhole(

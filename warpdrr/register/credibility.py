@@ -27,8 +27,8 @@ __all__ = ["detector_bounds", "content_corners", "on_detector", "depth_in_range"
 def detector_bounds(geometry: Geometry) -> tuple[float, float, float, float]:
     """(x_min, x_max, y_min, y_max) in mm of the detector's pixel area in its plane, camera x along
     columns and y along rows (the pixels' outer edges)."""
-    pitch_y = getattr(geometry, "pixel_size_y", None) or geometry.pixel_size
-    x0, y0 = float(getattr(geometry, "x0", 0.0)), float(getattr(geometry, "y0", 0.0))
+    pitch_y = geometry.pixel_size_y
+    x0, y0 = float(geometry.x0), float(geometry.y0)
     half_x, half_y = geometry.width * geometry.pixel_size / 2, geometry.height * pitch_y / 2
     return x0 - half_x, x0 + half_x, y0 - half_y, y0 + half_y
 
