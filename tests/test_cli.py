@@ -59,6 +59,7 @@ def test_register_prints_the_result_and_writes_json(tmp_path, capsys):
     assert rrd.exists() and f"rerun {rrd}" in text
     result = json.loads(out.read_text())
     assert len(result["pose"]) == 6 and result["iterations"] == 15 and result["credible"] is True
+    assert result["method"] == DEFAULT_METHOD  # the CLI's default is the package's
     assert result["final_similarity"] < result["initial_similarity"]
     assert np.array(result["camera_from_world"]).shape == (4, 4)
     # For a phantom the "world" is its volume frame: camera_from_world is the pose's matrix.
