@@ -113,12 +113,6 @@ def _default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def _default_method() -> str:
-    from .register import DEFAULT_METHOD
-
-    return DEFAULT_METHOD
-
-
 # ------------------------------------------------------------------ parser
 
 
@@ -147,11 +141,11 @@ def _add_common(p: argparse.ArgumentParser, detector_help: str) -> None:
 
 
 def _add_registration(p: argparse.ArgumentParser) -> None:
-    from .register import METHODS
+    from .register import DEFAULT_METHOD, METHODS
     from .similarity import SIMILARITIES
 
-    p.add_argument("--method", choices=sorted(METHODS), default=_default_method(),
-                   help=f"registration method (default {_default_method()}; the paper's estimator is intensity with "
+    p.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD,
+                   help=f"registration method (default {DEFAULT_METHOD}; the paper's estimator is intensity with "
                         "--similarity grad_ncc)")
     p.add_argument("--similarity", choices=sorted(SIMILARITIES), default=None,
                    help="similarity of every stage (default: the method's own: multiscale_ncc for xray, grad_ncc for "
