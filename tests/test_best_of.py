@@ -63,6 +63,19 @@ def test_bad_candidates_are_named(phantom_case, candidates, error, message):
         register_best_of(volume, target, geometry, init, candidates=candidates)
 
 
+@pytest.mark.parametrize("bad, error, message", [
+    ("image", TypeError, "target must be a torch tensor"),
+    (torch.ones(5), ValueError, r"target must have shape \(B, H, W\)"),
+    (torch.ones(2, 7, 7), ValueError, "the geometry's detector"),
+])
+def test_bad_targets_are_named_before_any_run(phantom_case, bad, error, message):
+    volume, geometry, target, init = phantom_case
+    with pytest.raises(error, match=message):
+        register_best_of(volume, bad, geometry, init)
+    with pytest.raises(TypeError, match="geometry must be a warpdrr.Geometry"):
+        register_best_of(volume, target, "geometry", init)
+
+
 def test_an_unknown_judge_is_named(phantom_case):
     volume, geometry, target, init = phantom_case
     with pytest.raises(ValueError, match="unknown similarity"):

@@ -40,7 +40,7 @@ from . import learned_methods  # noqa: F401,E402  registers "miccai" and "tmi" (
 
 # The estimators' names are what warpdrr.register.methods exports.
 __all__ = ["register", "RegistrationResult", "STATUSES", "DEFAULT_METHOD", *methods.__all__,
-           "LOOPS", "LoopResult", "Parameterisation", "run_stages", "BestOf", "register_best_of"]
+           "LOOPS", "LoopResult", "Parameterisation", "run_stages", "BestOf", "register_best_of", "as_target_batch"]
 
 # A case's status: the stopping rule fired in every stage / some stage hit its cap / not credible
 # (see warpdrr.register.credibility) / stopped on a NaN or infinity.
@@ -139,7 +139,15 @@ class RegistrationResult:
         )
 
 
-def _as_batch(target: torch.Tensor, geometry: Geometry) -> torch.Tensor:
+def as_target_batch(target: torch.Tensor, geometry: Geometry) -> torch.Tensor:
+    """``target`` as (B, H, W): an (H, W) image becomes one case, a (B, 1, H, W) batch loses its channel.
+
+    Raises:
+        TypeError / ValueError naming the problem for a non-tensor, a shape other than those, a size
+        other than ``geometry``'s detector, an integer dtype, or a NaN or infinity.
+    """
+    if not isinstance(geometry, Geometry):
+        raise TypeError(f"geometry must be a warpdrr.Geometry, got {type(geometry).__name__}")
     if not isinstance(target, torch.Tensor):
         raise TypeError(f"target must be a torch tensor of shape (B, H, W), got {type(target).__name__}")
     if target.ndim == 2:
@@ -274,7 +282,7 @@ def register(
         raise ValueError(f"unknown loop {loop!r}: choose one of {LOOPS}")
     estimator = get_method(method)
     device = volume.device
-    target = _as_batch(target, geometry).to(device)
+    target = as_target_batch(target, geometry).to(device)
     B = target.shape[0]
     if isinstance(init_pose, torch.Tensor) and init_pose.ndim == 1:
         init_pose = init_pose[None]

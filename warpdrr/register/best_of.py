@@ -125,7 +125,7 @@ def register_best_of(
         ValueError / TypeError naming the problem for bad ``candidates`` or ``judge``, and whatever
         :func:`warpdrr.register` raises for the runs' arguments.
     """
-    from . import register  # the package defines register before it imports this module
+    from . import as_target_batch, register  # the package defines them before it imports this module
 
     if isinstance(candidates, dict) or not isinstance(candidates, (list, tuple)) or not candidates:
         raise ValueError(f"register_best_of: candidates must be a non-empty sequence of dicts, got {candidates!r}")
@@ -136,14 +136,11 @@ def register_best_of(
     loss_of = get_similarity(judge)
     if not accepts_mask(loss_of):
         raise TypeError(f"register_best_of: judge {getattr(loss_of, '__name__', judge)!r} takes no mask keyword")
-    for name, value in (("target", target), ("init_pose", init_pose)):
-        if not isinstance(value, torch.Tensor):
-            raise TypeError(f"register_best_of: {name} must be a torch tensor, got {type(value).__name__}")
+    if not isinstance(init_pose, torch.Tensor):
+        raise TypeError(f"register_best_of: init_pose must be a torch tensor, got {type(init_pose).__name__}")
+    images = as_target_batch(target, geometry)
     cuts = cut_faces_from_options(volume, options)
     device = volume.device
-    images = target[None] if target.ndim == 2 else target
-    if images.ndim == 4 and images.shape[1] == 1:
-        images = images[:, 0]
     B = images.shape[0]
     starts = _restarts(init_pose, offsets, B)
     S = 1 if offsets is None else starts.shape[0] // B
