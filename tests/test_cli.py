@@ -15,6 +15,8 @@ from PIL import Image
 import warpdrr
 from warpdrr.cli import EXIT_BAD_ARGUMENT, EXIT_NOT_CREDIBLE, build_parser, format_table, main
 from warpdrr.register import DEFAULT_METHOD
+from warpdrr.register import masks
+from warpdrr.register.masks import cut_faces
 
 from dicom_files import write_xray
 
@@ -70,6 +72,17 @@ def test_register_prints_the_result_and_writes_json(tmp_path, capsys):
     assert main(["register", *SMALL, "--xray", str(png), "--max-iters", "3"]) == 0
 
 
+def test_register_warns_of_a_view_mostly_beyond_the_ct(tmp_path, capsys, monkeypatch):
+    png = _png_target(tmp_path)
+    out = tmp_path / "r.json"
+    assert main(["register", *SMALL, "--xray", str(png), "--max-iters", "3", "--json", str(out)]) == 0
+    clear = json.loads(out.read_text())["clear_fraction"]
+    assert "often registered wrongly" not in capsys.readouterr().out
+    monkeypatch.setattr(masks, "LOW_CLEAR_FRACTION", clear + 0.01)
+    assert main(["register", *SMALL, "--xray", str(png), "--max-iters", "3"]) == 0
+    assert f"(under {clear + 0.01:.0%}: such views are often registered wrongly" in capsys.readouterr().out
+
+
 def test_a_diverging_registration_is_not_credible_and_exits_3(tmp_path, capsys):
     png = _png_target(tmp_path)
     out = tmp_path / "r.json"
@@ -96,7 +109,9 @@ def test_a_dicom_dx_simulated_from_the_real_ct_registers_through_the_cli(tmp_pat
     start = [f"{v:g}" for v in (truth[0] + torch.tensor([3.0, -2.0, 2.0, 5.0, 4.0, -5.0])).tolist()]
     code = main(["register", "--ct", str(CT), "--shape", "48", "--step", "2", "--xray", str(dx), "--init", *start,
                  "--json", str(out)])
-    assert code == 0, capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    text = captured.out
     result = json.loads(out.read_text())
     assert result["geometry"]["sdd"] == 1100.0 and result["geometry"]["sid"] == 750.0
     # The CLI registers X-ray files with the package's default estimator, as warpdrr.register does.
@@ -105,6 +120,11 @@ def test_a_dicom_dx_simulated_from_the_real_ct_registers_through_the_cli(tmp_pat
     assert result["final_similarity"] < result["initial_similarity"]
     errors = warpdrr.metrics.pose_errors(torch.tensor([result["pose"]]), truth)
     assert float(errors["rot_rmse"][0]) < 2.0 and float(errors["trans_rmse"][0]) < 3.0, result["pose"]
+    # The share of the detector clear of the anatomy beyond the CT's cut faces, at the final pose.
+    geometry = warpdrr.Geometry.from_dict(result["geometry"])
+    clear = cut_faces(volume).clear_fraction(torch.tensor([result["pose"]]), geometry)
+    assert result["clear_fraction"] == pytest.approx(float(clear[0]), abs=0.02) and "clear_note" in result
+    assert f"view: {result['clear_fraction']:.0%} of the detector clear" in text and "often registered wrongly" not in text
     # camera_from_world is in the CT file's world: a world point maps as the pose maps its volume point.
     p_vol = np.array([20.0, -10.0, 5.0, 1.0])
     cam = np.array(result["camera_from_world"]) @ (world @ p_vol)

@@ -156,6 +156,17 @@ def test_no_cut_faces_masks_nothing():
     cuts = cut_faces(_cylinder(cut=False))
     assert cuts.extrusion is None
     assert cuts.mask(torch.zeros(2, 6), _ap_geometry()).all()
+    assert cuts.clear_fraction(torch.zeros(2, 6), _ap_geometry()).tolist() == [1.0, 1.0]
+
+
+def test_clear_fraction_is_the_share_of_rays_clear_of_the_cut_faces_without_the_floor():
+    volume, geometry = _slab(), _oblique()
+    poses = torch.tensor([[75.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    cuts = cut_faces(volume)  # the default floor keeps pixels in the 75 deg view; the fraction ignores it
+    fraction = cuts.clear_fraction(poses, geometry)
+    assert fraction.shape == (2,) and float(fraction[0]) == 0.0 and bool(cuts.mask(poses[:1], geometry).any())
+    clear = cut_faces(volume, min_fraction=0.0).mask(poses, geometry).float().mean((1, 2))
+    assert torch.equal(fraction, clear) and 0.0 < float(fraction[1]) <= 1.0
 
 
 def test_cut_faces_bad_input():

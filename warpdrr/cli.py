@@ -185,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "camera-from-CT-world matrix, to --json. The result is checked by more than the stopping "
                     "rule: it is credible when it stayed finite, the CT still projects onto the detector at a "
                     "depth between source and detector, and the similarity is better than at the start. Exit "
-                    "status 3 when no case is credible.")
+                    "status 3 when no case is credible. It also reports the share of the detector whose rays "
+                    "see no anatomy beyond the CT's cut faces, and warns where that is small.")
     _add_common(p, "resample the X-ray to N x N pixels over the same field of view (default: its own size)")
     xray = p.add_argument_group("X-ray (geometry from a DICOM header, else from --geometry and these)")
     xray.add_argument("--xray", "--target", dest="xray", required=True, metavar="FILE",
@@ -602,8 +603,21 @@ def _trace_options(path, overwrite: bool):
         raise UsageError(f"--trace {path}: {exc}") from None
 
 
+def _clear_fraction(volume, pose: torch.Tensor, geometry) -> float:
+    """The fraction of the detector whose rays at ``pose`` (1, 6) see no anatomy beyond the CT's
+    superior and inferior cut faces (:meth:`warpdrr.register.masks.CutFaces.clear_fraction`)."""
+    from .register.masks import cut_faces
+
+    try:
+        cuts = cut_faces(volume)
+    except ValueError:  # no voxel reaches the tissue threshold: no tissue to be cut
+        return 1.0
+    return float(cuts.clear_fraction(pose.to(volume.device), geometry)[0])
+
+
 def cmd_register(args) -> int:
     from .outputs import atomic_write_text
+    from .register.masks import LOW_CLEAR_FRACTION
 
     json_path = None if args.json is None else _check_output(args.json, (".json",), "--json", args.overwrite)
     trace = None if args.trace is None else _trace_options(args.trace, args.overwrite)
@@ -628,12 +642,21 @@ def cmd_register(args) -> int:
     print(f"iterations: {r['iterations']} ({r['status']}), similarity {r['initial_loss']:.6f} -> {r['final_loss']:.6f}, "
           f"time: {result.wall_time:.1f} s")
     print(f"check: {'credible' if r['credible'] else 'NOT credible'}")
+    clear = _clear_fraction(volume, result.pose[:1], geometry)
+    print(f"view: {clear:.0%} of the detector clear of anatomy beyond the CT's cut faces"
+          + (f" (under {LOW_CLEAR_FRACTION:.0%}: such views are often registered wrongly, docs/estimator.md)"
+             if clear < LOW_CLEAR_FRACTION else ""))
     if truth is not None:
         print(format_table(rows))
     if result.trace_path:
         print(f"trace: {result.trace_path} (open with: rerun {result.trace_path})")
     if json_path is not None:
-        text = json.dumps(_json_result(args, geometry, world_from_volume, result, r, start[0]), indent=2)
+        out = _json_result(args, geometry, world_from_volume, result, r, start[0])
+        out["clear_fraction"] = clear
+        out["clear_note"] = (f"fraction of detector pixels whose rays at the final pose see no anatomy beyond the "
+                             f"CT's cut faces; under {LOW_CLEAR_FRACTION} the view shows mostly anatomy the CT "
+                             "does not hold, and registrations of such views are often wrong")
+        text = json.dumps(out, indent=2)
         atomic_write_text(json_path, text + "\n", overwrite=args.overwrite)
         print(f"wrote {json_path}")
     if not any(row["credible"] for _, row in rows):

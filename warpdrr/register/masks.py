@@ -34,7 +34,7 @@ import torch
 from ..geometry import Geometry, Volume
 from ..render import render
 
-__all__ = ["FACES", "DEFAULT_MIN_FRACTION", "CutFaces", "cut_faces", "border_mask"]
+__all__ = ["FACES", "DEFAULT_MIN_FRACTION", "LOW_CLEAR_FRACTION", "CutFaces", "cut_faces", "border_mask"]
 
 # Face name -> (storage axis, end): axis 0 runs anterior -> posterior, axis 1 superior -> inferior,
 # axis 2 from the patient's right to the left (see warpdrr.Volume); end 0 is the low index side.
@@ -54,6 +54,11 @@ DEFAULT_TISSUE = 0.0048
 # The least fraction of the detector a cut-face mask keeps: below the 0.14 of the most oblique truth
 # pose among 24 extended-range cases, so it changes nothing where the clear rays suffice.
 DEFAULT_MIN_FRACTION = 0.1
+
+# Below this clear fraction a view is mostly covered by anatomy the CT does not hold: on 48
+# extended-range radiographs of the real CT, REFINE_LEVELS lost 6 of the 9 cases under it from near
+# starts and 5 of the other 39 (docs/estimator.md).
+LOW_CLEAR_FRACTION = 0.2
 
 
 class CutFaces:
@@ -82,6 +87,13 @@ class CutFaces:
         march = geometry if step == geometry.step else _with_step(geometry, step)
         with torch.no_grad():
             return render(self.extrusion, pose.detach(), march)
+
+    def clear_fraction(self, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
+        """(B,) float, the fraction of the detector's pixels whose rays at ``pose`` see no anatomy
+        beyond the cut faces (path through the extrusion under ``min_path_mm``; no ``min_fraction``
+        floor). Where it is small, little of the radiograph shows what the CT holds, and a
+        registration there is often wrong (:data:`LOW_CLEAR_FRACTION`)."""
+        return (self.path_length(pose, geometry) < self.min_path_mm).float().mean((-2, -1))
 
     def mask(self, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
         """(B, H, W) bool, True where the ray of a pixel sees no anatomy beyond the cut faces; in a
