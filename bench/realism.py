@@ -50,6 +50,7 @@ from bench import report
 from bench.xray_cases import DEFAULT_CT, DEFAULT_LABELS, initializer_errors, load_real_ct, near_starts, points_of, run_estimator, summary, targets
 from warpdrr.outputs import atomic_write, atomic_write_text, check_output
 from warpdrr.register.best_of import DEFAULT_CANDIDATES, RESTART_OFFSETS
+from warpdrr.register.masks import LOW_CLEAR_FRACTION, cut_faces
 from warpdrr.register.xray_method import REFINE_LEVELS
 
 TITLE = "Registration against simulated radiographs of the real CT"
@@ -59,7 +60,10 @@ configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the who
 realism levels of `warpdrr.simulate.REALISM_LEVELS`. "paper": `method="intensity",
 similarity="grad_ncc"` on the bone-only volume; "default": `warpdrr.register.DEFAULT_METHOD` on the
 whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume. "start only" rows score the start itself. Success: mTRE < 10 mm on
-bone points; RMSE: mean over cases of the per-case RMSE of three axes (degrees, mm).
+bone points; RMSE: mean over cases of the per-case RMSE of three axes (degrees, mm). Where a
+section has them, the last two columns split the success by view: cases whose true pose leaves under
+20 % of the detector clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and
+the others.
 """
 
 STARTS = ("zero", "cohort", "near", "patient")
@@ -153,6 +157,18 @@ def _predict(net, whole, truth, level, seed, batch) -> torch.Tensor:
     return torch.cat(out)
 
 
+def _split_by_view(mtre: torch.Tensor, covered: torch.Tensor, threshold_mm: float = 10.0) -> dict:
+    """Success (mTRE < threshold) among the cases whose view the cut faces cover (``covered``, (B,)
+    bool) and among the others; NaN for a group without a case."""
+    ok = mtre < threshold_mm
+    share = lambda group: float(ok[group].float().mean()) if bool(group.any()) else float("nan")
+    return {"covered_cases": int(covered.sum()), "success_covered": share(covered), "success_other": share(~covered)}
+
+
+def _percent(value: float) -> str:
+    return "-" if value != value else f"{100 * value:.1f} %"
+
+
 def _figure(rows, path: Path) -> None:
     import matplotlib
 
@@ -204,6 +220,9 @@ def main(argv=None) -> int:
         gen = torch.Generator().manual_seed(_RANGE_SEED[pose_range] + a.seed)
         truth = warpdrr.sample_poses(a.cases, pose_range, generator=gen)
         near = near_starts(truth, gen)
+        # Views whose rays mostly cross the CT's cut faces: the true pose leaves under
+        # LOW_CLEAR_FRACTION of the detector clear of the anatomy beyond them.
+        covered = (cut_faces(whole_dev).clear_fraction(truth.to(device), geometry) < LOW_CLEAR_FRACTION).cpu()
         nets = {}
         for start in a.starts:
             if start in ("cohort", "patient"):
@@ -235,17 +254,21 @@ def main(argv=None) -> int:
                                                   **kwargs)
                 for name, errors in results.items():
                     s = summary(errors)
+                    s.update(_split_by_view(errors["mtre"], covered))
                     rows.append({"range": pose_range, "level": level, "start": start, "estimator": name, **s})
                     print(f"{pose_range:8s} {level:6s} {start:7s} {name:10s} success {s['success']:.3f} "
                           f"median mTRE {s['mtre_median']:.1f} mm, {s['seconds_per_case']:.3f} s/case", flush=True)
     elapsed = time.perf_counter() - t_start
 
+    low = f"{100 * LOW_CLEAR_FRACTION:.0f} %"
     columns = ["range", "level", "start", "estimator", "cases", "success", "rot RMSE (deg)", "trans RMSE (mm)",
-               "median mTRE (mm)", "median iters", "s / case"]
+               "median mTRE (mm)", "median iters", "s / case", f"success, views under {low} clear (cases)",
+               "success, other views"]
     cells = [[r["range"], r["level"], r["start"], r["estimator"], r["cases"], f"{100 * r['success']:.1f} %",
               f"{r['rot_rmse']:.2f}", f"{r['trans_rmse']:.2f}", f"{r['mtre_median']:.2f}",
               f"{r['iters_median']:.0f}" if r["estimator"] != "start only" else "-",
-              f"{r['seconds_per_case']:.3f}" if r["estimator"] != "start only" else "-"] for r in rows]
+              f"{r['seconds_per_case']:.3f}" if r["estimator"] != "start only" else "-",
+              f"{_percent(r['success_covered'])} ({r['covered_cases']})", _percent(r["success_other"])] for r in rows]
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["range"])
     writer.writeheader()

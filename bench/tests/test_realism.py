@@ -1,8 +1,10 @@
 """bench.realism: a tiny run writes its report section, CSV and figure."""
 
 import csv
+import math
 
 import pytest
+import torch
 
 from bench import realism
 from bench.xray_cases import DEFAULT_CT, DEFAULT_LABELS
@@ -22,6 +24,7 @@ def test_a_tiny_run_writes_the_report_csv_and_figure(tmp_path):
     assert {(r["start"], r["estimator"]) for r in rows} == {
         (s, e) for s in ("near",) for e in ("start only", "paper", "default")}
     assert all(r["cases"] == "2" and 0 <= float(r["success"]) <= 1 for r in rows)
+    assert all(0 <= int(r["covered_cases"]) <= 2 for r in rows) and "views under 20 % clear" in text
     assert (tmp_path / "realism_gao_near_patient_noisy.png").stat().st_size > 1000
 
 
@@ -36,6 +39,16 @@ def test_the_refine_and_best_of_estimators_run_only_when_named(tmp_path):
     with open(tmp_path / "realism_gao_near_full.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert {r["estimator"] for r in rows} == {"start only", "refine", "best-of"}
+
+
+def test_success_is_split_by_how_much_of_the_view_the_ct_covers():
+    mtre = torch.tensor([1.0, 30.0, 2.0, 3.0, 40.0])
+    covered = torch.tensor([True, True, False, False, False])
+    assert realism._split_by_view(mtre, covered) == {"covered_cases": 2, "success_covered": 0.5,
+                                                     "success_other": pytest.approx(2 / 3)}
+    none = realism._split_by_view(mtre, torch.zeros(5, dtype=torch.bool))
+    assert none["covered_cases"] == 0 and math.isnan(none["success_covered"]) and none["success_other"] == pytest.approx(0.6)
+    assert realism._percent(float("nan")) == "-" and realism._percent(0.5) == "50.0 %"
 
 
 def test_a_bad_patient_checkpoint_is_refused(tmp_path, capsys):
