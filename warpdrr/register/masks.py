@@ -55,9 +55,9 @@ DEFAULT_TISSUE = 0.0048
 # pose among 24 extended-range cases, so it changes nothing where the clear rays suffice.
 DEFAULT_MIN_FRACTION = 0.1
 
-# Below this clear fraction a view is mostly covered by anatomy the CT does not hold: on 48
-# extended-range radiographs of the real CT, REFINE_LEVELS lost 6 of the 9 cases under it from near
-# starts and 5 of the other 39 (docs/estimator.md).
+# Below this clear fraction a view is mostly covered by anatomy the CT does not hold. Of 14 such
+# views among 96 extended-range radiographs of the real CT (CPU), the default recovered 5 from near
+# starts, REFINE_LEVELS 4 and register_best_of 6; of the other views 70-87 % (docs/estimator.md).
 LOW_CLEAR_FRACTION = 0.2
 
 
