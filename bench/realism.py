@@ -54,7 +54,7 @@ from warpdrr.register.masks import LOW_CLEAR_FRACTION, cut_faces
 from warpdrr.register.xray_method import REFINE_LEVELS
 
 TITLE = "Registration against simulated radiographs of the real CT"
-HOW_MEASURED = """\
+HOW_MEASURED = f"""\
 Made by `python -m bench.realism` (its module docstring says what is measured); one section per
 configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the whole real CT at the
 realism levels of `warpdrr.simulate.REALISM_LEVELS`. "paper": `method="intensity",
@@ -62,7 +62,7 @@ similarity="grad_ncc"` on the bone-only volume; "default": `warpdrr.register.DEF
 whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume. "start only" rows score the start itself. Success: mTRE < 10 mm on
 bone points; RMSE: mean over cases of the per-case RMSE of three axes (degrees, mm). Where a
 section has them, the last two columns split the success by view: cases whose true pose leaves under
-20 % of the detector clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and
+{100 * LOW_CLEAR_FRACTION:.0f} % of the detector clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and
 the others.
 """
 
