@@ -14,8 +14,7 @@ from PIL import Image
 
 import warpdrr
 from warpdrr.cli import EXIT_BAD_ARGUMENT, EXIT_NOT_CREDIBLE, build_parser, format_table, main
-from warpdrr.register import DEFAULT_METHOD
-from warpdrr.register import masks
+from warpdrr.register import DEFAULT_METHOD, masks
 from warpdrr.register.masks import cut_faces
 
 from dicom_files import write_xray
