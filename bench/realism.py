@@ -54,6 +54,7 @@ from warpdrr.register.masks import LOW_CLEAR_FRACTION, cut_faces
 from warpdrr.register.xray_method import REFINE_LEVELS
 
 TITLE = "Registration against simulated radiographs of the real CT"
+LOW_CLEAR = f"{100 * LOW_CLEAR_FRACTION:.0f} %"
 HOW_MEASURED = f"""\
 Made by `python -m bench.realism` (its module docstring says what is measured); one section per
 configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the whole real CT at the
@@ -62,7 +63,7 @@ similarity="grad_ncc"` on the bone-only volume; "default": `warpdrr.register.DEF
 whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume. "start only" rows score the start itself. Success: mTRE < 10 mm on
 bone points; RMSE: mean over cases of the per-case RMSE of three axes (degrees, mm). Where a
 section has them, the last two columns split the success by view: cases whose true pose leaves under
-{100 * LOW_CLEAR_FRACTION:.0f} % of the detector clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and
+{LOW_CLEAR} of the detector clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and
 the others.
 """
 
@@ -215,6 +216,7 @@ def main(argv=None) -> int:
     whole_dev = volumes["whole"]
     geometry = warpdrr.Geometry.paper(step=a.step).with_detector(a.detector)
     patients = dict(a.patient_checkpoint)
+    cuts = cut_faces(whole_dev)  # one extrusion of the whole CT for every range
     notes, rows = [], []
     for pose_range in a.ranges:
         gen = torch.Generator().manual_seed(_RANGE_SEED[pose_range] + a.seed)
@@ -222,7 +224,7 @@ def main(argv=None) -> int:
         near = near_starts(truth, gen)
         # Views whose rays mostly cross the CT's cut faces: the true pose leaves under
         # LOW_CLEAR_FRACTION of the detector clear of the anatomy beyond them.
-        covered = (cut_faces(whole_dev).clear_fraction(truth.to(device), geometry) < LOW_CLEAR_FRACTION).cpu()
+        covered = (cuts.clear_fraction(truth.to(device), geometry) < LOW_CLEAR_FRACTION).cpu()
         nets = {}
         for start in a.starts:
             if start in ("cohort", "patient"):
@@ -260,9 +262,8 @@ def main(argv=None) -> int:
                           f"median mTRE {s['mtre_median']:.1f} mm, {s['seconds_per_case']:.3f} s/case", flush=True)
     elapsed = time.perf_counter() - t_start
 
-    low = f"{100 * LOW_CLEAR_FRACTION:.0f} %"
     columns = ["range", "level", "start", "estimator", "cases", "success", "rot RMSE (deg)", "trans RMSE (mm)",
-               "median mTRE (mm)", "median iters", "s / case", f"success, views under {low} clear (cases)",
+               "median mTRE (mm)", "median iters", "s / case", f"success, views under {LOW_CLEAR} clear (cases)",
                "success, other views"]
     cells = [[r["range"], r["level"], r["start"], r["estimator"], r["cases"], f"{100 * r['success']:.1f} %",
               f"{r['rot_rmse']:.2f}", f"{r['trans_rmse']:.2f}", f"{r['mtre_median']:.2f}",
