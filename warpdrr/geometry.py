@@ -490,8 +490,7 @@ def sample_poses(
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     rot, trans = POSE_RANGES[pose_range]
-    half = torch.tensor([rot] * 3 + [trans] * 3, dtype=dtype)
-    return (torch.rand((n, 6), generator=generator, dtype=dtype) * 2 - 1) * half
+    return _uniform_offsets((n, 6), rot, trans, generator, dtype)
 
 
 def perturb_poses(
@@ -506,6 +505,12 @@ def perturb_poses(
     for name, value in (("rot_deg", rot_deg), ("trans_mm", trans_mm)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise ValueError(f"{name} must be a non-negative number, got {value!r}")
-    offsets = 2 * torch.rand(poses.shape, generator=generator, dtype=poses.dtype) - 1
-    half = torch.tensor([float(rot_deg)] * 3 + [float(trans_mm)] * 3, dtype=poses.dtype)
-    return poses + (offsets * half).to(poses.device)
+    offsets = _uniform_offsets(poses.shape, rot_deg, trans_mm, generator, poses.dtype)
+    return poses + offsets.to(poses.device)
+
+
+def _uniform_offsets(shape, rot_deg: float, trans_mm: float, generator, dtype) -> torch.Tensor:
+    """(n, 6) CPU draws, uniform and independent per parameter, within +-``rot_deg`` (the three
+    rotations, deg) and +-``trans_mm`` (the three translations, mm)."""
+    half = torch.tensor([float(rot_deg)] * 3 + [float(trans_mm)] * 3, dtype=dtype)
+    return (2 * torch.rand(shape, generator=generator, dtype=dtype) - 1) * half
