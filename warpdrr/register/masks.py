@@ -93,7 +93,7 @@ class CutFaces:
         beyond the cut faces (path through the extrusion under ``min_path_mm``; no ``min_fraction``
         floor). Where it is small, little of the radiograph shows what the CT holds, and a
         registration there is often wrong (:data:`LOW_CLEAR_FRACTION`)."""
-        return (self.path_length(pose, geometry) < self.min_path_mm).float().mean((-2, -1))
+        return self._clear(self.path_length(pose, geometry)).float().mean((-2, -1))
 
     def mask(self, pose: torch.Tensor, geometry: Geometry) -> torch.Tensor:
         """(B, H, W) bool, True where the ray of a pixel sees no anatomy beyond the cut faces; in a
@@ -101,12 +101,16 @@ class CutFaces:
         ``ceil(min_fraction * H * W)`` pixels with the shortest paths through the extrusion (and on
         any that tie with the longest of them)."""
         path = self.path_length(pose, geometry)
-        clear = path < self.min_path_mm
+        clear = self._clear(path)
         keep = math.ceil(self.min_fraction * path.shape[-2] * path.shape[-1])
         if keep == 0:
             return clear
         shortest = path.flatten(1).kthvalue(keep, dim=1).values[:, None, None]
         return clear | (path <= shortest)
+
+    def _clear(self, path: torch.Tensor) -> torch.Tensor:
+        """True where a ray's path through the extrusion (mm) is too short to count as anatomy."""
+        return path < self.min_path_mm
 
     def __repr__(self) -> str:
         return (f"CutFaces(faces={self.faces}, extrusion={self.extrusion!r}, min_path_mm={self.min_path_mm}, "
