@@ -23,7 +23,7 @@ import os
 import shlex
 import sys
 
-from warpdrr import Geometry
+from warpdrr.geometry import GEOMETRY_PRESETS, Geometry
 from warpdrr.cli_support import (
     Parser,
     UsageError,
@@ -43,8 +43,6 @@ from warpdrr.phantom import parse_subjects
 from .encoding import VARIANTS
 
 __all__ = ["main"]
-
-GEOMETRIES = {"paper": Geometry.paper, "prost-code": Geometry.prost_code}
 
 # Options of one kind of run only: (dest, flag, default). Their defaults are filled in after parsing
 # so that giving one to the other kind of run is an error, not silently ignored.
@@ -94,7 +92,7 @@ def build_parser() -> Parser:
     g = t.add_argument_group("what to train")
     g.add_argument("--variant", choices=sorted(VARIANTS), default="1", help="input variant (default 1)")
     g.add_argument("--range", dest="pose_range", choices=["gao", "extended"], default="gao", help="pose range (gao)")
-    g.add_argument("--geometry", choices=sorted(GEOMETRIES), default="paper", help="C-arm preset (paper)")
+    g.add_argument("--geometry", choices=sorted(GEOMETRY_PRESETS), default="paper", help="C-arm preset (paper)")
     g.add_argument("--detector", type=detector_pixels, default=None, help="square detector of N pixels, same field of view")
     g.add_argument("--step", type=positive_float, default=None, help="ray sample spacing in mm (preset's default)")
 
@@ -178,7 +176,7 @@ def _fill_defaults(a) -> None:
 
 
 def _geometry(a) -> Geometry:
-    geometry = GEOMETRIES[a.geometry]() if a.step is None else GEOMETRIES[a.geometry](step=a.step)
+    geometry = GEOMETRY_PRESETS[a.geometry]() if a.step is None else GEOMETRY_PRESETS[a.geometry](step=a.step)
     return geometry if a.detector is None else geometry.with_detector(a.detector)
 
 

@@ -29,32 +29,29 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .cli_support import (
+    DETECTOR_RANGE,
+    SHAPE_RANGE,
+    Parser,
+    UsageError,
+    check_device,
+    finite_float,
+    int_in,
+    positive_float,
+)
+from .geometry import GEOMETRY_PRESETS
+
 __all__ = ["main", "build_parser", "register_starts", "format_table", "EXIT_BAD_ARGUMENT", "EXIT_NOT_CREDIBLE"]
 
 POSE_HELP = "six numbers: rx ry rz (deg) tx ty tz (mm)"
 EXIT_FAILED, EXIT_BAD_ARGUMENT, EXIT_NOT_CREDIBLE = 1, 2, 3
 
-# Limits of option values: beyond them a value is a mistake (or would not fit in memory).
-SHAPE_RANGE = (8, 1024)
-DETECTOR_RANGE = (3, 4096)
+# Limits of option values beyond warpdrr.cli_support's: beyond them a value is a mistake.
 MAX_ITERS_RANGE = (1, 100_000)
 # A pose outside these is no C-arm view: angles beyond a full turn, in-plane shifts beyond any
 # detector, depth behind the source or beyond the detector (checked against the geometry).
 MAX_ANGLE_DEG = 180.0
 MAX_SHIFT_MM = 1000.0
-
-
-class UsageError(Exception):
-    """A bad argument value: printed as one line naming the option, exit status 2."""
-
-
-class CLIError(Exception):
-    """A failure while working: printed as one line, exit status 1."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line instead of usage + message
-        self.exit(EXIT_BAD_ARGUMENT, f"{self.prog}: error: {message}\n")
 
 
 @contextmanager
@@ -70,43 +67,7 @@ def _option(name: str, value=None):
         raise UsageError(f"{name}{shown}: {text}") from exc
 
 
-# ------------------------------------------------------------------ argument types (one line each)
-
-
-def _int_in(lo: int, hi: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"{value} is outside {lo}..{hi}")
-        return value
-    return parse
-
-
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _finite(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number")
-    return value
-
-
-def _device(text: str) -> str:
-    name = text.strip().lower()
-    if name == "cpu" or name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit()):
-        return name
-    raise argparse.ArgumentTypeError(f"{text!r} is not a device warpdrr runs on (cpu, cuda or cuda:N)")
+# ------------------------------------------------------------------ defaults
 
 
 def _default_device() -> str:
@@ -119,22 +80,22 @@ def _default_device() -> str:
 def _add_common(p: argparse.ArgumentParser, detector_help: str) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--ct", metavar="CT", help="CT: a NIfTI file (.nii, .nii.gz) or a folder holding one DICOM series")
-    src.add_argument("--phantom", type=_int_in(0, 24), metavar="N",
+    src.add_argument("--phantom", type=int_in(0, 24), metavar="N",
                      help="built-in pelvis phantom subject instead of a CT (0-19 train, 20-24 test)")
     p.add_argument("--labels", metavar="L", help="label map of the CT (same grid, e.g. TotalSegmentator's): mask the CT to it")
     p.add_argument("--keep", nargs="+", metavar="ID",
                    help="labels of --labels to keep: integer ids or TotalSegmentator names (e.g. 25 26 27 or "
                         "sacrum hip_left hip_right; commas also separate); default every positive label")
-    p.add_argument("--shape", type=_int_in(*SHAPE_RANGE), default=128, metavar="N",
+    p.add_argument("--shape", type=int_in(*SHAPE_RANGE), default=128, metavar="N",
                    help=f"volume voxels per side, {SHAPE_RANGE[0]}-{SHAPE_RANGE[1]} (default 128)")
-    p.add_argument("--max-memory", type=_positive, default=4.0, metavar="GB",
+    p.add_argument("--max-memory", type=positive_float, default=4.0, metavar="GB",
                    help="refuse to load a CT needing more than this many GiB (default 4)")
-    p.add_argument("--geometry", choices=("paper", "prost"), default=None,
-                   help="C-arm preset: paper (sdd 1020, sid 800, 2.176 mm pixels at 128) or prost (the "
+    p.add_argument("--geometry", choices=sorted(GEOMETRY_PRESETS), default=None,
+                   help="C-arm preset: paper (sdd 1020, sid 800, 2.176 mm pixels at 128) or prost-code (the "
                         "authors' code: sid 620, 2.92 mm); default paper; a DICOM X-ray's header takes precedence")
-    p.add_argument("--detector", type=_int_in(*DETECTOR_RANGE), default=None, metavar="N", help=detector_help)
-    p.add_argument("--step", type=_positive, default=1.0, metavar="MM", help="ray sampling step in mm (default 1)")
-    p.add_argument("--device", type=_device, default=_default_device(),
+    p.add_argument("--detector", type=int_in(*DETECTOR_RANGE), default=None, metavar="N", help=detector_help)
+    p.add_argument("--step", type=positive_float, default=1.0, metavar="MM", help="ray sampling step in mm (default 1)")
+    p.add_argument("--device", default=_default_device(),
                    help=f"cpu, cuda or cuda:N (default {_default_device()})")
     p.add_argument("--overwrite", action="store_true", help="allow replacing existing output files")
     p.add_argument("--debug", action="store_true", help="print full tracebacks of failures")
@@ -153,29 +114,29 @@ def _add_registration(p: argparse.ArgumentParser) -> None:
     p.add_argument("--optimizer", choices=("sgd", "adam"), default=None,
                    help="optimiser of every stage (default: the method's own: adam for xray, sgd for intensity, as the "
                         "authors')")
-    p.add_argument("--lr-rot", type=_positive, default=None, metavar="RAD",
+    p.add_argument("--lr-rot", type=positive_float, default=None, metavar="RAD",
                    help="rotation learning rate (radians); default the measured one")
-    p.add_argument("--lr-trans", type=_positive, default=None, metavar="MM",
+    p.add_argument("--lr-trans", type=positive_float, default=None, metavar="MM",
                    help="translation learning rate (mm); default the measured one")
-    p.add_argument("--max-iters", type=_int_in(*MAX_ITERS_RANGE), default=None, metavar="N",
+    p.add_argument("--max-iters", type=int_in(*MAX_ITERS_RANGE), default=None, metavar="N",
                    help="iteration cap per stage (default: the method's: 60, 60, 100 for the xray levels, 300 for "
                         "intensity)")
-    p.add_argument("--tol", type=_positive, default=None,
+    p.add_argument("--tol", type=positive_float, default=None,
                    help="stop a stage when the std of its last 10 losses is below this (default 1e-4, the authors')")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = _Parser(prog="warpdrr", description="Differentiable DRRs and 2D/3D pelvis registration.",
+    parser = Parser(prog="warpdrr", description="Differentiable DRRs and 2D/3D pelvis registration.",
                      epilog="Exit status: 0 done, 1 failed while working, 2 bad argument, 3 no credible registration.")
     parser.add_argument("--version", action="version", version=f"warpdrr {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     p = sub.add_parser("render", help="render a DRR of a CT or phantom at a pose",
                        description="Render a DRR (line integrals, bone bright) of a CT or phantom at a pose.")
     _add_common(p, "detector pixels per side, same field of view as --geometry's 128")
-    p.add_argument("--pose", type=_finite, nargs=6, required=True, metavar="X", help=POSE_HELP)
+    p.add_argument("--pose", type=finite_float, nargs=6, required=True, metavar="X", help=POSE_HELP)
     p.add_argument("--out", required=True, metavar="FILE",
                    help="output image: .png (8-bit, min-max scaled) or .npy (float32 line integrals)")
 
@@ -192,41 +153,41 @@ def build_parser() -> argparse.ArgumentParser:
     xray.add_argument("--xray", "--target", dest="xray", required=True, metavar="FILE",
                       help="the X-ray: DICOM DX/CR/XA/RF (.dcm), .png/.tif/.jpg or .npy (line integrals); "
                            "--target is the same option")
-    xray.add_argument("--sdd", type=_positive, metavar="MM", help="source-detector distance, mm (replaces the header's)")
-    xray.add_argument("--sid", type=_positive, metavar="MM", help="source-isocentre distance, mm (replaces the header's)")
-    xray.add_argument("--pixel-size", type=_positive, metavar="MM",
+    xray.add_argument("--sdd", type=positive_float, metavar="MM", help="source-detector distance, mm (replaces the header's)")
+    xray.add_argument("--sid", type=positive_float, metavar="MM", help="source-isocentre distance, mm (replaces the header's)")
+    xray.add_argument("--pixel-size", type=positive_float, metavar="MM",
                       help="detector column pitch of the file's pixels, mm (replaces the header's)")
-    xray.add_argument("--pixel-size-y", type=_positive, metavar="MM", help="row pitch, mm (default: --pixel-size)")
-    xray.add_argument("--x0", type=_finite, metavar="MM", help="detector centre's offset from the principal point along x, mm")
-    xray.add_argument("--y0", type=_finite, metavar="MM", help="detector centre's offset from the principal point along y, mm")
-    xray.add_argument("--frame", type=_int_in(0, 10**6), metavar="N", help="frame of a multi-frame X-ray")
+    xray.add_argument("--pixel-size-y", type=positive_float, metavar="MM", help="row pitch, mm (default: --pixel-size)")
+    xray.add_argument("--x0", type=finite_float, metavar="MM", help="detector centre's offset from the principal point along x, mm")
+    xray.add_argument("--y0", type=finite_float, metavar="MM", help="detector centre's offset from the principal point along y, mm")
+    xray.add_argument("--frame", type=int_in(0, 10**6), metavar="N", help="frame of a multi-frame X-ray")
     xray.add_argument("--intensity", choices=("auto", "log", "linear", "line_integral"), default="auto",
                       help="what the pixels are: auto (from the header / file type), log (display values), linear "
                            "(transmitted intensity: -log(I/I0) is taken), line_integral (as warpdrr render --out .npy)")
-    xray.add_argument("--i0", type=_positive, metavar="I", help="unattenuated intensity of a linear X-ray (default: estimated)")
+    xray.add_argument("--i0", type=positive_float, metavar="I", help="unattenuated intensity of a linear X-ray (default: estimated)")
     xray.add_argument("--invert", action="store_true", help="flip the polarity of a display image (if bone is dark)")
     xray.add_argument("--crop", default="header", metavar="HOW",
                       help="collimator border to cut: header (DICOM shutter/collimator tags; default), auto (header, "
                            "else flat edges), none, or T,B,L,R pixels")
     start = p.add_mutually_exclusive_group()
-    start.add_argument("--init", type=_finite, nargs=6, default=None, metavar="X",
+    start.add_argument("--init", type=finite_float, nargs=6, default=None, metavar="X",
                        help="start pose, " + POSE_HELP + " (default 0 0 0 0 0 0)")
     start.add_argument("--initializer", metavar="cohort|CKPT",
                        help="start from a learned initializer: 'cohort' (the shipped one, trained on the phantom "
                             "cohort) or a checkpoint file (init_net.Initializer.load)")
-    p.add_argument("--truth", type=_finite, nargs=6, default=None, metavar="X", help="true pose, to report errors")
+    p.add_argument("--truth", type=finite_float, nargs=6, default=None, metavar="X", help="true pose, to report errors")
     p.add_argument("--json", default=None, metavar="OUT", help="write the result as JSON (.json)")
     p.add_argument("--trace", default=None, metavar="RRD", help="write a rerun recording (.rrd)")
     _add_registration(p)
 
     p = sub.add_parser("demo", help="register a random Gao-range DRR of a test phantom from the zero start and the learned start")
-    p.add_argument("--subject", type=_int_in(20, 24), default=20, metavar="N", help="test phantom subject, 20-24 (default 20)")
-    p.add_argument("--seed", type=_int_in(0, 2**31 - 1), default=None, help="seed of the random target pose (default: random)")
-    p.add_argument("--shape", type=_int_in(*SHAPE_RANGE), default=128, metavar="N", help="phantom voxels per side (default 128)")
-    p.add_argument("--detector", type=_int_in(*DETECTOR_RANGE), default=128, metavar="N", help="detector pixels per side (default 128)")
-    p.add_argument("--step", type=_positive, default=1.0, metavar="MM", help="ray sampling step in mm (default 1)")
-    p.add_argument("--geometry", choices=("paper", "prost"), default="paper", help="C-arm preset (default paper)")
-    p.add_argument("--device", type=_device, default=_default_device(), help=f"cpu, cuda or cuda:N (default {_default_device()})")
+    p.add_argument("--subject", type=int_in(20, 24), default=20, metavar="N", help="test phantom subject, 20-24 (default 20)")
+    p.add_argument("--seed", type=int_in(0, 2**31 - 1), default=None, help="seed of the random target pose (default: random)")
+    p.add_argument("--shape", type=int_in(*SHAPE_RANGE), default=128, metavar="N", help="phantom voxels per side (default 128)")
+    p.add_argument("--detector", type=int_in(*DETECTOR_RANGE), default=128, metavar="N", help="detector pixels per side (default 128)")
+    p.add_argument("--step", type=positive_float, default=1.0, metavar="MM", help="ray sampling step in mm (default 1)")
+    p.add_argument("--geometry", choices=sorted(GEOMETRY_PRESETS), default="paper", help="C-arm preset (default paper)")
+    p.add_argument("--device", default=_default_device(), help=f"cpu, cuda or cuda:N (default {_default_device()})")
     p.add_argument("--trace", default="demo.rrd", metavar="RRD", help="rerun recording to write (default demo.rrd); 'none' to skip")
     p.add_argument("--overwrite", action="store_true", help="allow replacing an existing trace (and --patient-out checkpoint)")
     p.add_argument("--debug", action="store_true", help="print full tracebacks of failures")
@@ -237,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--ct", default=None, metavar="CT",
                     help="--patient: the patient's CT (NIfTI or DICOM folder), loaded whole; default the test "
                          "phantom --subject with soft tissue")
-    pt.add_argument("--train-budget", type=_positive, default=60.0, metavar="S",
+    pt.add_argument("--train-budget", type=positive_float, default=60.0, metavar="S",
                     help="--patient: seconds of training (default 60; ~300 on a GPU is the real thing)")
     pt.add_argument("--realism", choices=DEMO_REALISM, default="full",
                     help="--patient: realism level of the X-ray-like target (warpdrr.simulate.REALISM_LEVELS; default full)")
@@ -252,15 +213,6 @@ DEMO_REALISM = ("clean", "noisy", "full")
 
 
 # ------------------------------------------------------------------ checks and inputs
-
-
-def _check_device(args) -> None:
-    if args.device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise UsageError(f"--device {args.device}: no CUDA GPU is available here; use --device cpu")
-        index = int(args.device[5:]) if ":" in args.device else 0
-        if index >= torch.cuda.device_count():
-            raise UsageError(f"--device {args.device}: there are only {torch.cuda.device_count()} CUDA device(s)")
 
 
 def _check_pose_range(values, name: str, geometry) -> torch.Tensor:
@@ -281,9 +233,7 @@ def _check_pose_range(values, name: str, geometry) -> torch.Tensor:
 
 
 def _preset(args, step: float):
-    from .geometry import Geometry
-
-    return Geometry.prost_code(step=step) if args.geometry == "prost" else Geometry.paper(step=step)
+    return GEOMETRY_PRESETS[args.geometry or "paper"](step=step)
 
 
 def _keep(tokens):
@@ -808,7 +758,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     command = {"render": cmd_render, "register": cmd_register, "demo": cmd_demo}[args.command]
     try:
-        _check_device(args)
+        check_device(args.device)
         return command(args)
     except UsageError as exc:
         if args.debug:

@@ -1,4 +1,4 @@
-"""What the training CLIs (``init-net``, ``warpdrr-learn``) share: one error style.
+"""What the command lines (``warpdrr``, ``init-net``, ``warpdrr-learn``) share: one error style.
 
 Every bad value is one line on stderr naming the option and the value, exit status 2; a traceback
 only with ``--debug``. :class:`Parser` makes argparse's own errors one line (no usage block); the
@@ -28,6 +28,7 @@ __all__ = [
     "DETECTOR_RANGE",
     "SHAPE_RANGE",
     "positive_float",
+    "finite_float",
     "fraction",
     "existing_file",
     "existing_path",
@@ -67,7 +68,7 @@ def nonnegative_int(text: str) -> int:
     return _number(text, int, "a non-negative integer", lambda v: v >= 0)
 
 
-# Limits of sizes, as ``warpdrr``'s: beyond them a value is a mistake or would not fit in memory (a
+# Limits of sizes: beyond them a value is a mistake or would not fit in memory (a
 # 200000^2 detector, a 100000^3 volume), refused while parsing rather than by the allocator.
 DETECTOR_RANGE = (3, 4096)
 SHAPE_RANGE = (8, 1024)
@@ -97,6 +98,11 @@ def volume_voxels(text: str) -> int:
 def positive_float(text: str) -> float:
     """A finite number > 0."""
     return _number(text, float, "a positive number", lambda v: math.isfinite(v) and v > 0)
+
+
+def finite_float(text: str) -> float:
+    """A finite number (a pose component, an offset in mm)."""
+    return _number(text, float, "a finite number", math.isfinite)
 
 
 def fraction(text: str) -> float:
@@ -139,7 +145,7 @@ def existing_path(text: str) -> str:
 
 
 def check_device(text: str | None, option: str = "--device") -> str | None:
-    """A training device: None (the default), "cpu", "cuda" or "cuda:N" with a GPU present;
+    """A device: None (the default), "cpu", "cuda" or "cuda:N" with a GPU present;
     UsageError naming ``option`` otherwise."""
     if text is None:
         return None
@@ -150,7 +156,7 @@ def check_device(text: str | None, option: str = "--device") -> str | None:
     except (RuntimeError, ValueError):
         raise UsageError(f"{option} {text!r} is not a device (cpu, cuda, cuda:N)") from None
     if device.type not in ("cpu", "cuda"):
-        raise UsageError(f"{option} {text!r}: training runs on cpu or cuda")
+        raise UsageError(f"{option} {text!r}: warpdrr runs on cpu or cuda")
     if device.type == "cuda":
         if not torch.cuda.is_available():
             raise UsageError(f"{option} {text!r}: no CUDA GPU is available here")

@@ -29,6 +29,7 @@ import torch
 __all__ = [
     "Geometry",
     "Volume",
+    "GEOMETRY_PRESETS",
     "euler_to_matrix",
     "matrix_to_euler",
     "axis_angle_to_matrix",
@@ -144,6 +145,10 @@ class Geometry:
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 _FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 # The largest distance, mm, the kernels can square (ray lengths) in float32 without overflow.
+# The named C-arm presets the command lines offer (--geometry NAME): name -> Geometry constructor
+# taking the ray step in mm.
+GEOMETRY_PRESETS = {"paper": Geometry.paper, "prost-code": Geometry.prost_code}
+
 _MAX_DISTANCE = 1e18
 
 

@@ -30,13 +30,11 @@ from ..cli_support import (
     run_command,
     volume_voxels,
 )
-from ..geometry import Geometry, check_step
+from ..geometry import GEOMETRY_PRESETS, Geometry, check_step
 from ..phantom import FIELD_MM, parse_subjects
 from .models import check_model_config, feature_grid
 
 __all__ = ["main"]
-
-GEOMETRIES = {"paper": Geometry.paper, "prost-code": Geometry.prost_code}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--subjects", default="0-17", help="training phantoms")
     t.add_argument("--val-subjects", default="18-19", help="held-out validation phantoms")
     t.add_argument("--phantom-shape", type=volume_voxels, default=128, help="phantom voxels per side (targets are rendered from it)")
-    t.add_argument("--geometry", choices=sorted(GEOMETRIES), default="paper", help="the targets' C-arm preset")
+    t.add_argument("--geometry", choices=sorted(GEOMETRY_PRESETS), default="paper", help="the targets' C-arm preset")
     t.add_argument("--target-detector", type=detector_pixels, default=128, help="the targets' detector pixels per side")
     t.add_argument("--step", type=positive_float, default=1.0, help="the targets' ray step, mm")
     t.add_argument("--detector", type=detector_pixels, default=64, help="projection detector pixels per side (same field of view)")
@@ -115,7 +113,7 @@ def _config(a: argparse.Namespace, argv: list[str]):
         raise UsageError(f"--batch-size {a.batch_size} is smaller than --subjects-per-step {a.subjects_per_step}")
     if a.resume and a.state is None and a.out is None:
         raise UsageError("--resume needs --state or the --out folder of the run to continue")
-    geometry = GEOMETRIES[a.geometry](step=a.step).with_detector(a.target_detector)
+    geometry = GEOMETRY_PRESETS[a.geometry](step=a.step).with_detector(a.target_detector)
     _check_steps(a, geometry)
     kwargs = dict(
         method=a.method, pose_range=a.pose_range, offset_range=a.offset_range,
