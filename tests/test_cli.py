@@ -49,6 +49,28 @@ def test_render_npy_and_png_written_whole_and_never_over_an_existing_file(tmp_pa
     assert npy.read_bytes() != before
 
 
+@pytest.mark.parametrize("name", sorted(warpdrr.geometry.GEOMETRY_PRESETS))
+def test_render_uses_the_named_c_arm_preset(name, tmp_path):
+    npy = tmp_path / "a.npy"
+    assert main(["render", *SMALL, "--detector", "24", "--geometry", name, "--pose", *["0"] * 6, "--out", str(npy)]) == 0
+    geometry = warpdrr.geometry.GEOMETRY_PRESETS[name](step=2.0).with_detector(24)
+    expected = warpdrr.render(warpdrr.pelvis_phantom(21, shape=32), torch.zeros(1, 6), geometry)[0]
+    torch.testing.assert_close(torch.from_numpy(np.load(npy)), expected)
+
+
+@pytest.mark.parametrize("command", [("warpdrr", "render"), ("warpdrr", "register"), ("warpdrr", "demo"),
+                                     ("init-net", "train"), ("warpdrr-learn", "train")])
+def test_every_command_line_offers_the_same_c_arm_presets(command, capsys):
+    from init_net.cli import build_parser as init_net_parser
+    from warpdrr.learned.cli import build_parser as learn_parser
+
+    parser = {"warpdrr": build_parser, "init-net": init_net_parser, "warpdrr-learn": learn_parser}[command[0]]()
+    with pytest.raises(SystemExit):
+        parser.parse_args([command[1], "--help"])
+    names = ",".join(sorted(warpdrr.geometry.GEOMETRY_PRESETS))
+    assert f"--geometry {{{names}}}" in capsys.readouterr().out
+
+
 def test_register_prints_the_result_and_writes_json(tmp_path, capsys):
     png = _png_target(tmp_path)
     rrd, out = tmp_path / "run.rrd", tmp_path / "result.json"
