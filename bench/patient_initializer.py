@@ -3,7 +3,9 @@ from scratch, per pose range, with the initializer-only errors they reach in a t
 
 For every ``--ranges`` x ``--inits`` pair, :func:`init_net.fit` trains variant ``--variant`` for
 ``--time-budget`` seconds on X-ray-like images of the CT (``warpdrr.load_ct(--ct, shape=--shape)``,
-loaded whole: soft tissue, table and the scan's cut faces, as a radiograph shows them) through the
+loaded whole: soft tissue, table and the scan's cut faces, as a radiograph shows them; with
+``--ct-labels``, the whole CT on the grid of its pelvis labels, ``bench.xray_cases.load_real_ct``,
+the volume ``bench.realism`` registers, which takes only checkpoints trained for it) through the
 radiograph simulator with randomised realism, and writes its checkpoint into ``--checkpoint-dir``
 (``initializer-<variant>-<range>-ct<hash>.safetensors``; the one trained from scratch goes into a
 ``scratch/`` folder beside, so each range's fine-tuned checkpoint keeps the plain name that
@@ -36,6 +38,7 @@ import torch
 
 import init_net
 from bench import report
+from bench.xray_cases import load_real_ct
 from warpdrr import Geometry, load_ct, sample_poses
 from warpdrr.metrics import pose_errors, summarize
 from warpdrr.simulate import REALISM_LEVELS
@@ -48,6 +51,9 @@ HOW_MEASURED = __doc__.split("\n\n")[1].strip()
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ct", required=True, help="the CT (NIfTI or DICOM folder)")
+    ap.add_argument("--ct-labels", default=None,
+                    help="its TotalSegmentator label map: train on the whole CT on the pelvis labels' grid, as "
+                         "bench.realism registers it (default: the CT's own grid)")
     ap.add_argument("--ranges", nargs="+", choices=["gao", "extended"], default=["gao", "extended"])
     ap.add_argument("--inits", nargs="+", choices=["cohort", "scratch"], default=["cohort", "scratch"])
     ap.add_argument("--variant", choices=["1", "2pe", "2peac"], default="1")
@@ -79,8 +85,13 @@ def main(argv=None) -> int:
     geometry = Geometry.paper(step=a.step)
     if a.detector is not None:
         geometry = geometry.with_detector(a.detector)
-    volume = load_ct(a.ct, shape=a.shape)
-    record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape})
+    if a.ct_labels is None:
+        volume, grid = load_ct(a.ct, shape=a.shape), f"loaded whole at {a.shape}^3"
+        record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape})
+    else:
+        volume = load_real_ct(a.shape, a.ct, a.ct_labels)[1]
+        grid = f"whole, on the {a.shape}^3 grid of its pelvis labels `{Path(a.ct_labels).name}` (as bench.realism)"
+        record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape, "grid_labels": Path(a.ct_labels).name})
     rows, records = [], []
     # Each run's resumable training state lives only as long as this run (two runs never share one).
     scratch = tempfile.TemporaryDirectory(prefix="patient-state-")
@@ -117,7 +128,7 @@ def main(argv=None) -> int:
     lines = report.run_header(a.device, report.command("bench.patient_initializer", argv),
                               seconds=time.perf_counter() - started, load_at_start=load)
     lines += [
-        f"- CT: `{record['file']}` (SHA-256 {record['sha256'][:12]}...), loaded whole at {a.shape}^3 "
+        f"- CT: `{record['file']}` (SHA-256 {record['sha256'][:12]}...), {grid} "
         f"({record['spacing_mm'][0]:.2f} mm voxels); detector {geometry.height} x {geometry.width}, "
         f"{geometry.pixel_size:.3f} mm pixels, ray step {a.step} mm.",
         f"- Training: variant {a.variant}, {a.time_budget:g} s budget per run (validation set included), batch "

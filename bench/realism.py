@@ -11,7 +11,9 @@ Starts:
 * ``cohort``: ``init_net.pretrained("1", range)`` on the target simulated at the checkpoint's geometry;
 * ``near``: truth + uniform +-10 deg / +-15 mm per axis;
 * ``patient``: a patient-specific initializer (``init_net.fit``) given by ``--patient-checkpoint
-  RANGE=PATH``; its rows are left out (and said so) when none is given.
+  RANGE=PATH``, trained for this bench's whole-CT volume (``python -m bench.patient_initializer
+  --ct CT --ct-labels LABELS --shape N``; another volume's is refused: its poses are in that
+  volume's frame); its rows are left out (and said so) when none is given.
 
 Estimators: ``paper`` (``method="intensity", similarity="grad_ncc"`` on the bone-only volume, the
 paper's Intensity), ``default`` (``warpdrr.register``'s ``DEFAULT_METHOD`` with its defaults on
@@ -125,8 +127,11 @@ def parse_args(argv=None):
     return a
 
 
-def _initializer(start: str, pose_range: str, patients: dict, device):
-    """(Initializer or None, why not)."""
+def _initializer(start: str, pose_range: str, patients: dict, device, whole):
+    """(Initializer or None, why not); SystemExit naming the file for a patient checkpoint trained for
+    a volume other than ``whole``."""
+    import warnings
+
     import init_net
 
     if start == "cohort":
@@ -136,7 +141,15 @@ def _initializer(start: str, pose_range: str, patients: dict, device):
             return None, str(error).splitlines()[0]
     if pose_range not in patients:
         return None, f"no --patient-checkpoint {pose_range}=PATH given"
-    return init_net.Initializer.load(patients[pose_range], device=device), None
+    net = init_net.Initializer.load(patients[pose_range], device=device)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the refusal below says it in one line
+        fits = net.check_volume(whole)
+    if not fits or not net.metadata.get("ct"):
+        raise SystemExit(f"bench.realism: --patient-checkpoint {pose_range}={patients[pose_range]} was not trained for "
+                         "this bench's volume (its poses are in that volume's frame): train it with python -m "
+                         "bench.patient_initializer --ct CT --ct-labels LABELS --shape N, as this run loads them")
+    return net, None
 
 
 def _patient_note(pose_range: str, path: str, metadata: dict) -> str:
@@ -154,7 +167,7 @@ def _predict(net, whole, truth, level, seed, batch) -> torch.Tensor:
     for i in range(0, truth.shape[0], batch):
         images = targets(whole, truth[i:i + batch], net.geometry, level, seed + i)
         with torch.no_grad():
-            out.append(net.predict(images).cpu())
+            out.append(net.predict(images, volume=whole).cpu())
     return torch.cat(out)
 
 
@@ -218,6 +231,9 @@ def main(argv=None) -> int:
     patients = dict(a.patient_checkpoint)
     cuts = cut_faces(whole_dev)  # one extrusion of the whole CT for every range
     notes, rows = [], []
+    # Every initializer before any registration, so that a checkpoint for another volume stops the run at once.
+    initializers = {(start, r): _initializer(start, r, patients, device, whole)
+                    for r in a.ranges for start in a.starts if start in ("cohort", "patient")}
     for pose_range in a.ranges:
         gen = torch.Generator().manual_seed(_RANGE_SEED[pose_range] + a.seed)
         truth = warpdrr.sample_poses(a.cases, pose_range, generator=gen)
@@ -228,7 +244,7 @@ def main(argv=None) -> int:
         nets = {}
         for start in a.starts:
             if start in ("cohort", "patient"):
-                net, why = _initializer(start, pose_range, patients, device)
+                net, why = initializers[start, pose_range]
                 if net is None:
                     notes.append(f"{start} start, {pose_range} range: rows left out ({why}).")
                 else:

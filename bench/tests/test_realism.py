@@ -2,6 +2,7 @@
 
 import csv
 import math
+import warnings
 
 import pytest
 import torch
@@ -69,25 +70,37 @@ def test_estimator_choice_takes_ablations_ranges_and_truth_starts():
         estimator_choice.parse_args(["--levels", "full-no-everything"])
 
 
-def test_patient_rows_come_from_the_checkpoint_and_say_how_it_was_trained(tmp_path):
-    if not (DEFAULT_CT.is_file() and DEFAULT_LABELS.is_file()):
-        pytest.skip("the real CT is not in ../shared/data/pelvis-ct/")
+def _tiny_patient_checkpoint(folder, *extra):
     from bench import patient_initializer
 
-    checkpoints = tmp_path / "patient"
     assert patient_initializer.main([
-        "--ct", str(DEFAULT_CT), "--ranges", "gao", "--inits", "cohort", "--shape", "24", "--detector", "16",
+        "--ct", str(DEFAULT_CT), *extra, "--ranges", "gao", "--inits", "cohort", "--shape", "24", "--detector", "16",
         "--step", "6", "--time-budget", "2", "--batch-size", "4", "--val-samples", "4", "--val-every", "2",
-        "--level-samples", "2", "--device", "cpu", "--checkpoint-dir", str(checkpoints),
-        "--out", str(tmp_path / "patient.md")]) == 0
-    checkpoint = next(checkpoints.glob("initializer-1-gao-ct*.safetensors"))
+        "--level-samples", "2", "--device", "cpu", "--checkpoint-dir", str(folder),
+        "--out", str(folder.parent / f"{folder.name}.md")]) == 0
+    return next(folder.glob("initializer-1-gao-ct*.safetensors"))
+
+
+def test_patient_rows_come_from_the_checkpoint_and_say_how_it_was_trained(tmp_path, capsys):
+    if not (DEFAULT_CT.is_file() and DEFAULT_LABELS.is_file()):
+        pytest.skip("the real CT is not in ../shared/data/pelvis-ct/")
+    checkpoint = _tiny_patient_checkpoint(tmp_path / "patient", "--ct-labels", str(DEFAULT_LABELS))
+    assert "on the 24^3 grid of its pelvis labels" in (tmp_path / "patient.md").read_text()
     out = tmp_path / "realism.md"
     argv = ["--device", "cpu", "--cases", "2", "--detector", "16", "--shape", "24", "--step", "6", "--levels",
             "full", "--ranges", "gao", "--starts", "patient", "--estimators", "default", "--batch", "2",
             "--patient-checkpoint", f"gao={checkpoint}", "--out", str(out)]
-    assert realism.main(argv) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # the checkpoint is the bench volume's: no mismatch warning
+        assert realism.main(argv) == 0
     text = out.read_text()
     assert f"patient start, gao range: `{checkpoint.name}` (`init_net.fit`, variant 1, from cohort)" in text
     with open(tmp_path / "realism_gao_patient_full.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert {(r["start"], r["estimator"]) for r in rows} == {("patient", "start only"), ("patient", "default")}
+
+    # Trained on the CT's own grid, its poses are in another frame: refused before any registration.
+    other = _tiny_patient_checkpoint(tmp_path / "own-grid")
+    argv[argv.index(f"gao={checkpoint}")] = f"gao={other}"
+    with pytest.raises(SystemExit, match="was not trained for this bench's volume"):
+        realism.main(argv)
