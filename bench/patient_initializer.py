@@ -140,8 +140,8 @@ def main(argv=None) -> int:
         "", "Checkpoints:", "", *records,
     ]
     device = torch.device(a.device)
-    heading = (f"{'GPU' if device.type == 'cuda' else 'CPU'}, {a.shape}^3 CT, detector {geometry.height}, "
-               f"{a.time_budget:g} s per run")
+    heading = (f"{'GPU' if device.type == 'cuda' else 'CPU'}, {'/'.join(a.ranges)}, {a.shape}^3 CT"
+               f"{' on its labels grid' if a.ct_labels else ''}, detector {geometry.height}, {a.time_budget:g} s per run")
     report.write_section(out, TITLE, HOW_MEASURED, heading,
                          report.configuration("patient_initializer", a, ignore=("out", "checkpoint_dir", "overwrite")),
                          lines)
