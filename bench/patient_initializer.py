@@ -90,7 +90,7 @@ def main(argv=None) -> int:
         record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape})
     else:
         volume = load_real_ct(a.shape, a.ct, a.ct_labels)[1]
-        grid = f"whole, on the {a.shape}^3 grid of its pelvis labels `{Path(a.ct_labels).name}` (as bench.realism)"
+        grid = f"whole, on the {a.shape}^3 grid of its pelvis labels `{Path(a.ct_labels).name}` as bench.realism loads it"
         record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape, "grid_labels": Path(a.ct_labels).name})
     rows, records = [], []
     # Each run's resumable training state lives only as long as this run (two runs never share one).
