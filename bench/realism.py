@@ -62,7 +62,7 @@ Made by `python -m bench.realism` (its module docstring says what is measured); 
 configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the whole real CT at the
 realism levels of `warpdrr.simulate.REALISM_LEVELS`. "paper": `method="intensity",
 similarity="grad_ncc"` on the bone-only volume; "default": `warpdrr.register.DEFAULT_METHOD` on the
-whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume. "start only" rows score the start itself. Success: mTRE < 10 mm on
+whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume. "start only" rows score the start itself; "patient" starts come from an initializer trained for this volume (`bench.patient_initializer --ct-labels`). Success: mTRE < 10 mm on
 bone points; RMSE: mean over cases of the per-case RMSE of three axes (degrees, mm). Where a
 section has them, the last two columns split the success by view: cases whose true pose leaves under
 {LOW_CLEAR} of the detector clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and
