@@ -142,13 +142,13 @@ class Geometry:
         return cls(**{name: d[name] for name in _GEOMETRY_FIELDS if name in d})
 
 
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
-_FLOAT32_TINY = float(np.finfo(np.float32).tiny)
-# The largest distance, mm, the kernels can square (ray lengths) in float32 without overflow.
 # The named C-arm presets the command lines offer (--geometry NAME): name -> Geometry constructor
 # taking the ray step in mm.
 GEOMETRY_PRESETS = {"paper": Geometry.paper, "prost-code": Geometry.prost_code}
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+# The largest distance, mm, the kernels can square (ray lengths) in float32 without overflow.
 _MAX_DISTANCE = 1e18
 
 
