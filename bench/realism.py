@@ -129,7 +129,7 @@ def parse_args(argv=None):
 
 def _initializer(start: str, pose_range: str, patients: dict, device, whole):
     """(Initializer or None, why not); SystemExit naming the file for a patient checkpoint trained for
-    a volume other than ``whole``."""
+    a volume other than ``whole`` (the volume later passed to ``predict``, so its hash is computed once)."""
     import warnings
 
     import init_net
@@ -232,7 +232,7 @@ def main(argv=None) -> int:
     cuts = cut_faces(whole_dev)  # one extrusion of the whole CT for every range
     notes, rows = [], []
     # Every initializer before any registration, so that a checkpoint for another volume stops the run at once.
-    initializers = {(start, r): _initializer(start, r, patients, device, whole)
+    initializers = {(start, r): _initializer(start, r, patients, device, whole_dev)
                     for r in a.ranges for start in a.starts if start in ("cohort", "patient")}
     for pose_range in a.ranges:
         gen = torch.Generator().manual_seed(_RANGE_SEED[pose_range] + a.seed)
