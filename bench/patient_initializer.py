@@ -86,11 +86,11 @@ def main(argv=None) -> int:
     if a.detector is not None:
         geometry = geometry.with_detector(a.detector)
     if a.ct_labels is None:
-        volume, grid = load_ct(a.ct, shape=a.shape), f"loaded whole at {a.shape}^3"
+        volume, how_loaded = load_ct(a.ct, shape=a.shape), f"loaded whole at {a.shape}^3"
         record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape})
     else:
         volume = load_real_ct(a.shape, a.ct, a.ct_labels)[1]
-        grid = f"whole, on the {a.shape}^3 grid of its pelvis labels `{Path(a.ct_labels).name}` as bench.realism loads it"
+        how_loaded = f"whole, on the {a.shape}^3 grid of its pelvis labels `{Path(a.ct_labels).name}` as bench.realism loads it"
         record = init_net.ct_record(volume, a.ct, load_options={"shape": a.shape, "grid_labels": Path(a.ct_labels).name})
     rows, records = [], []
     # Each run's resumable training state lives only as long as this run (two runs never share one).
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     lines = report.run_header(a.device, report.command("bench.patient_initializer", argv),
                               seconds=time.perf_counter() - started, load_at_start=load)
     lines += [
-        f"- CT: `{record['file']}` (SHA-256 {record['sha256'][:12]}...), {grid} "
+        f"- CT: `{record['file']}` (SHA-256 {record['sha256'][:12]}...), {how_loaded} "
         f"({record['spacing_mm'][0]:.2f} mm voxels); detector {geometry.height} x {geometry.width}, "
         f"{geometry.pixel_size:.3f} mm pixels, ray step {a.step} mm.",
         f"- Training: variant {a.variant}, {a.time_budget:g} s budget per run (validation set included), batch "
