@@ -62,11 +62,12 @@ Made by `python -m bench.realism` (its module docstring says what is measured); 
 configuration, the newest run of it. Targets: `warpdrr.simulate_xray` of the whole real CT at the
 realism levels of `warpdrr.simulate.REALISM_LEVELS`. "paper": `method="intensity",
 similarity="grad_ncc"` on the bone-only volume; "default": `warpdrr.register.DEFAULT_METHOD` on the
-whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume. "start only" rows score the start itself; "patient" starts come from an initializer trained for this volume (`bench.patient_initializer --ct-labels`). Success: mTRE < 10 mm on
-bone points; RMSE: mean over cases of the per-case RMSE of three axes (degrees, mm). Where a
-section has them, the last two columns split the success by view: cases whose true pose leaves under
-{LOW_CLEAR} of the detector clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and
-the others.
+whole CT (docs/estimator.md); "default-bone" (clean level only): the same on the bone-only volume.
+"start only" rows score the start itself; "patient" starts come from an initializer trained for
+this volume (`bench.patient_initializer --ct-labels`). Success: mTRE < 10 mm on bone points; RMSE:
+mean over cases of the per-case RMSE of three axes (degrees, mm). Where a section has them, the last
+two columns split the success by view: cases whose true pose leaves under {LOW_CLEAR} of the detector
+clear of the anatomy beyond the CT's cut faces (`CutFaces.clear_fraction`), and the others.
 """
 
 STARTS = ("zero", "cohort", "near", "patient")
@@ -171,7 +172,7 @@ def _predict(net, whole, truth, level, seed, batch) -> torch.Tensor:
     return torch.cat(out)
 
 
-def _split_by_view(mtre: torch.Tensor, covered: torch.Tensor, threshold_mm: float = 10.0) -> dict:
+def split_by_view(mtre: torch.Tensor, covered: torch.Tensor, threshold_mm: float = 10.0) -> dict:
     """Success (mTRE < threshold) among the cases whose view the cut faces cover (``covered``, (B,)
     bool) and among the others; NaN for a group without a case."""
     ok = mtre < threshold_mm
@@ -179,7 +180,7 @@ def _split_by_view(mtre: torch.Tensor, covered: torch.Tensor, threshold_mm: floa
     return {"covered_cases": int(covered.sum()), "success_covered": share(covered), "success_other": share(~covered)}
 
 
-def _percent(value: float) -> str:
+def percent(value: float) -> str:
     return "-" if value != value else f"{100 * value:.1f} %"
 
 
@@ -272,7 +273,7 @@ def main(argv=None) -> int:
                                                   **kwargs)
                 for name, errors in results.items():
                     s = summary(errors)
-                    s.update(_split_by_view(errors["mtre"], covered))
+                    s.update(split_by_view(errors["mtre"], covered))
                     rows.append({"range": pose_range, "level": level, "start": start, "estimator": name, **s})
                     print(f"{pose_range:8s} {level:6s} {start:7s} {name:10s} success {s['success']:.3f} "
                           f"median mTRE {s['mtre_median']:.1f} mm, {s['seconds_per_case']:.3f} s/case", flush=True)
@@ -285,7 +286,7 @@ def main(argv=None) -> int:
               f"{r['rot_rmse']:.2f}", f"{r['trans_rmse']:.2f}", f"{r['mtre_median']:.2f}",
               f"{r['iters_median']:.0f}" if r["estimator"] != "start only" else "-",
               f"{r['seconds_per_case']:.3f}" if r["estimator"] != "start only" else "-",
-              f"{_percent(r['success_covered'])} ({r['covered_cases']})", _percent(r["success_other"])] for r in rows]
+              f"{percent(r['success_covered'])} ({r['covered_cases']})", percent(r["success_other"])] for r in rows]
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["range"])
     writer.writeheader()

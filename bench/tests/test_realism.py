@@ -45,11 +45,11 @@ def test_the_refine_and_best_of_estimators_run_only_when_named(tmp_path):
 def test_success_is_split_by_how_much_of_the_view_the_ct_covers():
     mtre = torch.tensor([1.0, 30.0, 2.0, 3.0, 40.0])
     covered = torch.tensor([True, True, False, False, False])
-    assert realism._split_by_view(mtre, covered) == {"covered_cases": 2, "success_covered": 0.5,
+    assert realism.split_by_view(mtre, covered) == {"covered_cases": 2, "success_covered": 0.5,
                                                      "success_other": pytest.approx(2 / 3)}
-    none = realism._split_by_view(mtre, torch.zeros(5, dtype=torch.bool))
+    none = realism.split_by_view(mtre, torch.zeros(5, dtype=torch.bool))
     assert none["covered_cases"] == 0 and math.isnan(none["success_covered"]) and none["success_other"] == pytest.approx(0.6)
-    assert realism._percent(float("nan")) == "-" and realism._percent(0.5) == "50.0 %"
+    assert realism.percent(float("nan")) == "-" and realism.percent(0.5) == "50.0 %"
 
 
 def test_a_bad_patient_checkpoint_is_refused(tmp_path, capsys):
