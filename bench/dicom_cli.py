@@ -1,4 +1,4 @@
-"""Issue 23's target: DICOM DXs simulated from the real CT register through ``warpdrr register``
+"""DICOM DXs simulated from the real CT register through ``warpdrr register``
 from an initializer start to within 2 deg / 3 mm.
 
     python -m bench.dicom_cli --device cuda --fit-seconds 240 --cases 8 --out bench/results/dicom_cli.md
@@ -29,7 +29,7 @@ import torch
 
 from bench import report
 
-TITLE = "Issue 23: simulated DICOM DX of the real CT through warpdrr register"
+TITLE = "Simulated DICOM DX of the real CT through warpdrr register"
 HOW = ("Each case: a Gao-range pose, warpdrr.simulate_xray of the real CT (80 kVp spectrum, soft tissue, "
        "quantum noise, blur), written as a raw DX with pydicom, registered by `warpdrr register` from the "
        "initializer's start; success = rotation RMSE < 2 deg and translation RMSE < 3 mm.")

@@ -1,6 +1,6 @@
-"""Issue 26, command lines: every bad value is one line naming the option and the value, exit 2, in
-``warpdrr``, ``init-net`` and ``warpdrr-learn`` alike, and the message names the real cause. Each
-case failed on the code before it (a traceback, exit 1, a hang allocating, or the wrong cause).
+"""Command lines: every bad value is one line naming the option and the value, exit 2, in
+``warpdrr``, ``init-net`` and ``warpdrr-learn`` alike, and the message names the real cause (not a
+traceback, exit 1, a hang allocating, or another cause).
 """
 
 from __future__ import annotations
@@ -191,8 +191,8 @@ LEARN_SMALL = ["train", "--subjects", "0", "--val-subjects", "18", "--phantom-sh
 ])
 def test_warpdrr_learn_refuses_bad_models_and_steps_before_any_work(method, extra, fragments, tmp_path, monkeypatch,
                                                                      capsys):
-    """Issue 26: `--model '{"channels": -3}'` and `--step 1e6` were refused only after the phantoms
-    and the validation DRRs were made (minutes), not naming the option, or not cleanly (wrong types)."""
+    """`--model '{"channels": -3}'` and `--step 1e6` are refused in one line naming the option, before
+    any phantom or validation DRR is made (minutes of work)."""
     import importlib
 
     from warpdrr.learned.cli import main

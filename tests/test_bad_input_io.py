@@ -1,5 +1,5 @@
-"""Issue 26, reading: corrupt or inconsistent CTs and label maps never load silently, and every
-message names the real cause. One test per row of the issue; each failed on the code before it.
+"""Reading: corrupt or inconsistent CTs and label maps never load silently, and every message
+names the real cause.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""Issue 26, "never overwrite what a user or the package owns" and "checkpoints": each fault of the
-sweep as a test that fails on the behaviour the issue reports.
+"""Never overwrite what a user or the package owns, and never load a checkpoint that is corrupt or
+for something else: one test per fault.
 
 Training runs are tiny (one 32^3 phantom, 16 x 16 projections, two steps); faults that must be
 caught before any work run with the phantom cohort replaced by a function that fails, so "before

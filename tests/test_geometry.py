@@ -168,7 +168,7 @@ def test_volume_carries_hu_on_its_grid_and_device():
         Volume(values, (1.0, 1.0, 1.0), hu=torch.full((4, 5, 6), float("nan")))
 
 
-# --- Bad geometry values (issue 26): each of these was accepted or misreported before. ---
+# --- Bad geometry values: each is refused with a message naming the field and the value. ---
 
 
 def test_distances_accept_numpy_and_zero_dim_tensor_numbers_stored_as_float():

@@ -113,7 +113,7 @@ def run_cli(args) -> int:
 @pytest.fixture
 def no_training(monkeypatch):
     """Any simulated image (the validation set comes first) fails the test: bad input must be
-    refused before."""
+    refused before any image is simulated."""
     def refuse(*args, **kwargs):
         raise AssertionError("training started")
 

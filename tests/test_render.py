@@ -885,7 +885,7 @@ def test_render_channels_is_forward_only_and_checks_its_inputs(device):
         wd.render_channels(channels, spacing, pose, GEOMETRY, cell=0)
 
 
-# --- Sizes and steps the kernels cannot serve (issue 26): refused before anything is allocated. ---
+# --- Sizes and steps the kernels cannot serve: refused before anything is allocated. ---
 
 
 def test_a_step_so_large_that_rays_get_no_or_one_sample_is_refused(device):

@@ -124,7 +124,7 @@ def test_bone_is_a_mesh(volume, tmp_path):
 
 
 def test_the_recording_a_user_opens(volume, tmp_path):
-    """Issue 23.6 as the viewer sees the file: every image of the moving DRR sits under the C-arm's
+    """The recording as the viewer sees it: every image of the moving DRR sits under the C-arm's
     pinhole (so the 3-D view draws it on the detector plane), the bone is a Mesh3D, and nothing in
     the recording is a point cloud."""
     path = tmp_path / "run.rrd"
