@@ -32,8 +32,6 @@ measure runs ``--rounds`` times, alternating, and the report gives the median.
 from __future__ import annotations
 
 import argparse
-import datetime
-import shlex
 import statistics
 import sys
 import time
@@ -41,13 +39,20 @@ import time
 import torch
 
 import warpdrr as wd
-from bench.environment import machine_description, versions
-from warpdrr.outputs import atomic_write_text, check_output
+from bench import report
 from warpdrr.register import Schedule
 from warpdrr.similarity import grad_ncc
 
-GOAL = 0.8  # of the graph_loss rate (issue 24)
+GOAL = 0.8  # of the graph_loss rate
 TARGET = 30_000  # DRR forward+backward per second inside register on one H100 at 128 x 128, batch 512
+
+TITLE = "Registration throughput inside warpdrr.register"
+HOW_MEASURED = """\
+Made by `python -m bench.register_speed` (its module docstring says what each measure times); one
+section per configuration, the newest run of it. Rates are DRR forward+backward renders per second,
+medians of alternated rounds; "of graph_loss" is the share of the standalone `graph_loss` rate on
+the same GPU in the same run.
+"""
 
 
 def _sync(device: torch.device) -> None:
@@ -92,8 +97,7 @@ def main(argv=None) -> int:
     for name in ("size", "batch", "shape", "iters", "host_iters", "calls", "rounds"):
         if getattr(args, name) < 1:
             sys.exit(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.out:
-        check_output(args.out, suffixes=(".md",), overwrite=True, what="--out")  # before any work
+    out = report.check_output(args.out, TITLE) if args.out else None  # before any work
     started = time.perf_counter()
     device = torch.device(args.device)
     volume = wd.pelvis_phantom(20, shape=args.shape).to(device)
@@ -135,17 +139,12 @@ def main(argv=None) -> int:
         rows.append(f"| {name} | {rate:,.0f} | {rate / reference:.0%} | {detail} |")
     best = statistics.median(rates["register, every case running"])
     real = statistics.median(rates["register, paper's stopping rule"])
-    command = "python -m bench.register_speed " + shlex.join(sys.argv[1:] if argv is None else argv)
-    report = "\n".join([
-        f"## Registration throughput, {args.size} x {args.size}, batch {args.batch}: {datetime.date.today().isoformat()}",
-        "",
-        f"- Machine: {machine_description(device)}",
-        f"- Versions: {versions()}",
-        f"- Date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
-        f"- Command: `{command.strip()}` ({time.perf_counter() - started:.0f} s)",
+    lines = [
+        *report.run_header(device, report.command("bench.register_speed", argv),
+                           seconds=time.perf_counter() - started),
         f"- Scene: warpdrr.pelvis_phantom(20, shape={args.shape}); Geometry.paper() at {args.size} x {args.size}; "
         f"targets at `sample_poses({args.batch}, 'gao')` (seed 0), every case from the zero pose; "
-        f"medians of {args.rounds} alternated rounds",
+        f"medians of {args.rounds} alternated rounds.",
         "",
         "| measure | DRR forward+backward per second | of graph_loss | one call |",
         "| --- | --- | --- | --- |",
@@ -155,13 +154,14 @@ def main(argv=None) -> int:
         f"every case running, {'met' if real >= GOAL * reference else 'not met'} with the stopping rule); target "
         f"{TARGET:,} per second at 128 x 128, batch 512 on one H100 "
         f"({'met' if best >= TARGET else 'not met'} / {'met' if real >= TARGET else 'not met'} here).",
-        "",
-    ])
-    if args.out:
-        atomic_write_text(args.out, report, overwrite=True)
-        print(f"wrote {args.out}")
+    ]
+    heading = f"{'GPU' if device.type == 'cuda' else 'CPU'}, {args.size} x {args.size}, batch {args.batch}"
+    key = report.configuration("register_speed", args, ignore=("out", "device", "rounds", "calls"))
+    if out is not None:
+        report.write_section(out, TITLE, HOW_MEASURED, heading, key, lines)
+        print(f"wrote {out}")
     else:
-        print(report)
+        print("\n".join([f"## {heading}", "", *lines]))
     return 0
 
 
