@@ -46,7 +46,7 @@ def test_success_is_split_by_how_much_of_the_view_the_ct_covers():
     mtre = torch.tensor([1.0, 30.0, 2.0, 3.0, 40.0])
     covered = torch.tensor([True, True, False, False, False])
     assert realism.split_by_view(mtre, covered) == {"covered_cases": 2, "success_covered": 0.5,
-                                                     "success_other": pytest.approx(2 / 3)}
+                                                    "success_other": pytest.approx(2 / 3)}
     none = realism.split_by_view(mtre, torch.zeros(5, dtype=torch.bool))
     assert none["covered_cases"] == 0 and math.isnan(none["success_covered"]) and none["success_other"] == pytest.approx(0.6)
     assert realism.percent(float("nan")) == "-" and realism.percent(0.5) == "50.0 %"
