@@ -156,7 +156,7 @@ def main(argv=None) -> int:
         f"({'met' if best >= TARGET else 'not met'} / {'met' if real >= TARGET else 'not met'} here).",
     ]
     heading = f"{'GPU' if device.type == 'cuda' else 'CPU'}, {args.size} x {args.size}, batch {args.batch}"
-    key = report.configuration("register_speed", args, ignore=("out", "device", "rounds", "calls"))
+    key = report.configuration("register_speed", args, ignore=("out", "rounds", "calls"))
     if out is not None:
         report.write_section(out, TITLE, HOW_MEASURED, heading, key, lines)
         print(f"wrote {out}")

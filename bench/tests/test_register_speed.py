@@ -12,7 +12,7 @@ def test_a_smoke_run_writes_one_section_per_configuration(tmp_path):
     assert register_speed.main([*TINY, "--out", str(out)]) == 0
     first = out.read_text()
     assert first.startswith(f"# {register_speed.TITLE}\n")
-    assert "## CPU, 16 x 16, batch 2\n<!-- configuration: register_speed batch=2 host_iters=3 iters=3 shape=16 size=16 -->" in first
+    assert "## CPU, 16 x 16, batch 2\n<!-- configuration: register_speed batch=2 device=cpu host_iters=3 iters=3 shape=16 size=16 -->" in first
     for measure in ("graph_loss", "register, every case running", "register, paper's stopping rule", "register, host loop"):
         assert f"| {measure} | " in first
     assert register_speed.main([*TINY, "--out", str(out)]) == 0
