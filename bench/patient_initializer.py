@@ -8,8 +8,9 @@ loaded whole: soft tissue, table and the scan's cut faces, as a radiograph shows
 the volume ``bench.realism`` registers, which takes only checkpoints trained for it) through the
 radiograph simulator with randomised realism, and writes its checkpoint into ``--checkpoint-dir``
 (``initializer-<variant>-<range>-ct<hash>.safetensors``; the one trained from scratch goes into a
-``scratch/`` folder beside, so each range's fine-tuned checkpoint keeps the plain name that
-``bench/realism.py --patient-checkpoint RANGE=PATH`` takes). The rows are the checkpoints' own records:
+``scratch/`` folder beside, one trained on from a given checkpoint into ``continued/``, so each
+range's fine-tuned checkpoint keeps the plain name that ``bench/realism.py --patient-checkpoint
+RANGE=PATH`` takes). The rows are the checkpoints' own records:
 training steps, simulated images, seconds and machine, the validation error (held-out poses with
 their own realism draws) at the start and at the best step, and the initializer-only errors on
 ``--level-samples`` further held-out poses at each named realism level
@@ -55,7 +56,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="its TotalSegmentator label map: train on the whole CT on the pelvis labels' grid, as "
                          "bench.realism registers it (default: the CT's own grid)")
     ap.add_argument("--ranges", nargs="+", choices=["gao", "extended"], default=["gao", "extended"])
-    ap.add_argument("--inits", nargs="+", choices=["cohort", "scratch"], default=["cohort", "scratch"])
+    ap.add_argument("--inits", nargs="+", default=["cohort", "scratch"], metavar="cohort|scratch|CKPT",
+                    help="starting weights per run: the shipped cohort checkpoint, scratch, or an initializer "
+                         "checkpoint of the same range to train on from (default: cohort scratch)")
     ap.add_argument("--variant", choices=["1", "2pe", "2peac"], default="1")
     ap.add_argument("--time-budget", type=float, default=200.0, help="seconds per training run (default 200)")
     ap.add_argument("--shape", type=int, default=128, help="CT voxels per side (default 128)")
@@ -72,7 +75,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--overwrite", action="store_true", help="replace checkpoints already in --checkpoint-dir")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "patient_initializer.md"),
                     help="results file to write the run's section into")
-    return ap.parse_args(argv)
+    a = ap.parse_args(argv)
+    for init in a.inits:
+        if init not in ("cohort", "scratch") and not Path(init).is_file():
+            ap.error(f"--inits: {init!r} is neither cohort, scratch nor an existing checkpoint file")
+    return a
 
 
 def main(argv=None) -> int:
@@ -80,6 +87,9 @@ def main(argv=None) -> int:
     out = report.check_output(a.out, TITLE)
     folders = {"cohort": output_folder(a.checkpoint_dir, "patient", [], what="--checkpoint-dir")}
     folders["scratch"] = output_folder(Path(a.checkpoint_dir) / "scratch", "patient", [], what="--checkpoint-dir")
+    for init in a.inits:
+        if init not in folders:
+            folders[init] = output_folder(Path(a.checkpoint_dir) / "continued", "patient", [], what="--checkpoint-dir")
     started = time.perf_counter()
     load = os.getloadavg()[0] if a.device == "cpu" else None
     geometry = Geometry.paper(step=a.step)
@@ -106,20 +116,21 @@ def main(argv=None) -> int:
                 volume, ct=record, variant=a.variant, pose_range=pose_range, geometry=geometry.to_dict(), init=init,
                 time_budget=a.time_budget, batch_size=a.batch_size, val_samples=a.val_samples, val_every=a.val_every,
                 level_samples=a.level_samples, storage=a.storage, device=a.device, out_dir=str(folders[init]),
-                state_path=str(Path(scratch.name) / f"{pose_range}-{init}.state.pt"), overwrite=a.overwrite,
+                state_path=str(Path(scratch.name) / f"{pose_range}-{Path(init).name}.state.pt"), overwrite=a.overwrite,
                 command=report.command("bench.patient_initializer", argv),
             )
             m = net.metadata
             u = m["untrained_val"]
             levels = m["errors_by_level"] or {}
             rows.append([
-                pose_range, init, m["steps"], m["samples_seen"], m["train_seconds"],
+                pose_range, init if init in ("cohort", "scratch") else f"from `{Path(init).name}`", m["steps"], m["samples_seen"], m["train_seconds"],
                 f"{u['rot_rmse']:.2f} / {u['trans_rmse']:.2f}",
                 f"{m['val_rot_rmse_deg']:.2f} / {m['val_trans_rmse_mm']:.2f}",
                 *[f"{levels[k]['rot_rmse']:.2f} / {levels[k]['trans_rmse']:.2f}" if k in levels else "-"
                   for k in REALISM_LEVELS],
             ])
-            records.append(f"- `{Path(net.saved_path).relative_to(a.checkpoint_dir)}` ({pose_range}, {init}): "
+            start = init if init in ("cohort", "scratch") else f"trained on from `{init}`"
+            records.append(f"- `{Path(net.saved_path).relative_to(a.checkpoint_dir)}` ({pose_range}, {start}): "
                            f"{m['steps']} steps in {m['train_seconds']} s on {m['device']}, best at step "
                            f"{m['best_step']}; storage {m['storage']['format']} "
                            f"({'bound met' if m['storage']['bound_met'] else 'bound NOT met'}).")
@@ -141,7 +152,8 @@ def main(argv=None) -> int:
     ]
     device = torch.device(a.device)
     heading = (f"{'GPU' if device.type == 'cuda' else 'CPU'}, {'/'.join(a.ranges)}, {a.shape}^3 CT"
-               f"{' on its labels grid' if a.ct_labels else ''}, detector {geometry.height}, {a.time_budget:g} s per run")
+               f"{' on its labels grid' if a.ct_labels else ''}, detector {geometry.height}, {a.time_budget:g} s per run"
+               f"{'' if set(a.inits) <= {'cohort', 'scratch'} else ', trained on from a checkpoint'}")
     report.write_section(out, TITLE, HOW_MEASURED, heading,
                          report.configuration("patient_initializer", a, ignore=("out", "checkpoint_dir", "overwrite")),
                          lines)

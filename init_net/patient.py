@@ -16,7 +16,10 @@ effect and anatomy added beyond, or cut off at, the CT's superior and inferior f
 side, a further random crop of the CT along the body axis (``crop_probability``; real X-rays show
 anatomy above and below the CT's cut faces, and the network should not rely on where the CT ends). Nothing is stored on disk:
 every step renders a fresh batch on the training device, drawn from a generator seeded by
-(seed, step, rank), so a resumed run sees the same data as an uninterrupted one.
+(seed, step, rank), so a resumed run sees the same data as an uninterrupted one. A run that starts
+from a checkpoint file draws its training images under that file's hash as well, so training on
+from an earlier run of the same seed does not replay the images it was trained on; the validation
+and per-level poses depend on the seed alone, so both runs are scored on the same ones.
 
 Starting weights (``init``): ``"cohort"`` fine-tunes the shipped cohort checkpoint of variant "1"
 for the range (for the "2" variants its first-layer filters go to the target channel and the extra
@@ -305,11 +308,13 @@ def _starting_model(cfg: PatientConfig, geometry: Geometry) -> tuple[Initializer
 class _PatientBatches:
     """Step -> this process's batch: fresh poses and realism, simulated on the volume's device."""
 
-    def __init__(self, volume: Volume, geometry: Geometry, cfg: PatientConfig, rank: int, moving) -> None:
+    def __init__(self, volume: Volume, geometry: Geometry, cfg: PatientConfig, rank: int, moving,
+                 stream: tuple[int, ...] = ()) -> None:
         self.volume, self.geometry, self.cfg, self.rank, self.moving = volume, geometry, cfg, rank, moving
+        self.stream = stream
 
     def __call__(self, step: int):
-        g = seeded_generator(self.cfg.seed, 1, step, self.rank)
+        g = seeded_generator(self.cfg.seed, 1, step, self.rank, *self.stream)
         poses = sample_poses(self.cfg.batch_size, self.cfg.pose_range, g)
         images = simulate_examples(self.volume, poses, self.geometry, g, realism=self.cfg.realism,
                                    group=self.cfg.group, crop_probability=self.cfg.crop_probability)
@@ -392,7 +397,8 @@ def fit(volume: Volume, config: PatientConfig | None = None, *, ct: dict | None 
                 moving = normalize_drr(render(vol, torch.zeros((1, 6), device=device), geometry), False, "zero-pose DRR")
         val = _examples(vol, geometry, cfg, cfg.val_samples, 2, cfg.realism, moving)
         torch.manual_seed(cfg.seed)
-        batches = _PatientBatches(vol, geometry, cfg, dist.rank, moving)
+        stream = (int(init_record["init_sha256"][:12], 16),) if init_record["init"] == "file" else ()
+        batches = _PatientBatches(vol, geometry, cfg, dist.rank, moving, stream)
         task = InitializerTask(model, dist, batches, val, cfg.lr, amp=cfg.amp, int8_final=cfg.storage == "int8")
         result = loop.run(task, started=start)
         untrained = result.history[0] if result.history and result.history[0]["step"] == 0 else None

@@ -6,6 +6,7 @@ test subject, a 32 x 32 detector with 4 mm ray steps, a few steps of 16 simulate
 
 import hashlib
 import warnings
+from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -82,6 +83,26 @@ def test_checkpoint_records_the_ct_and_predict_warns_for_another(trained, ct_fil
     other = load_ct(ct_files[0], shape=30)  # the same file loaded otherwise is another volume
     with pytest.warns(UserWarning, match="trained for the CT ct.nii.gz"):
         net.predict(xray, volume=other)
+
+
+def test_training_on_from_a_checkpoint_draws_new_images_for_the_same_validation(trained, volume, tmp_path, monkeypatch):
+    drawn = {}
+
+    def record(init):
+        def simulate(vol, poses, *args, **kwargs):
+            drawn.setdefault(init, []).append(poses.clone())
+            return real(vol, poses, *args, **kwargs)
+        return simulate
+
+    real = patient.simulate_examples
+    for init in ("cohort", str(trained.saved_path)):
+        monkeypatch.setattr(patient, "simulate_examples", record(init))
+        init_net.fit(volume, variant="1", pose_range="gao", geometry=GEO.to_dict(), init=init, time_budget=None,
+                     steps=1, batch_size=4, val_samples=4, val_every=1, level_samples=0, device="cpu",
+                     out_dir=str(tmp_path / Path(init).stem), progress=False)
+    (val_cohort, train_cohort, *_), (val_file, train_file, *_) = drawn["cohort"], drawn[str(trained.saved_path)]
+    assert torch.equal(val_cohort, val_file)  # both runs are scored on the same held-out poses
+    assert not torch.allclose(train_cohort, train_file)  # but the run from the file sees new images
 
 
 @pytest.mark.parametrize("variant, init, storage", [("2pe", "cohort", "int8"), ("2peac", "scratch", "fp16")])
