@@ -156,8 +156,12 @@ def _initializer(start: str, pose_range: str, patients: dict, device, whole):
 def _patient_note(pose_range: str, path: str, metadata: dict) -> str:
     """The line saying how a patient-specific checkpoint was trained (its own record)."""
     m = metadata
+    start, steps = f"from {m.get('init')}", "steps"
+    if m.get("init") == "file":
+        start = f"trained on from `{m.get('init_file')}`, SHA-256 {str(m.get('init_sha256'))[:12]}..."
+        steps = "further steps"
     return (f"patient start, {pose_range} range: `{Path(path).name}` (`init_net.fit`, variant {m.get('variant')}, "
-            f"from {m.get('init')}), {m.get('steps')} steps on {m.get('samples_seen')} simulated radiographs in "
+            f"{start}), {m.get('steps')} {steps} on {m.get('samples_seen')} simulated radiographs in "
             f"{m.get('train_seconds')} s on {m.get('device')}; validation RMSE {m.get('val_rot_rmse_deg', float('nan')):.2f} "
             f"deg / {m.get('val_trans_rmse_mm', float('nan')):.2f} mm.")
 
