@@ -39,6 +39,7 @@ import torch
 
 import init_net
 from bench import report
+from init_net.patient import INITS
 from bench.xray_cases import load_real_ct
 from warpdrr import Geometry, load_ct, sample_poses
 from warpdrr.metrics import pose_errors, summarize
@@ -56,7 +57,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="its TotalSegmentator label map: train on the whole CT on the pelvis labels' grid, as "
                          "bench.realism registers it (default: the CT's own grid)")
     ap.add_argument("--ranges", nargs="+", choices=["gao", "extended"], default=["gao", "extended"])
-    ap.add_argument("--inits", nargs="+", default=["cohort", "scratch"], metavar="cohort|scratch|CKPT",
+    ap.add_argument("--inits", nargs="+", default=list(INITS), metavar="cohort|scratch|CKPT",
                     help="starting weights per run: the shipped cohort checkpoint, scratch, or an initializer "
                          "checkpoint of the same range to train on from (default: cohort scratch)")
     ap.add_argument("--variant", choices=["1", "2pe", "2peac"], default="1")
@@ -77,8 +78,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="results file to write the run's section into")
     a = ap.parse_args(argv)
     for init in a.inits:
-        if init not in ("cohort", "scratch") and not Path(init).is_file():
+        if init not in INITS and not Path(init).is_file():
             ap.error(f"--inits: {init!r} is neither cohort, scratch nor an existing checkpoint file")
+    if sum(init not in INITS for init in a.inits) > 1:
+        ap.error("--inits: give at most one checkpoint file (their runs would write the same continued/ checkpoint)")
     return a
 
 
@@ -87,9 +90,8 @@ def main(argv=None) -> int:
     out = report.check_output(a.out, TITLE)
     folders = {"cohort": output_folder(a.checkpoint_dir, "patient", [], what="--checkpoint-dir")}
     folders["scratch"] = output_folder(Path(a.checkpoint_dir) / "scratch", "patient", [], what="--checkpoint-dir")
-    for init in a.inits:
-        if init not in folders:
-            folders[init] = output_folder(Path(a.checkpoint_dir) / "continued", "patient", [], what="--checkpoint-dir")
+    for init in set(a.inits) - set(INITS):
+        folders[init] = output_folder(Path(a.checkpoint_dir) / "continued", "patient", [], what="--checkpoint-dir")
     started = time.perf_counter()
     load = os.getloadavg()[0] if a.device == "cpu" else None
     geometry = Geometry.paper(step=a.step)
@@ -123,13 +125,14 @@ def main(argv=None) -> int:
             u = m["untrained_val"]
             levels = m["errors_by_level"] or {}
             rows.append([
-                pose_range, init if init in ("cohort", "scratch") else f"from `{Path(init).name}`", m["steps"], m["samples_seen"], m["train_seconds"],
+                pose_range, init if init in INITS else f"from `{Path(init).name}`",
+                m["steps"], m["samples_seen"], m["train_seconds"],
                 f"{u['rot_rmse']:.2f} / {u['trans_rmse']:.2f}",
                 f"{m['val_rot_rmse_deg']:.2f} / {m['val_trans_rmse_mm']:.2f}",
                 *[f"{levels[k]['rot_rmse']:.2f} / {levels[k]['trans_rmse']:.2f}" if k in levels else "-"
                   for k in REALISM_LEVELS],
             ])
-            start = init if init in ("cohort", "scratch") else f"trained on from `{init}`"
+            start = init if init in INITS else f"trained on from `{init}`"
             records.append(f"- `{Path(net.saved_path).relative_to(a.checkpoint_dir)}` ({pose_range}, {start}): "
                            f"{m['steps']} steps in {m['train_seconds']} s on {m['device']}, best at step "
                            f"{m['best_step']}; storage {m['storage']['format']} "
@@ -153,7 +156,7 @@ def main(argv=None) -> int:
     device = torch.device(a.device)
     heading = (f"{'GPU' if device.type == 'cuda' else 'CPU'}, {'/'.join(a.ranges)}, {a.shape}^3 CT"
                f"{' on its labels grid' if a.ct_labels else ''}, detector {geometry.height}, {a.time_budget:g} s per run"
-               f"{'' if set(a.inits) <= {'cohort', 'scratch'} else ', trained on from a checkpoint'}")
+               f"{'' if set(a.inits) <= set(INITS) else ', trained on from a checkpoint'}")
     report.write_section(out, TITLE, HOW_MEASURED, heading,
                          report.configuration("patient_initializer", a, ignore=("out", "checkpoint_dir", "overwrite")),
                          lines)
