@@ -39,8 +39,8 @@ import torch
 
 import init_net
 from bench import report
-from init_net.patient import INITS
 from bench.xray_cases import load_real_ct
+from init_net.patient import INITS
 from warpdrr import Geometry, load_ct, sample_poses
 from warpdrr.metrics import pose_errors, summarize
 from warpdrr.simulate import REALISM_LEVELS
