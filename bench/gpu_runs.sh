@@ -1,0 +1,96 @@
+#!/usr/bin/env bash
+# The GPU runs that bench/results still lacks (docs/reproduce.md, "Runs that would extend the
+# results"), in stages sized for one 10-minute call each. Every stage writes into copies of the
+# committed results files under $OUT, so a stage cut short leaves the committed files as they were;
+# merge the new sections back with bench/report.py's section markers.
+#
+#   OUT=<folder> CT=<ct.nii.gz> LABELS=<labels.nii.gz> bash bench/gpu_runs.sh STAGE...
+#
+# Stages:
+#   check    the CUDA tests (every GPU registration result comes from the device loop they check)
+#   speed    bench.register_speed on the current device loop
+#   train    bench.patient_initializer at 128^3 for both ranges side by side on the one GPU (each
+#            at most TRAIN_SECONDS, default 280, so both finish inside 5 minutes of a shared GPU),
+#            with bench.dicom_cli beside them; checkpoints go to $CKPT (default /tmp/patient)
+#   realism  bench.realism at 500 cases, full level, from the zero, near and $CKPT's
+#            patient starts, estimators paper, default, refine and best-of; both ranges side by side
+# Each stage runs under a deadline (seconds, env DEADLINE, default 560) so its reports are written
+# before the call ends.
+set -uo pipefail
+: "${OUT:?set OUT to the folder the results copies go to}"
+CT="${CT:-../shared/data/pelvis-ct/example_ct.nii.gz}"
+LABELS="${LABELS:-../shared/data/pelvis-ct/example_seg_fast_force_split.nii.gz}"
+CKPT="${CKPT:-/tmp/patient}"
+DEADLINE="${DEADLINE:-560}"
+TRAIN_SECONDS="${TRAIN_SECONDS:-280}"
+cd "$(dirname "$0")/.."
+mkdir -p "$OUT"
+for path in "$CT" "$LABELS"; do
+  [ -f "$path" ] || { echo "bench/gpu_runs.sh: no such file: $path" >&2; exit 2; }
+done
+python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'bench/gpu_runs.sh: no CUDA GPU')" || exit 2
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+
+copy_results() {  # copy_results FOLDER FILE...: the committed results files the stage writes into
+  local folder="$1"; shift
+  mkdir -p "$folder"
+  for name in "$@"; do cp "bench/results/$name" "$folder/"; done
+}
+
+patient_checkpoint() {  # patient_checkpoint RANGE: the checkpoint the train stage wrote for RANGE
+  ls "$CKPT/$1"/initializer-1-"$1"-ct*.safetensors 2>/dev/null | head -n 1
+}
+
+stage_check() {
+  timeout "$DEADLINE" python -m pytest -q -m cuda -p no:cacheprovider --durations=10 tests \
+    > "$OUT/cuda_tests.txt" 2>&1
+  echo "cuda tests: exit $?"; tail -n 5 "$OUT/cuda_tests.txt"
+}
+
+stage_speed() {
+  copy_results "$OUT" register_speed.md
+  timeout "$DEADLINE" python -m bench.register_speed --out "$OUT/register_speed.md" > "$OUT/register_speed.log" 2>&1
+  echo "register_speed: exit $?"; tail -n 3 "$OUT/register_speed.log"
+}
+
+stage_train() {
+  local range pids=()
+  for range in gao extended; do
+    copy_results "$OUT/train_$range" patient_initializer.md
+    OMP_NUM_THREADS=6 timeout "$DEADLINE" python -m bench.patient_initializer --ct "$CT" --ct-labels "$LABELS" \
+      --ranges "$range" --inits cohort --time-budget "$TRAIN_SECONDS" --checkpoint-dir "$CKPT/$range" \
+      --out "$OUT/train_$range/patient_initializer.md" > "$OUT/train_$range.log" 2>&1 &
+    pids+=($!)
+  done
+  copy_results "$OUT/dicom" dicom_cli.md
+  OMP_NUM_THREADS=4 timeout "$DEADLINE" python -m bench.dicom_cli --device cuda --ct "$CT" --fit-seconds 200 \
+    --cases 8 --methods xray intensity --out "$OUT/dicom/dicom_cli.md" > "$OUT/dicom.log" 2>&1 &
+  pids+=($!)
+  for pid in "${pids[@]}"; do wait "$pid"; echo "pid $pid: exit $?"; done
+  for range in gao extended; do tail -n 3 "$OUT/train_$range.log"; cp "$(patient_checkpoint "$range")" "$OUT/" 2>/dev/null; done
+  tail -n 3 "$OUT/dicom.log"
+}
+
+stage_realism() {
+  local range checkpoint pids=()
+  for range in extended gao; do
+    checkpoint="$(patient_checkpoint "$range")"
+    [ -n "$checkpoint" ] || { echo "no patient checkpoint for $range under $CKPT: run the train stage first" >&2; return 2; }
+    copy_results "$OUT/realism_$range" realism.md
+    OMP_NUM_THREADS=8 timeout "$DEADLINE" python -m bench.realism --device cuda --ranges "$range" --cases 500 \
+      --batch 500 --levels full --starts zero near patient --estimators paper default refine best-of \
+      --patient-checkpoint "$range=$checkpoint" --ct "$CT" --ct-labels "$LABELS" \
+      --out "$OUT/realism_$range/realism.md" > "$OUT/realism_$range.log" 2>&1 &
+    pids+=($!)
+  done
+  for pid in "${pids[@]}"; do wait "$pid"; echo "pid $pid: exit $?"; done
+  for range in extended gao; do tail -n 3 "$OUT/realism_$range.log"; done
+}
+
+[ "$#" -gt 0 ] || { echo "usage: OUT=<folder> bash bench/gpu_runs.sh check|speed|train|realism ..." >&2; exit 2; }
+for stage in "$@"; do
+  case "$stage" in
+    check|speed|train|realism) echo "== $stage"; "stage_$stage" ;;
+    *) echo "bench/gpu_runs.sh: unknown stage '$stage' (check, speed, train, realism)" >&2; exit 2 ;;
+  esac
+done
