@@ -12,8 +12,9 @@
 #   train    bench.patient_initializer at 128^3 for both ranges side by side on the one GPU (each
 #            at most TRAIN_SECONDS, default 280, so both finish inside 5 minutes of a shared GPU),
 #            with bench.dicom_cli beside them; checkpoints go to $CKPT (default /tmp/patient)
-#   realism  bench.realism at 500 cases, full level, from the zero, near and $CKPT's
-#            patient starts, estimators paper, default, refine and best-of; both ranges side by side
+#   realism  bench.realism at 500 cases, full level, from the starts $STARTS (default: zero near
+#            patient, the last from $CKPT's checkpoints) with the estimators $ESTIMATORS (default:
+#            paper default refine best-of); both ranges side by side
 # Each stage runs under a deadline (seconds, env DEADLINE, default 560) so its reports are written
 # before the call ends.
 set -uo pipefail
@@ -23,6 +24,8 @@ LABELS="${LABELS:-../shared/data/pelvis-ct/example_seg_fast_force_split.nii.gz}"
 CKPT="${CKPT:-/tmp/patient}"
 DEADLINE="${DEADLINE:-560}"
 TRAIN_SECONDS="${TRAIN_SECONDS:-280}"
+STARTS="${STARTS:-zero near patient}"
+ESTIMATORS="${ESTIMATORS:-paper default refine best-of}"
 cd "$(dirname "$0")/.."
 mkdir -p "$OUT"
 for path in "$CT" "$LABELS"; do
@@ -72,14 +75,18 @@ stage_train() {
 }
 
 stage_realism() {
-  local range checkpoint pids=()
+  local range checkpoint patient pids=()
   for range in extended gao; do
-    checkpoint="$(patient_checkpoint "$range")"
-    [ -n "$checkpoint" ] || { echo "no patient checkpoint for $range under $CKPT: run the train stage first" >&2; return 2; }
+    patient=()
+    if [[ " $STARTS " == *" patient "* ]]; then
+      checkpoint="$(patient_checkpoint "$range")"
+      [ -n "$checkpoint" ] || { echo "no patient checkpoint for $range under $CKPT: run the train stage first" >&2; return 2; }
+      patient=(--patient-checkpoint "$range=$checkpoint")
+    fi
     copy_results "$OUT/realism_$range" realism.md
     OMP_NUM_THREADS=8 timeout "$DEADLINE" python -m bench.realism --device cuda --ranges "$range" --cases 500 \
-      --batch 500 --levels full --starts zero near patient --estimators paper default refine best-of \
-      --patient-checkpoint "$range=$checkpoint" --ct "$CT" --ct-labels "$LABELS" \
+      --batch 500 --levels full --starts $STARTS --estimators $ESTIMATORS \
+      "${patient[@]}" --ct "$CT" --ct-labels "$LABELS" \
       --out "$OUT/realism_$range/realism.md" > "$OUT/realism_$range.log" 2>&1 &
     pids+=($!)
   done
