@@ -11,10 +11,12 @@
 #   speed    bench.register_speed on the current device loop
 #   train    bench.patient_initializer at 128^3 for both ranges side by side on the one GPU (each
 #            at most TRAIN_SECONDS, default 280, so both finish inside 5 minutes of a shared GPU),
-#            with bench.dicom_cli beside them; checkpoints go to $CKPT (default /tmp/patient)
+#            with bench.dicom_cli beside them (its initializer fitted for DICOM_FIT_SECONDS, default
+#            200); checkpoints go to $CKPT (default /tmp/patient)
 #   realism  bench.realism at 500 cases, full level, from the starts $STARTS (default: zero near
 #            patient, the last from $CKPT's checkpoints) with the estimators $ESTIMATORS (default:
-#            paper default refine best-of); both ranges side by side
+#            paper default refine best-of); the ranges $REALISM_RANGES (default: extended gao)
+#            side by side
 # Each stage runs under a deadline (seconds, env DEADLINE, default 560) so its reports are written
 # before the call ends.
 set -uo pipefail
@@ -26,6 +28,8 @@ DEADLINE="${DEADLINE:-560}"
 TRAIN_SECONDS="${TRAIN_SECONDS:-280}"
 STARTS="${STARTS:-zero near patient}"
 ESTIMATORS="${ESTIMATORS:-paper default refine best-of}"
+REALISM_RANGES="${REALISM_RANGES:-extended gao}"
+DICOM_FIT_SECONDS="${DICOM_FIT_SECONDS:-200}"
 cd "$(dirname "$0")/.."
 mkdir -p "$OUT"
 for path in "$CT" "$LABELS"; do
@@ -66,7 +70,7 @@ stage_train() {
     pids+=($!)
   done
   copy_results "$OUT/dicom" dicom_cli.md
-  OMP_NUM_THREADS=4 timeout "$DEADLINE" python -m bench.dicom_cli --device cuda --ct "$CT" --fit-seconds 200 \
+  OMP_NUM_THREADS=4 timeout "$DEADLINE" python -m bench.dicom_cli --device cuda --ct "$CT" --fit-seconds "$DICOM_FIT_SECONDS" \
     --cases 8 --methods xray intensity --out "$OUT/dicom/dicom_cli.md" > "$OUT/dicom.log" 2>&1 &
   pids+=($!)
   for pid in "${pids[@]}"; do wait "$pid"; echo "pid $pid: exit $?"; done
@@ -76,7 +80,7 @@ stage_train() {
 
 stage_realism() {
   local range checkpoint patient pids=()
-  for range in extended gao; do
+  for range in $REALISM_RANGES; do
     patient=()
     if [[ " $STARTS " == *" patient "* ]]; then
       checkpoint="$(patient_checkpoint "$range")"
@@ -91,7 +95,7 @@ stage_realism() {
     pids+=($!)
   done
   for pid in "${pids[@]}"; do wait "$pid"; echo "pid $pid: exit $?"; done
-  for range in extended gao; do tail -n 3 "$OUT/realism_$range.log"; done
+  for range in $REALISM_RANGES; do tail -n 3 "$OUT/realism_$range.log"; done
 }
 
 [ "$#" -gt 0 ] || { echo "usage: OUT=<folder> bash bench/gpu_runs.sh check|speed|train|realism ..." >&2; exit 2; }
