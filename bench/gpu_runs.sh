@@ -19,7 +19,15 @@
 #            side by side
 # Each stage runs under a deadline (seconds, env DEADLINE, default 560) so its reports are written
 # before the call ends.
+# Exit status: 2 for an unknown stage or a missing input, 1 when a stage failed (all still run).
 set -uo pipefail
+[ "$#" -gt 0 ] || { echo "usage: OUT=<folder> bash bench/gpu_runs.sh check|speed|train|realism ..." >&2; exit 2; }
+for stage in "$@"; do
+  case "$stage" in
+    check|speed|train|realism) ;;
+    *) echo "bench/gpu_runs.sh: unknown stage '$stage' (check, speed, train, realism)" >&2; exit 2 ;;
+  esac
+done
 : "${OUT:?set OUT to the folder the results copies go to}"
 CT="${CT:-../shared/data/pelvis-ct/example_ct.nii.gz}"
 LABELS="${LABELS:-../shared/data/pelvis-ct/example_seg_fast_force_split.nii.gz}"
@@ -49,19 +57,21 @@ patient_checkpoint() {  # patient_checkpoint RANGE: the checkpoint the train sta
 }
 
 stage_check() {
+  local rc
   timeout "$DEADLINE" python -m pytest -q -m cuda -p no:cacheprovider --durations=10 tests \
     > "$OUT/cuda_tests.txt" 2>&1
-  echo "cuda tests: exit $?"; tail -n 5 "$OUT/cuda_tests.txt"
+  rc=$?; echo "cuda tests: exit $rc"; tail -n 5 "$OUT/cuda_tests.txt"; return "$rc"
 }
 
 stage_speed() {
   copy_results "$OUT" register_speed.md
+  local rc
   timeout "$DEADLINE" python -m bench.register_speed --out "$OUT/register_speed.md" > "$OUT/register_speed.log" 2>&1
-  echo "register_speed: exit $?"; tail -n 3 "$OUT/register_speed.log"
+  rc=$?; echo "register_speed: exit $rc"; tail -n 3 "$OUT/register_speed.log"; return "$rc"
 }
 
 stage_train() {
-  local range pids=()
+  local range pid rc worst=0 pids=()
   for range in gao extended; do
     copy_results "$OUT/train_$range" patient_initializer.md
     OMP_NUM_THREADS=6 timeout "$DEADLINE" python -m bench.patient_initializer --ct "$CT" --ct-labels "$LABELS" \
@@ -73,13 +83,13 @@ stage_train() {
   OMP_NUM_THREADS=4 timeout "$DEADLINE" python -m bench.dicom_cli --device cuda --ct "$CT" --fit-seconds "$DICOM_FIT_SECONDS" \
     --cases 8 --methods xray intensity --out "$OUT/dicom/dicom_cli.md" > "$OUT/dicom.log" 2>&1 &
   pids+=($!)
-  for pid in "${pids[@]}"; do wait "$pid"; echo "pid $pid: exit $?"; done
+  for pid in "${pids[@]}"; do wait "$pid"; rc=$?; echo "pid $pid: exit $rc"; [ "$rc" -eq 0 ] || worst=$rc; done
   for range in gao extended; do tail -n 3 "$OUT/train_$range.log"; cp "$(patient_checkpoint "$range")" "$OUT/" 2>/dev/null; done
-  tail -n 3 "$OUT/dicom.log"
+  tail -n 3 "$OUT/dicom.log"; return "$worst"
 }
 
 stage_realism() {
-  local range checkpoint patient pids=()
+  local range checkpoint patient pid rc worst=0 pids=()
   for range in $REALISM_RANGES; do
     patient=()
     if [[ " $STARTS " == *" patient "* ]]; then
@@ -94,14 +104,14 @@ stage_realism() {
       --out "$OUT/realism_$range/realism.md" > "$OUT/realism_$range.log" 2>&1 &
     pids+=($!)
   done
-  for pid in "${pids[@]}"; do wait "$pid"; echo "pid $pid: exit $?"; done
+  for pid in "${pids[@]}"; do wait "$pid"; rc=$?; echo "pid $pid: exit $rc"; [ "$rc" -eq 0 ] || worst=$rc; done
   for range in $REALISM_RANGES; do tail -n 3 "$OUT/realism_$range.log"; done
+  return "$worst"
 }
 
-[ "$#" -gt 0 ] || { echo "usage: OUT=<folder> bash bench/gpu_runs.sh check|speed|train|realism ..." >&2; exit 2; }
+failed=0
 for stage in "$@"; do
-  case "$stage" in
-    check|speed|train|realism) echo "== $stage"; "stage_$stage" ;;
-    *) echo "bench/gpu_runs.sh: unknown stage '$stage' (check, speed, train, realism)" >&2; exit 2 ;;
-  esac
+  echo "== $stage"
+  "stage_$stage" || { echo "bench/gpu_runs.sh: stage $stage failed" >&2; failed=1; }
 done
+exit "$failed"
