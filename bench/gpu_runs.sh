@@ -19,7 +19,8 @@
 #            side by side
 # Each stage runs under a deadline (seconds, env DEADLINE, default 560) so its reports are written
 # before the call ends.
-# Exit status: 2 for an unknown stage or a missing input, 1 when a stage failed (all still run).
+# Exit status: 2 for an unknown stage or no GPU, 1 when a stage failed (a missing CT among them; all
+# stages still run).
 set -uo pipefail
 [ "$#" -gt 0 ] || { echo "usage: OUT=<folder> bash bench/gpu_runs.sh check|speed|train|realism ..." >&2; exit 2; }
 for stage in "$@"; do
@@ -40,9 +41,6 @@ REALISM_RANGES="${REALISM_RANGES:-extended gao}"
 DICOM_FIT_SECONDS="${DICOM_FIT_SECONDS:-200}"
 cd "$(dirname "$0")/.."
 mkdir -p "$OUT"
-for path in "$CT" "$LABELS"; do
-  [ -f "$path" ] || { echo "bench/gpu_runs.sh: no such file: $path" >&2; exit 2; }
-done
 python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'bench/gpu_runs.sh: no CUDA GPU')" || exit 2
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 
@@ -50,6 +48,19 @@ copy_results() {  # copy_results FOLDER FILE...: the committed results files the
   local folder="$1"; shift
   mkdir -p "$folder"
   for name in "$@"; do cp "bench/results/$name" "$folder/"; done
+}
+
+require_ct() {  # the CT and its labels, for the stages that read them
+  local path
+  for path in "$CT" "$LABELS"; do
+    [ -f "$path" ] || { echo "bench/gpu_runs.sh: no such file: $path" >&2; return 2; }
+  done
+}
+
+wait_all() {  # wait_all PID...: wait for each job; the status is the last non-zero exit among them
+  local pid rc worst=0
+  for pid in "$@"; do wait "$pid"; rc=$?; echo "pid $pid: exit $rc"; [ "$rc" -eq 0 ] || worst=$rc; done
+  return "$worst"
 }
 
 patient_checkpoint() {  # patient_checkpoint RANGE: the checkpoint the train stage wrote for RANGE
@@ -71,7 +82,8 @@ stage_speed() {
 }
 
 stage_train() {
-  local range pid rc worst=0 pids=()
+  local range rc pids=()
+  require_ct || return
   for range in gao extended; do
     copy_results "$OUT/train_$range" patient_initializer.md
     OMP_NUM_THREADS=6 timeout "$DEADLINE" python -m bench.patient_initializer --ct "$CT" --ct-labels "$LABELS" \
@@ -83,13 +95,14 @@ stage_train() {
   OMP_NUM_THREADS=4 timeout "$DEADLINE" python -m bench.dicom_cli --device cuda --ct "$CT" --fit-seconds "$DICOM_FIT_SECONDS" \
     --cases 8 --methods xray intensity --out "$OUT/dicom/dicom_cli.md" > "$OUT/dicom.log" 2>&1 &
   pids+=($!)
-  for pid in "${pids[@]}"; do wait "$pid"; rc=$?; echo "pid $pid: exit $rc"; [ "$rc" -eq 0 ] || worst=$rc; done
+  wait_all "${pids[@]}"; rc=$?
   for range in gao extended; do tail -n 3 "$OUT/train_$range.log"; cp "$(patient_checkpoint "$range")" "$OUT/" 2>/dev/null; done
-  tail -n 3 "$OUT/dicom.log"; return "$worst"
+  tail -n 3 "$OUT/dicom.log"; return "$rc"
 }
 
 stage_realism() {
-  local range checkpoint patient pid rc worst=0 pids=()
+  local range checkpoint patient rc pids=()
+  require_ct || return
   for range in $REALISM_RANGES; do
     patient=()
     if [[ " $STARTS " == *" patient "* ]]; then
@@ -104,9 +117,9 @@ stage_realism() {
       --out "$OUT/realism_$range/realism.md" > "$OUT/realism_$range.log" 2>&1 &
     pids+=($!)
   done
-  for pid in "${pids[@]}"; do wait "$pid"; rc=$?; echo "pid $pid: exit $rc"; [ "$rc" -eq 0 ] || worst=$rc; done
+  wait_all "${pids[@]}"; rc=$?
   for range in $REALISM_RANGES; do tail -n 3 "$OUT/realism_$range.log"; done
-  return "$worst"
+  return "$rc"
 }
 
 failed=0
