@@ -103,13 +103,16 @@ stage_train() {
 stage_realism() {
   local range checkpoint patient rc pids=()
   require_ct || return
+  if [[ " $STARTS " == *" patient "* ]]; then  # every range's checkpoint before any job starts
+    for range in $REALISM_RANGES; do
+      [ -n "$(patient_checkpoint "$range")" ] || {
+        echo "no patient checkpoint for $range under $CKPT: run the train stage first" >&2; return 2; }
+    done
+  fi
   for range in $REALISM_RANGES; do
     patient=()
-    if [[ " $STARTS " == *" patient "* ]]; then
-      checkpoint="$(patient_checkpoint "$range")"
-      [ -n "$checkpoint" ] || { echo "no patient checkpoint for $range under $CKPT: run the train stage first" >&2; return 2; }
-      patient=(--patient-checkpoint "$range=$checkpoint")
-    fi
+    checkpoint="$(patient_checkpoint "$range")"
+    [[ " $STARTS " != *" patient "* ]] || patient=(--patient-checkpoint "$range=$checkpoint")
     copy_results "$OUT/realism_$range" realism.md
     OMP_NUM_THREADS=8 timeout "$DEADLINE" python -m bench.realism --device cuda --ranges "$range" --cases 500 \
       --batch 500 --levels full --starts $STARTS --estimators $ESTIMATORS \
