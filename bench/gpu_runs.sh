@@ -102,17 +102,19 @@ stage_train() {
 
 stage_realism() {
   local range checkpoint patient rc pids=()
+  local -A checkpoints=()  # range -> its patient checkpoint, when the starts include "patient"
   require_ct || return
   if [[ " $STARTS " == *" patient "* ]]; then  # every range's checkpoint before any job starts
     for range in $REALISM_RANGES; do
-      [ -n "$(patient_checkpoint "$range")" ] || {
+      checkpoint="$(patient_checkpoint "$range")"
+      [ -n "$checkpoint" ] || {
         echo "no patient checkpoint for $range under $CKPT: run the train stage first" >&2; return 2; }
+      checkpoints[$range]="$checkpoint"
     done
   fi
   for range in $REALISM_RANGES; do
     patient=()
-    checkpoint="$(patient_checkpoint "$range")"
-    [[ " $STARTS " != *" patient "* ]] || patient=(--patient-checkpoint "$range=$checkpoint")
+    [ -z "${checkpoints[$range]:-}" ] || patient=(--patient-checkpoint "$range=${checkpoints[$range]}")
     copy_results "$OUT/realism_$range" realism.md
     OMP_NUM_THREADS=8 timeout "$DEADLINE" python -m bench.realism --device cuda --ranges "$range" --cases 500 \
       --batch 500 --levels full --starts $STARTS --estimators $ESTIMATORS \
