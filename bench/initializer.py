@@ -37,6 +37,7 @@ from bench import report
 from bench.table1 import PAPER
 from init_net import Initializer
 from warpdrr import TEST_SUBJECTS, Geometry, pelvis_phantom, render, sample_poses
+from warpdrr.bridge import synchronize
 from warpdrr.metrics import pose_errors, summarize
 from warpdrr.similarity import grad_ncc
 
@@ -60,20 +61,15 @@ PAPER_START = {"original": "original", "1": "proposed1", "2pe": "proposed2pe", "
 _RANGE_SEED = {"gao": 2024, "extended": 2025}
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def _median_ms(fn, device, repeats: int, warmup: int = 3) -> float:
     for _ in range(warmup):
         fn()
-    _sync(device)
+    synchronize(device)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
-        _sync(device)
+        synchronize(device)
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
 

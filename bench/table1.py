@@ -72,6 +72,7 @@ import warpdrr
 import warpdrr.learned
 from warpdrr import distributed
 from bench.environment import machine_description, versions
+from warpdrr.bridge import synchronize
 from warpdrr.io import TOTALSEGMENTATOR_PELVIS
 from warpdrr.metrics import SUCCESS_THRESHOLD_MM, bone_points, pose_errors, summarize
 from warpdrr.register import DEFAULT_LEARNING_RATES, METHODS, Schedule
@@ -198,11 +199,6 @@ def load_initializers(starts, ranges, directory: Path, geometry, device) -> tupl
     return models, notes
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def predict_starts(cases: CaseSet, model, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
     """theta0 (N, 6) CPU from ``model`` (None: zero pose) and the predict time per case (N,) seconds.
 
@@ -222,10 +218,10 @@ def predict_starts(cases: CaseSet, model, batch: int, device) -> tuple[torch.Ten
         for lo in range(0, len(index), batch):
             idx = index[lo: lo + batch]
             target = cases.targets[torch.tensor(idx, device=device)]
-            _sync(device)
+            synchronize(device)
             t0 = time.perf_counter()
             pred = model.predict(target, moving=moving)
-            _sync(device)
+            synchronize(device)
             dt = time.perf_counter() - t0
             init[idx] = pred.float().cpu()
             seconds[idx] = dt / len(idx)
@@ -327,7 +323,7 @@ def warm_up(volume, geometry, estimators, models, device) -> dict[str, str]:
             missing[estimator] = str(exc).splitlines()[0]
     for model in models.values():
         model.predict(target, volume=volume)
-    _sync(device)
+    synchronize(device)
     return missing
 
 

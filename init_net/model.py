@@ -12,7 +12,6 @@ The pose is ``theta = (rx, ry, rz, tx, ty, tz)`` of :mod:`warpdrr.geometry`: the
 
 from __future__ import annotations
 
-import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -35,18 +34,9 @@ from .encoding import (
     positional_encoding,
 )
 
-__all__ = ["Initializer", "load_imagenet_state", "file_sha256"]
+__all__ = ["Initializer", "load_imagenet_state"]
 
 _IMAGENET_SKIP = ("conv1.weight", "fc.weight", "fc.bias")
-
-
-def file_sha256(path) -> str:
-    """SHA-256 of a file's bytes (hex)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_imagenet_state(path) -> dict[str, torch.Tensor]:
@@ -171,7 +161,7 @@ class Initializer(nn.Module):
         conv1[:, : self.n_images] = rgb.sum(1, keepdim=True)
         own["conv1.weight"] = conv1
         self.net.load_state_dict(own)
-        return {"file": path.name, "sha256": file_sha256(path)}
+        return {"file": path.name, "sha256": ckpt.sha256_file(path)}
 
     # ----------------------------------------------------------------------------------------- inputs
     def check_images(self, images: torch.Tensor, name: str) -> torch.Tensor:

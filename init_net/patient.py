@@ -53,6 +53,7 @@ from warpdrr import checkpoint as ckpt
 from warpdrr.training import (
     LoopSettings,
     TrainingLoop,
+    check_positive_ints,
     check_time_budget,
     distributed,
     output_folder,
@@ -60,7 +61,7 @@ from warpdrr.training import (
 )
 
 from .encoding import check_variant, normalize_drr
-from .model import Initializer, file_sha256
+from .model import Initializer
 from .train import Examples, InitializerTask, checkpoint_files, evaluate, finish
 
 __all__ = [
@@ -117,14 +118,14 @@ def ct_record(volume: Volume, path=None, labels=None, keep=None, load_options: d
             h = hashlib.sha256()
             for f in sorted(p for p in path.iterdir() if p.is_file()):
                 h.update(f.name.encode())
-                h.update(file_sha256(f).encode())
+                h.update(ckpt.sha256_file(f).encode())
             record["sha256"] = h.hexdigest()
         else:
-            record["sha256"] = file_sha256(path)
+            record["sha256"] = ckpt.sha256_file(path)
     if labels is not None:
         record["labels"] = {
             "file": Path(labels).name if isinstance(labels, (str, Path)) else None,
-            "sha256": file_sha256(labels) if isinstance(labels, (str, Path)) else None,
+            "sha256": ckpt.sha256_file(labels) if isinstance(labels, (str, Path)) else None,
             "keep": None if keep is None else [int(k) for k in keep],
         }
     return record
@@ -244,10 +245,7 @@ class PatientConfig:
         if not isinstance(self.init, (str, Path)) or (str(self.init) not in INITS and not Path(self.init).is_file()):
             raise ValueError(f"init must be one of {INITS} or an initializer checkpoint file, got {self.init!r}")
         check_time_budget(self.time_budget)
-        for name in ("steps", "batch_size", "group", "val_samples", "val_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        check_positive_ints(self, ("steps", "batch_size", "group", "val_samples", "val_every"))
         if not isinstance(self.level_samples, int) or isinstance(self.level_samples, bool) or self.level_samples < 0:
             raise ValueError(f"level_samples must be a non-negative integer (0: no per-level errors), got {self.level_samples!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -302,7 +300,7 @@ def _starting_model(cfg: PatientConfig, geometry: Geometry) -> tuple[Initializer
             own[k] = v
     model.load_state_dict(own)
     return model, {"init": "cohort" if cfg.init == "cohort" else "file", "init_file": source.name,
-                   "init_sha256": file_sha256(source), "init_geometry": start.geometry.to_dict()}
+                   "init_sha256": ckpt.sha256_file(source), "init_geometry": start.geometry.to_dict()}
 
 
 class _PatientBatches:

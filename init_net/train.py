@@ -46,6 +46,7 @@ from warpdrr.training import (
     LoopResult,
     LoopSettings,
     TrainingLoop,
+    check_positive_ints,
     check_time_budget,
     distributed,
     output_folder,
@@ -290,10 +291,7 @@ class TrainConfig:
             raise ValueError(f"subjects {sorted(overlap)} are in both the training and the validation split")
         if not self.train_subjects or not self.val_subjects:
             raise ValueError("need at least one training and one validation subject")
-        for name in ("samples", "val_samples", "epochs", "batch_size", "save_every", "phantom_shape"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        check_positive_ints(self, ("samples", "val_samples", "epochs", "batch_size", "save_every", "phantom_shape"))
         if self.samples < len(self.train_subjects):
             raise ValueError(f"samples={self.samples} cannot cover {len(self.train_subjects)} training subjects")
         if self.val_samples < len(self.val_subjects):

@@ -70,6 +70,7 @@ __all__ = [
     "padded_values",
     "segments_for_launch",
     "sm_count",
+    "synchronize",
     "tensor_version",
     "warp_device",
 ]
@@ -420,6 +421,13 @@ def _ray_args(spacing_xyz, poses, geometry: Geometry) -> list:
 # launch takes as long as its longest rays (a batch-1 render of 128 x 128 rays fills 64 blocks of 256
 # threads on 132 SMs). The speed benchmark's small-batch rows are what set it.
 SPLIT_RAYS_PER_SM = 340
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for the work queued on ``device`` (nothing to wait for on the CPU): timings read the clock
+    after it, since CUDA launches return before their kernels finish."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 @functools.lru_cache(maxsize=16)

@@ -67,6 +67,8 @@ __all__ = [
     "default_run_folder",
     "write_outputs",
     "seeded_generator",
+    "check_time_budget",
+    "check_positive_ints",
     "STATE_FORMAT",
 ]
 
@@ -140,10 +142,7 @@ class LoopSettings:
     desc: str = "train"
 
     def check(self) -> None:
-        for name in ("steps", "val_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        check_positive_ints(self, ("steps", "val_every"))
         if not isinstance(self.save_every, int) or isinstance(self.save_every, bool) or self.save_every < 0:
             raise ValueError(f"save_every must be a non-negative integer (0: at every validation), got {self.save_every!r}")
         check_time_budget(self.time_budget)
@@ -151,6 +150,15 @@ class LoopSettings:
             raise ValueError(f"final_fraction must be in [0, 1], got {self.final_fraction!r}")
         if self.resume and self.state_path is None:
             raise ValueError("resume needs a state file (state_path)")
+
+
+def check_positive_ints(config, names) -> None:
+    """Each attribute of ``config`` named in ``names`` is an int >= 1 (not a bool); ValueError naming
+    the first that is not."""
+    for name in names:
+        value = getattr(config, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
 def check_time_budget(value, name: str = "time_budget") -> None:

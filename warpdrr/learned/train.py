@@ -37,6 +37,7 @@ from ..training import (
     Distributed,
     LoopSettings,
     TrainingLoop,
+    check_positive_ints,
     check_time_budget,
     distributed,
     output_folder,
@@ -108,10 +109,7 @@ class LearnConfig:
             raise ValueError(f"subjects {sorted(overlap)} are in both the training and the validation split")
         if not self.train_subjects or not self.val_subjects:
             raise ValueError("need at least one training and one validation subject")
-        for name in ("phantom_shape", "detector", "batch_size", "subjects_per_step", "steps", "val_samples", "val_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        check_positive_ints(self, ("phantom_shape", "detector", "batch_size", "subjects_per_step", "steps", "val_samples", "val_every"))
         if self.batch_size < self.subjects_per_step:
             raise ValueError(f"batch_size {self.batch_size} is smaller than subjects_per_step {self.subjects_per_step}")
         for name in ("lr", "grad_clip", "projection_step"):

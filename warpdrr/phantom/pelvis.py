@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ..geometry import Volume
+from ..interpolate import piecewise_linear
 from ..io.ct import MU_WATER
 from . import sdf
 
@@ -181,11 +182,6 @@ def hu_from_mu(values: np.ndarray) -> np.ndarray:
     return ((values / np.float32(MU_WATER) - np.float32(1.0)) * np.float32(1000.0)).astype(np.float32)
 
 
-def _interp(x: torch.Tensor, xp, fp) -> torch.Tensor:
-    """Piecewise-linear interpolation of the knots (xp, fp) at x, constant beyond the ends."""
-    return torch.from_numpy(np.interp(x.numpy().ravel(), xp, fp).astype(np.float32)).reshape(x.shape)
-
-
 def _rotate_about(x, y, z, centre, axis: str, deg: float):
     """Points rotated by -deg about an axis (x: left-right, z: antero-posterior) through ``centre``,
     i.e. evaluating a shape at the returned points rotates the shape by +deg."""
@@ -210,22 +206,22 @@ def _hip_bone(u, y, z, side: dict) -> torch.Tensor:
     """Signed distance of one hip bone (ilium, acetabulum, pubis, ischium), canonical mm."""
     flare = side["flare"]
     # Iliac wing: a thin bowl wall, thick at the crest, bounded by crest, anterior and posterior borders.
-    top_gain = 1.0 + flare * _interp(y, [-80.0, -5.0], [1.0, 0.0])
-    A = _interp(y, WING_Y, WING_A) * top_gain
-    B = _interp(y, WING_Y, WING_B)
+    top_gain = 1.0 + flare * piecewise_linear(y, [-80.0, -5.0], [1.0, 0.0])
+    A = piecewise_linear(y, WING_Y, WING_A) * top_gain
+    B = piecewise_linear(y, WING_Y, WING_B)
     zr = z - WING_Z
     t = torch.rad2deg(torch.atan2(zr / B, u / A))
     k0 = torch.sqrt((u / A) ** 2 + (zr / B) ** 2)
     k1 = torch.sqrt((u / A**2) ** 2 + (zr / B**2) ** 2).clamp_min(1e-6)
     wall = k0 * (k0 - 1.0) / k1
-    crest_y = _interp(t, CREST_T, CREST_Y)
-    thickness = 3.0 + 7.0 * torch.exp(-(((y - crest_y) / 9.0) ** 2)) + 6.0 * _interp(y, [-30.0, -5.0], [0.0, 1.0])
+    crest_y = piecewise_linear(t, CREST_T, CREST_Y)
+    thickness = 3.0 + 7.0 * torch.exp(-(((y - crest_y) / 9.0) ** 2)) + 6.0 * piecewise_linear(y, [-30.0, -5.0], [0.0, 1.0])
     plate = wall.abs() - thickness / 2
     radius = A  # converts the angle bounds (deg) into approximate mm
     bounds = sdf.intersect(
         crest_y - y,
         (ANT_T - t) * radius * (math.pi / 180),
-        (t - _interp(y, POST_Y, POST_T)) * radius * (math.pi / 180),
+        (t - piecewise_linear(y, POST_Y, POST_T)) * radius * (math.pi / 180),
         y - 4.0,
     )
     wing = sdf.intersect(plate, bounds)
@@ -292,8 +288,8 @@ def _sacrum_l5(x, y, z, tilt: float) -> torch.Tensor:
     r = torch.sqrt((y - cy) ** 2 + (z - cz) ** 2)
     psi0 = math.atan2(S1_CENTRE[2] - cz, S1_CENTRE[1] - cy)
     arc = (psi0 - torch.atan2(z - cz, y - cy)) * SACRUM_R  # mm along the centre line, 0 at S1
-    half_w = _interp(arc, [0.0, 12.0, 30.0, 50.0, 65.0, SACRUM_LEN], [46.0, 49.0, 44.0, 28.0, 16.0, 7.0])
-    thick = _interp(arc, [0.0, 25.0, 55.0, SACRUM_LEN], [30.0, 26.0, 16.0, 8.0])
+    half_w = piecewise_linear(arc, [0.0, 12.0, 30.0, 50.0, 65.0, SACRUM_LEN], [46.0, 49.0, 44.0, 28.0, 16.0, 7.0])
+    thick = piecewise_linear(arc, [0.0, 25.0, 55.0, SACRUM_LEN], [30.0, 26.0, 16.0, 8.0])
     thick = thick * (1.0 - 0.35 * (u / half_w).clamp(0, 1) ** 2)
     top = 10.0 * ((u - 18.0) / 30.0).clamp(0.0, 1.0) ** 2  # the alae slope down from the S1 body
     sacrum = sdf.intersect((r - SACRUM_R).abs() - thick / 2, u - half_w, top - arc, arc - SACRUM_LEN)

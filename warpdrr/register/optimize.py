@@ -60,6 +60,7 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
+from ..bridge import synchronize
 from ..geometry import axis_angle_to_matrix, euler_to_matrix, matrix_to_axis_angle, matrix_to_euler
 from .methods import ROTATIONS, Stage
 from .state import CaseState
@@ -129,11 +130,6 @@ class LoopResult:
     final_loss: torch.Tensor
     stage_loops: list
     wall_time: float
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def evaluate(stage: Stage, pose: torch.Tensor) -> torch.Tensor:
@@ -244,7 +240,7 @@ def run_stages(
         raise ValueError(f"check_every must be a positive integer, got {check_every!r}")
     start = param.start
     device, B = start.device, start.shape[0]
-    _sync(device)
+    synchronize(device)
     t0 = time.perf_counter()
     x = param.initial()
     last = stages[-1]
@@ -298,7 +294,7 @@ def run_stages(
     final_loss = evaluate(last, pose)
     if tracer is not None:
         tracer.final(pose, final_loss.double().cpu(), offset)
-    _sync(device)
+    synchronize(device)
     wall = time.perf_counter() - t0
     non_finite_cpu = non_finite.cpu()
     return LoopResult(

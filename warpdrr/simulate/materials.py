@@ -32,6 +32,7 @@ import torch
 
 from ..bridge import tensor_version
 from ..geometry import euler_to_matrix
+from ..interpolate import piecewise_linear
 
 __all__ = [
     "CHANNELS",
@@ -103,16 +104,6 @@ METAL_HU = (2300.0, 3000.0)
 METAL_DENSITY = 4.506
 
 
-def _interp(x: torch.Tensor, knots) -> torch.Tensor:
-    """Piecewise-linear interpolation of (x, y) ``knots`` at ``x``, constant beyond the end knots."""
-    xp = torch.tensor([k[0] for k in knots], dtype=x.dtype, device=x.device)
-    fp = torch.tensor([k[1] for k in knots], dtype=x.dtype, device=x.device)
-    index = torch.bucketize(x, xp).clamp(1, len(knots) - 1)
-    x0, x1, y0, y1 = xp[index - 1], xp[index], fp[index - 1], fp[index]
-    t = ((x - x0) / (x1 - x0)).clamp(0.0, 1.0)
-    return y0 + t * (y1 - y0)
-
-
 def _ramp(x: torch.Tensor, bounds: tuple[float, float]) -> torch.Tensor:
     return ((x - bounds[0]) / (bounds[1] - bounds[0])).clamp(0.0, 1.0)
 
@@ -124,7 +115,7 @@ def density_from_hu(hu: torch.Tensor) -> torch.Tensor:
     >>> density_from_hu(torch.tensor([-1000.0, 0.0, 1600.0]))
     tensor([0.0000, 1.0211, 1.9642])
     """
-    return _interp(hu, DENSITY_KNOTS)
+    return piecewise_linear(hu, *zip(*DENSITY_KNOTS))
 
 
 def material_channels(hu: torch.Tensor) -> torch.Tensor:
@@ -139,7 +130,7 @@ def material_channels(hu: torch.Tensor) -> torch.Tensor:
         metal = _ramp(hu, METAL_HU)
         tissue = density_from_hu(hu) * (1.0 - metal)
         bone = _ramp(hu, BONE_CLASS_HU)
-        mineral = _interp(hu, MINERAL_KNOTS)
+        mineral = piecewise_linear(hu, *zip(*MINERAL_KNOTS))
         out = torch.empty((4, *hu.shape), dtype=torch.float32, device=hu.device)
         out[0] = tissue * (1.0 - bone)
         out[1] = tissue * bone * (1.0 - mineral)
