@@ -49,12 +49,13 @@ another with one synchronisation per group and reports the group's time / N, so 
 the GPU as in a pipeline (throughput). A config that fails (out of memory, an error in a peer) is reported
 with its error instead of stopping the run; ``--time-budget`` skips the remaining configs once spent.
 
-Peers run unmodified through their public APIs. On a machine without torchio (the GPU machine), put a
-folder made by ``--make-peers DIR`` on PYTHONPATH: it holds nanodrr, DiffDRR and their pure-Python
-dependencies copied from this install, plus a stand-in ``torchio`` module. Both peers import torchio
-only for file loaders and annotations: nanodrr's ``Subject`` is built here from tensors, and DiffDRR's
-``DRR`` reads exactly four attributes of its subject (``reorient``, ``volume.affine``, ``density.data``,
-``mask``), which :func:`diffdrr_subject` provides.
+Peers run unmodified, through their public classes and two private helpers (``HOW_MEASURED`` names
+them). On a machine without torchio (the GPU machine), put a folder made by ``--make-peers DIR`` on
+PYTHONPATH: it holds nanodrr, DiffDRR and their pure-Python dependencies copied from this install,
+plus a stand-in ``torchio`` module. Both peers import torchio only for file loaders and annotations:
+nanodrr's ``Subject`` is built here from tensors, and DiffDRR's ``DRR`` reads exactly four
+attributes of its subject (``reorient``, ``volume.affine``, ``density.data``, ``mask``), which
+:func:`diffdrr_subject` provides.
 
     python -m bench.drr_speed --device cpu --sizes 128 --batches 1 4 --out bench/results/drr_speed.md
     python -m bench.drr_speed --device cuda --sizes 128 200 --batches 1 16 256 --out bench/results/drr_speed.md
@@ -119,9 +120,11 @@ section is the script's output, and a "Read by hand" part where one was added.
   warpdrr's step is chosen to give that many on average. DiffDRR's Siddon renderer visits every voxel
   plane.
 - Before timing, every renderer's images and pose gradient are compared with warpdrr's dense march.
-- Peers run unmodified through their public APIs: nanodrr's `DRR` on its Triton backend (CUDA) or
+- Peers run unmodified (their code as installed): nanodrr's `DRR` on its Triton backend (CUDA) or
   torch backend (CPU), also in its fastest mode (bfloat16 volume + `torch.compile`); DiffDRR's `DRR`
-  given the four attributes of a subject it reads. Where torchio is missing (the GPU machine),
+  given the four attributes of a subject it reads. Two of their private helpers are called, for what
+  their file loaders would do: nanodrr's `Subject._make_voxel_to_grid` (its subject's grid map) and
+  DiffDRR's `_get_alpha_minmax` (each ray's chord through the volume, for per-ray sampling). Where torchio is missing (the GPU machine),
   `python -m bench.drr_speed --make-peers .peers` copies the peers and a torchio stand-in into `.peers/`
   for `PYTHONPATH`.
 """
@@ -258,7 +261,8 @@ def camera_to_volume(pose: torch.Tensor, sid: float, flip_xy: bool = False) -> t
     warpdrr: p_cam = R p_vol + t with the source at (0, 0, -sid), so a point c of a source-centred camera
     frame is p_vol = R^T (c - (0, 0, sid) - t). DiffDRR's detector (with reverse_x_axis, its radiological
     default) runs x and y the other way round than ours: flip_xy composes the 180 degree turn about z.
-    Differentiable in ``pose`` through warpdrr.pose_to_rt.
+    Differentiable in ``pose`` through warpdrr.pose_to_rt, in the pose's dtype: the peers' backward
+    passes are timed through it (``warpdrr.interchange``'s converters are float64 and detached).
     """
     rotations, translations = pose_to_rt(pose)
     rt = rotations.transpose(-1, -2)
@@ -321,11 +325,15 @@ class Renderer:
         return self.fn(pose)
 
 
-def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, device: torch.device) -> Renderer:
-    """Build renderer ``name`` for this scene, or raise :class:`Unavailable` with the reason."""
+def make_renderer(name: str, volume: Volume, geometry: Geometry, samples: int, device: torch.device,
+                  cell: int = bridge.DEFAULT_CELL) -> Renderer:
+    """Build renderer ``name`` for this scene (``cell``: warpdrr's empty-space cell size, voxels), or
+    raise :class:`Unavailable` with the reason."""
     if name.startswith("warpdrr"):
         skip = not name.endswith("-noskip")
         options = {"skip_empty": skip}
+        if skip and cell != bridge.DEFAULT_CELL:
+            options["cell"] = cell
         if "-texture" in name:
             # Forward through a wp.Texture3D (hardware trilinear filter on CUDA); backward stays exact.
             options["sampler"] = "texture"
@@ -582,11 +590,6 @@ def graphed_loss_renderer(name, volume, geometry, device, options, described) ->
 # ---------------------------------------------------------------------------------------------- timing
 
 
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def cuda_call_seconds(step, calls: int = 1) -> float:
     """Seconds per ``step()`` of ``calls`` steps queued back to back on the current CUDA stream,
     between two CUDA events."""
@@ -617,7 +620,7 @@ def measure(step, device: torch.device, args, warm_up_held=contextlib.nullcontex
             for _ in range(args.warmup):
                 begin = time.perf_counter()
                 step()
-                synchronize(device)
+                bridge.synchronize(device)
                 if time.perf_counter() - begin > args.min_time:
                     break  # slow configs: one warm-up call has compiled everything there is to compile
         if device.type == "cuda":
@@ -905,7 +908,7 @@ def image_centroid(image: torch.Tensor) -> torch.Tensor:
     return torch.stack([(image.sum(2) * rows).sum(1) / mass, (image.sum(1) * cols).sum(1) / mass], -1)
 
 
-def agreement_check(volume, geometry, names, samples, poses) -> dict:
+def agreement_check(volume, geometry, names, samples, poses, cell: int = bridge.DEFAULT_CELL) -> dict:
     """Per renderer, a sentence comparing it with warpdrr (dense march) on the same rays:
     relative L2 image difference on the scene, centroid offset (pixels) of the marker's image at the same
     poses, and the cosine between pose gradients of sum(w * I) at one random pose.
@@ -933,12 +936,12 @@ def agreement_check(volume, geometry, names, samples, poses) -> dict:
     grad_reference = pose_gradient(dense)
     for name in names:
         try:
-            checked = make_renderer(name, volume, geometry, samples, device)
+            checked = make_renderer(name, volume, geometry, samples, device, cell)
             with torch.no_grad():
                 # A copy: a CUDA-graph renderer (torch.compile reduce-overhead) reuses its output memory
                 # on the next call, which here is the marker image's.
                 image = checked(poses).float().clone()
-                on_marker = make_renderer(name, marker, geometry, samples, device)
+                on_marker = make_renderer(name, marker, geometry, samples, device, cell)
                 offset = (image_centroid(on_marker(poses).float()) - marker_reference).norm(dim=-1)
             diff = (image - reference).flatten(1).norm(dim=1) / reference.flatten(1).norm(dim=1)
             grad = pose_gradient(checked)
@@ -1001,9 +1004,11 @@ def configuration(args) -> str:
     """What a results section is filed under: the options that change what is measured (device,
     detectors, batches, renderers, modes, samples, scene, back-to-back timing), not the timing knobs
     or where the output goes."""
+    # A run at the default cell files under the same key as one that does not name --cell.
+    default_cell = ("cell",) if args.cell == bridge.DEFAULT_CELL else ()
     return report.configuration("drr_speed", args, ignore=(
         "out", "json", "make_peers", "warmup", "repeats", "max_repeats", "min_time", "max_config_time",
-        "time_budget", "no_check"))
+        "time_budget", "no_check", *default_cell))
 
 
 def parse_args(argv=None):
@@ -1024,6 +1029,8 @@ def parse_args(argv=None):
     p.add_argument("--min-time", type=float, default=0.3, help="time each config for at least this many seconds")
     p.add_argument("--max-config-time", type=float, default=20.0, help="stop timing one config after this many s")
     p.add_argument("--time-budget", type=float, default=None, help="skip remaining configs after this many seconds")
+    p.add_argument("--cell", type=int, default=bridge.DEFAULT_CELL,
+                   help=f"warpdrr's empty-space cell size, voxels per side (default {bridge.DEFAULT_CELL})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sdd", type=float, default=1020.0)
     p.add_argument("--sid", type=float, default=800.0)
@@ -1046,6 +1053,8 @@ def parse_args(argv=None):
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
     if args.samples < 2:
         p.error("--samples must be at least 2")
+    if args.cell < 1:
+        p.error(f"--cell must be at least 1 voxel, got {args.cell}")
     if args.back_to_back < 1:
         p.error(f"--back-to-back must be at least 1 call, got {args.back_to_back}")
     return args
@@ -1087,22 +1096,22 @@ def main(argv=None) -> None:
         geometry = base.with_detector(size, size)
         step = matched_step(volume_cpu, stats_poses, geometry, args.samples)
         geometry = Geometry(**{**geometry.to_dict(), "step": step})
-        st = skip_statistics(volume_cpu, stats_poses, geometry, bridge.DEFAULT_CELL)
-        stats[size] = {"step": step, "cell": bridge.DEFAULT_CELL, **st}
+        st = skip_statistics(volume_cpu, stats_poses, geometry, args.cell)
+        stats[size] = {"step": step, "cell": args.cell, **st}
         print(f"{size}x{size}: step {step:.4f} mm, {st}", flush=True)
         renderers = {}
         for name in args.renderers:
             try:
-                renderers[name] = make_renderer(name, volume, geometry, args.samples, device)
+                renderers[name] = make_renderer(name, volume, geometry, args.samples, device, args.cell)
                 notes[name] = renderers[name].note
             except Unavailable as why:
                 unavailable[name] = str(why)
                 print(f"skip {name}: {why}", flush=True)
         if not args.no_check and size == args.sizes[0] and renderers:
             check_poses = torch.cat([torch.zeros(1, 6), pose_pool[:4]])
-            agreement.update(agreement_check(volume, geometry, list(renderers), args.samples, check_poses))
+            agreement.update(agreement_check(volume, geometry, list(renderers), args.samples, check_poses, args.cell))
             gc.collect()  # the check's renderers, and their graphs' pools, before the timed rows' warm-ups
-            synchronize(device)
+            bridge.synchronize(device)
             if device.type == "cuda":
                 torch.cuda.empty_cache()
         for batch in args.batches:

@@ -40,6 +40,7 @@ import torch
 
 import warpdrr as wd
 from bench import report
+from warpdrr.bridge import synchronize
 from warpdrr.register import Schedule
 from warpdrr.similarity import grad_ncc
 
@@ -55,9 +56,9 @@ the same GPU in the same run.
 """
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+def device_name(device: torch.device) -> str:
+    """The GPU's name (the target is for an H100; other GPUs are named as they are), or "the CPU"."""
+    return f"this {torch.cuda.get_device_name(device)}" if device.type == "cuda" else "the CPU"
 
 
 def graph_loss_rate(volume, geometry, pose, target, calls: int) -> float:
@@ -65,11 +66,11 @@ def graph_loss_rate(volume, geometry, pose, target, calls: int) -> float:
     step = wd.GraphedRenderer(volume, geometry, pose.shape[0]).graph_loss(lambda image: grad_ncc(image, target))
     for _ in range(min(calls, 10)):
         step(pose)
-    _sync(pose.device)
+    synchronize(pose.device)
     started = time.perf_counter()
     for _ in range(calls):
         step(pose)
-    _sync(pose.device)
+    synchronize(pose.device)
     return pose.shape[0] * calls / (time.perf_counter() - started)
 
 
@@ -153,7 +154,8 @@ def main(argv=None) -> int:
         f"Goal: register at least {GOAL:.0%} of graph_loss ({'met' if best >= GOAL * reference else 'not met'} with "
         f"every case running, {'met' if real >= GOAL * reference else 'not met'} with the stopping rule); target "
         f"{TARGET:,} per second at 128 x 128, batch 512 on one H100 "
-        f"({'met' if best >= TARGET else 'not met'} / {'met' if real >= TARGET else 'not met'} here).",
+        f"({'met' if best >= TARGET else 'not met'} with every case running, "
+        f"{'met' if real >= TARGET else 'not met'} with the stopping rule, on {device_name(device)}).",
     ]
     heading = f"{'GPU' if device.type == 'cuda' else 'CPU'}, {args.size} x {args.size}, batch {args.batch}"
     key = report.configuration("register_speed", args, ignore=("out", "rounds", "calls"))
