@@ -1,8 +1,8 @@
 """Model checkpoint files, shared by init_net (the initializer) and warpdrr.learned (learned
 similarities): safetensors tensors + JSON metadata in the safetensors header; no code runs on load.
 
-The metadata key and format tag say "init_net" because the first shipped files were written under
-that name; they stay so that those files keep loading.
+Both kinds of checkpoint carry the metadata key and format tag "init_net"; the shipped files of
+both kinds are written under it.
 
 Weight storage formats (``metadata["storage"]["format"]``):
 

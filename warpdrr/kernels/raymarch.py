@@ -15,8 +15,8 @@ u = R^T (p - t) / spacing + centre, with u = (x, y, z) = (axis 2, axis 1, axis 0
 The forward and pose-adjoint kernels read a copy of the volume with ``VOLUME_PAD`` zero voxels on
 every side, so a trilinear lookup loads its 8 corners without bounds checks. The support interval
 keeps u in (-1, grid) up to float rounding; the pad of 2 (not 1) plus a clamp of the low corner makes
-any u read exactly what zero padding gives (a sample a hair outside the support reads zeros, as the
-bounds-checked lookup did), so images are bit for bit those of a bounds-checked lookup. The volume
+any u read exactly what zero padding gives (a sample a hair outside the support reads zeros, as a
+bounds-checked lookup would), so images are bit for bit those of a bounds-checked lookup. The volume
 adjoint scatters into the unpadded gradient and keeps its bounds checks (they also save atomics).
 
 Gradients are hand-written adjoints rather than Warp tape replays: a tape through a dynamic ray loop
