@@ -277,7 +277,7 @@ class Initializer(nn.Module):
         if self.n_images == 1:
             if moving is not None:
                 raise ValueError("variant '1' looks at the target image only: do not pass a moving image")
-            return self.predict_normalized(normalize_drr(target, self.eight_bit, "target"))
+            return self._finite(self.predict_normalized(normalize_drr(target, self.eight_bit, "target")))
         if moving is None:
             if volume is None:
                 raise ValueError(
@@ -295,11 +295,21 @@ class Initializer(nn.Module):
             raise ValueError(
                 f"moving must have batch 1 or the target's batch {target.shape[0]}, got {moving.shape[0]}"
             )
-        return self.predict_normalized(
+        return self._finite(self.predict_normalized(
             normalize_drr(target, self.eight_bit, "target"), normalize_drr(moving, self.eight_bit, "moving")
-        )
+        ))
 
     # ------------------------------------------------------------------------------------ checkpoints
+    @staticmethod
+    def _finite(theta: torch.Tensor) -> torch.Tensor:
+        # A finite image and finite weights can still overflow to NaN in a damaged network (the
+        # shipped files carry no header digest, so a copy without its .json is checked by value only).
+        bad = (~torch.isfinite(theta)).any(-1).nonzero().flatten().tolist()
+        if bad:
+            raise ValueError(f"the initializer predicted non-finite poses for cases {bad[:10]}: its weights are "
+                             "damaged (reload it from an intact checkpoint)")
+        return theta
+
     def save(self, path, storage: str = "int8", *, overwrite: bool = False) -> Path:
         """Write a checkpoint (safetensors + JSON metadata in its header) and a ``.json`` copy of the
         metadata beside it, with weights stored as ``storage`` ("int8", "fp16" or "fp32"; see

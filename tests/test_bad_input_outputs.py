@@ -338,18 +338,16 @@ def test_register_refuses_an_edited_initializer(tmp_path, capsys):
     assert "eight_bit" in _one_line(capsys.readouterr().err)
 
 
-def test_shipped_sha256_mismatch_is_an_error_and_a_users_a_warning(tmp_path, monkeypatch, capsys):
+def test_a_sha256_mismatch_is_an_error_for_shipped_and_user_files(tmp_path, monkeypatch, capsys):
     for path in SHIPPED:
         if path.suffix == ".safetensors":
             assert json.loads(ckpt.sidecar_path(path).read_text())["sha256"] == ckpt.sha256_file(path)
     user = _edited(INITIALIZER, tmp_path / "mine.safetensors", lambda m: m.update(note="edited"))
     shutil.copy(ckpt.sidecar_path(INITIALIZER), ckpt.sidecar_path(user))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        assert init_net_main(["info", str(user)]) == 0
-    sha = [str(w.message) for w in caught if "SHA-256" in str(w.message)]
-    assert len(sha) == 1 and "differs" in sha[0]  # warned once, not once per read
-    # The same file where shipped files live is refused.
+    capsys.readouterr()
+    assert init_net_main(["info", str(user)]) == 2
+    assert "corrupt or was edited" in _one_line(capsys.readouterr().err)
+    # The same file where shipped files live is refused as a shipped one.
     monkeypatch.setattr(ckpt, "package_folders", lambda: [tmp_path])
     assert init_net_main(["info", str(user)]) == 2
     assert "shipped checkpoint" in _one_line(capsys.readouterr().err)

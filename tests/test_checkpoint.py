@@ -98,24 +98,23 @@ def test_an_edited_shipped_checkpoint_is_refused(shipped_dir):
         load_model(tmi)
 
 
-def test_an_edited_user_checkpoint_loads_with_a_warning(tmp_path):
+def test_an_edited_or_corrupt_user_checkpoint_is_refused(tmp_path):
     # With the .json copy beside it: the file's SHA-256 no longer matches.
     user = _rewrite(INIT, tmp_path / "mine.safetensors", edit=lambda m: m["geometry"].update(height=64, width=64))
     shutil.copy(ckpt.sidecar_path(INIT), ckpt.sidecar_path(user))
-    with pytest.warns(RuntimeWarning, match="SHA-256 .* differs"):
-        net = Initializer.load(user)
-    assert net.geometry.height == 64
+    with pytest.raises(ValueError, match="SHA-256 .* differs.*corrupt or was edited"):
+        Initializer.load(user)
     # Alone, without its .json: the digest the writer put in the header catches the edit.
     geo = Geometry.paper(step=4.0).with_detector(32)
     own = Initializer("1", geo).save(tmp_path / "own.safetensors", storage="fp16")
     _quiet_load(Initializer.load, own)
     alone = _rewrite(own, tmp_path / "alone.safetensors", keep_digest=True,
                      edit=lambda m: m["geometry"].update(height=16, width=16))
-    with pytest.warns(RuntimeWarning, match="changed after it was written"):
+    with pytest.raises(ValueError, match="changed after it was written"):
         Initializer.load(alone)
     flipped = _rewrite(own, tmp_path / "flipped.safetensors", keep_digest=True,
                        edit_tensors=lambda t: t["net.fc.bias"].add_(1e-3))
-    with pytest.warns(RuntimeWarning, match="changed after it was written"):
+    with pytest.raises(ValueError, match="changed after it was written"):
         Initializer.load(flipped)
 
 

@@ -161,6 +161,16 @@ def test_predict_rejects_wrong_geometry_and_bad_images(volumes):
         net.predict(torch.zeros(1, 32, 32))
 
 
+def test_predict_refuses_non_finite_poses_of_damaged_weights(volumes):
+    net = Initializer("1", GEO)
+    image = render(volumes[0], torch.zeros(2, 6), GEO)
+    assert torch.isfinite(net.predict(image)).all()
+    with torch.no_grad():
+        next(p for name, p in net.named_parameters() if name.endswith("fc.bias"))[2] = float("inf")
+    with pytest.raises(ValueError, match=r"non-finite poses for cases \[0, 1\]: its weights are damaged"):
+        net.predict(image)
+
+
 # --------------------------------------------------------------------------------------- checkpoints
 def test_int8_quantisation_is_per_channel_and_bounded():
     w = torch.randn(8, 4, 3, 3) * torch.logspace(-3, 1, 8)[:, None, None, None]

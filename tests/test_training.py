@@ -61,7 +61,7 @@ def test_loop_validates_keeps_the_best_and_counts_steps():
     assert result.steps == 7 and not result.stopped_by_time_budget and result.final_start is None
 
 
-def test_time_budget_and_final_phase(monkeypatch):
+def test_time_budget_and_final_phase(monkeypatch, tmp_path):
     import warpdrr.training as training
 
     ticks = iter(range(10**6))  # a clock one second further on at every reading
@@ -75,6 +75,12 @@ def test_time_budget_and_final_phase(monkeypatch):
     assert result.best_step > result.final_start  # the result is the final phase's best
     with pytest.raises(RuntimeError, match="no training step ran"):
         TrainingLoop(LoopSettings(steps=5, val_every=1, time_budget=1.0, progress=False)).run(Toy(), started=0.0)
+    # A validation of the untrained weights is no training: still an error, and no state is saved.
+    state = tmp_path / "run.state.pt"
+    with pytest.raises(RuntimeError, match="no training step ran"):
+        TrainingLoop(LoopSettings(steps=5, val_every=1, time_budget=3.0, validate_first=True, state_path=state,
+                                  progress=False)).run(Toy(), started=0.0)
+    assert not state.exists()
 
 
 def test_state_is_checked_first_resumes_and_warns_before_replacing(tmp_path):

@@ -24,9 +24,11 @@ What loading checks (:func:`read_checkpoint`), so that a corrupt or edited file 
 * Integrity. :func:`write_checkpoint` stores a SHA-256 of the metadata and tensors in the header
   (key ``"init_net_sha256"``) and writes a ``.json`` copy of the metadata beside the file holding the
   file's own SHA-256 (key ``"sha256"``). A shipped checkpoint (one inside the installed package)
-  must match the SHA-256 in its ``.json``: a mismatch, or a missing ``.json``, is an error. For a
-  user's file either mismatch is a warning (the file changed after it was written) and a missing
-  ``.json`` is fine.
+  must match the SHA-256 in its ``.json``: a mismatch, or a missing ``.json``, is an error. A user's
+  file must match whichever of the two it has (a missing ``.json`` is fine): a mismatch means the
+  file is corrupt or was changed after it was written, and it is refused. A copy of a shipped file
+  without its ``.json`` has neither (the shipped files carry no header digest), so for it only the
+  value checks below remain.
 * Values. Every tensor is finite (NaN or infinite weights, scales or statistics are an error), the
   storage format is a known one and matches the tensors, and the loaders check their own fields
   through :class:`MetadataFields` (types, known values, geometry positive, fields that must agree).
@@ -42,7 +44,6 @@ import hashlib
 import json
 import math
 import subprocess
-import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -211,7 +212,7 @@ def write_checkpoint(path, tensors: dict[str, torch.Tensor], metadata: dict, *, 
 def _integrity_problem(path: Path, shipped: bool, message: str) -> None:
     if shipped:
         raise ValueError(f"shipped checkpoint {path}: {message}; reinstall the package")
-    warnings.warn(f"checkpoint {path}: {message}", RuntimeWarning, stacklevel=4)
+    raise ValueError(f"checkpoint {path}: {message}; it is corrupt or was edited, so it is not loaded")
 
 
 def _verify_integrity(path: Path, header: dict, tensors: dict[str, torch.Tensor]) -> None:
@@ -262,8 +263,7 @@ def read_checkpoint(path) -> tuple[dict[str, torch.Tensor], dict]:
     """(tensors, metadata) from an init_net checkpoint after the checks of the module docstring.
 
     Raises FileNotFoundError for a missing file and ValueError naming the file and the problem for
-    a corrupt, truncated, foreign, edited (shipped files) or non-finite one; warns (RuntimeWarning)
-    when a user's file no longer matches its recorded SHA-256.
+    a corrupt, truncated, foreign, edited or non-finite one.
     """
     path = Path(path)
     if not path.is_file():
@@ -361,10 +361,8 @@ def describe_checkpoint(path, history: bool = False, load=None) -> str:
     load: edited metadata (e.g. ``eight_bit`` as the string "false", an unknown pose range, a
     0-pixel geometry) is the same ValueError here as at use.
     """
-    _, meta = read_checkpoint(path)  # warns once about a user's file that changed
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        (_loader(meta) if load is None else load)(path)
+    _, meta = read_checkpoint(path)
+    (_loader(meta) if load is None else load)(path)
     if not history:
         meta.pop("history", None)
     return json.dumps(meta, indent=1, sort_keys=True)

@@ -475,7 +475,7 @@ class TrainingLoop:
                     dt -= val_seconds
                 step_seconds = dt if step == first_step + 1 else 0.9 * step_seconds + 0.1 * dt
                 bar.update(1)
-            if step == first_step and not history:
+            if step == 0:  # a validation of the untrained weights alone is no model to save
                 raise RuntimeError("no training step ran (the time budget is too small for one step)")
             if not history or history[-1]["step"] != step:
                 validate()  # stopped between validations: score the last weights too
