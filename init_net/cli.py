@@ -131,7 +131,7 @@ def build_parser() -> Parser:
     r.add_argument("--time-budget", type=positive_float, default=None, metavar="SECONDS",
                    help="wall-time budget, data included (patient default 300; cohort: none)")
     r.add_argument("--out", default=None, help="folder for the checkpoint and its .json (default: a new folder under runs/)")
-    r.add_argument("--overwrite", action="store_true", help="replace a checkpoint of the same name in --out")
+    r.add_argument("--overwrite", action="store_true", help="replace a checkpoint of the same name in --out and its training state (.state.pt)")
     r.add_argument("--state", default=None, help="resumable training state file (default: beside the checkpoint)")
     r.add_argument("--resume", action="store_true", help="continue from --state")
     r.add_argument("--storage", choices=["int8", "fp16", "fp32"], default=None, help="weight storage (cohort int8, patient fp16)")

@@ -376,7 +376,7 @@ def fit(volume: Volume, config: PatientConfig | None = None, *, ct: dict | None 
                 # The state (weights, Adam, best weights: ~200 MB) every 10th validation, not every one;
                 # an interrupted or finished run writes it anyway.
                 save_every=10 * cfg.val_every,
-                state_path=state_path, resume=cfg.resume,
+                state_path=state_path, resume=cfg.resume, overwrite=cfg.overwrite,
                 settings={k: asdict(cfg)[k] for k in _RESUME_KEYS} | {"volume_sha256": ct["volume_sha256"],
                                                                        "world_size": dist.world},
                 progress=cfg.progress, desc=f"init-net patient {cfg.variant}/{cfg.pose_range}",

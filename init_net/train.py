@@ -374,7 +374,7 @@ def train(cfg: TrainConfig, volumes: dict[int, Volume] | None = None) -> Initial
             LoopSettings(
                 steps=cfg.epochs * spe_probe, val_every=spe_probe, time_budget=cfg.time_budget,
                 final_fraction=cfg.qat_fraction if cfg.storage == "int8" else 0.0, whole_rounds=True,
-                state_path=state_path, resume=cfg.resume, save_every=cfg.save_every * spe_probe,
+                state_path=state_path, resume=cfg.resume, overwrite=cfg.overwrite, save_every=cfg.save_every * spe_probe,
                 settings={k: asdict(cfg)[k] for k in _RESUME_KEYS} | {"world_size": dist.world},
                 progress=cfg.progress, desc=f"init-net {cfg.variant}/{cfg.pose_range}",
             ),

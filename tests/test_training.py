@@ -108,12 +108,14 @@ def test_state_is_checked_first_resumes_and_warns_before_replacing(tmp_path):
     with pytest.raises(ValueError, match=r"resume: .* lr=0.1, this run has 0.2"):
         TrainingLoop(LoopSettings(**{**settings, "resume": True, "settings": {"lr": 0.2}}))
 
-    # A new run over an earlier state warns first (before any work), naming what it replaces.
-    with pytest.warns(UserWarning, match=r"complete run at step 6\) will be replaced"):
-        loop = TrainingLoop(LoopSettings(**settings))
+    # A new run over an earlier state is refused before any work, naming what it would replace,
+    # unless it is asked to replace it.
+    with pytest.raises(ValueError, match=r"complete run at step 6\) already exists: pass resume=True"):
+        TrainingLoop(LoopSettings(**settings))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        loop.run(Toy())
+        TrainingLoop(LoopSettings(**settings, overwrite=True)).run(Toy())
+    assert torch.load(state, weights_only=True)["step"] == 4
 
 
 def test_an_interrupted_run_marks_its_state_incomplete(tmp_path):

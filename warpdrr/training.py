@@ -44,7 +44,6 @@ import signal
 import tempfile
 import threading
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -121,6 +120,8 @@ class LoopSettings:
             is ``val_every`` steps); the budget check then estimates a whole round.
         state_path: the resumable state file (``.pt``), or None for none.
         resume: continue from ``state_path``.
+        overwrite: replace an existing ``state_path`` of another run (without it, and without
+            ``resume``, an existing state is an error: it may be all that is left of a long run).
         save_every: steps between state writes (0: at every validation).
         settings: what must be equal for ``resume`` to continue a run rather than start a different one
             (plain values; stored in the state).
@@ -136,6 +137,7 @@ class LoopSettings:
     whole_rounds: bool = False
     state_path: str | Path | None = None
     resume: bool = False
+    overwrite: bool = False
     save_every: int = 0
     settings: dict = field(default_factory=dict)
     progress: bool = True
@@ -301,9 +303,9 @@ def check_state(settings: LoopSettings, main: bool = True) -> dict | None:
     """Check ``settings.state_path`` before any work: returns the state to resume, or None.
 
     ``resume``: the file must exist and have been made with the same ``settings.settings``
-    (FileNotFoundError / ValueError). Otherwise an existing state is about to be replaced: a
-    UserWarning says so (its status and step). A folder, a special file, a missing folder or a place
-    in the installed package is a ValueError either way.
+    (FileNotFoundError / ValueError). Otherwise an existing state is a ValueError naming its status
+    and step, unless ``settings.overwrite`` replaces it. A folder, a special file, a missing folder or
+    a place in the installed package is a ValueError either way.
     """
     if settings.state_path is None:
         return None
@@ -321,17 +323,15 @@ def check_state(settings: LoopSettings, main: bool = True) -> dict | None:
                     f"{settings.settings.get(key)!r}; resume with the same settings or start afresh"
                 )
         return state
-    if path.exists() and main:
+    if path.exists() and main and not settings.overwrite:
         try:
             old = _load_state(path)
             what = f"{old.get('status')} run at step {old.get('step')}"
         except ValueError:
             what = "an unreadable file"
-        warnings.warn(
-            f"training state {str(path)!r} ({what}) will be replaced by this run's; "
-            "pass resume=True (--resume) to continue it instead",
-            UserWarning,
-            stacklevel=3,
+        raise ValueError(
+            f"training state {str(path)!r} ({what}) already exists: pass resume=True (--resume) to continue "
+            "it, or overwrite=True (--overwrite) to replace it"
         )
     return None
 

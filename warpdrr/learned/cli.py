@@ -75,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start no step after this many seconds (phantoms and validation included)")
     t.add_argument("--out", default=None,
                    help="folder for <method>.safetensors and .json (default: a new folder under runs/)")
-    t.add_argument("--overwrite", action="store_true", help="replace a checkpoint of the same name in --out")
+    t.add_argument("--overwrite", action="store_true", help="replace a checkpoint of the same name in --out and its training state (.state.pt)")
     t.add_argument("--state", default=None, help="resumable training state file (default: beside the checkpoint)")
     t.add_argument("--resume", action="store_true", help="continue from --state")
     t.add_argument("--save-every", type=nonnegative_int, default=0, help="write the state every N steps (0: at every validation)")

@@ -344,7 +344,7 @@ def train(cfg: LearnConfig, volumes: dict[int, Volume] | None = None) -> tuple[L
         loop = TrainingLoop(
             LoopSettings(
                 steps=cfg.steps, val_every=cfg.val_every, time_budget=cfg.time_budget, validate_first=True,
-                state_path=state_path, resume=cfg.resume, save_every=cfg.save_every,
+                state_path=state_path, resume=cfg.resume, overwrite=cfg.overwrite, save_every=cfg.save_every,
                 settings={k: asdict(cfg)[k] for k in _RESUME_KEYS} | {"world_size": dist.world},
                 progress=cfg.progress, desc=f"learn {cfg.method}",
             ),
