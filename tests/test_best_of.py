@@ -84,10 +84,12 @@ def test_an_unknown_judge_is_named(phantom_case):
         register_best_of(volume, target, geometry, init, judge=lambda moving, target: moving.mean((1, 2)))
 
 
-def test_on_oblique_radiographs_it_recovers_what_either_level_set_does():
-    """Extended-range "full" radiographs of the real CT from near starts: the kept pose succeeds
-    wherever the default pyramid or REFINE_LEVELS does (on this CPU the default recovered 1 of these
-    8 cases, REFINE_LEVELS 4, the kept poses the same 4)."""
+def test_on_oblique_radiographs_it_keeps_the_better_judged_run_and_recovers_what_the_default_does():
+    """Extended-range "full" radiographs of the real CT from near starts: per case the kept pose is
+    the run the judge rates better, and it recovers at least as many cases as the default pyramid
+    alone (on this CPU the default recovered 1 of these 8 cases, REFINE_LEVELS another 1, the kept
+    poses 1: in one case the judge prefers REFINE_LEVELS' wrong pose, as docs/estimator.md says a
+    local NCC minimum away from the truth can)."""
     if not (CT.is_file() and SEG.is_file()):
         pytest.skip(f"the real CT is not in {DATA}")
     bone, world = warpdrr.load_ct(CT, labels=SEG, keep=TOTALSEGMENTATOR_PELVIS, shape=48, return_affine=True)
@@ -100,8 +102,13 @@ def test_on_oblique_radiographs_it_recovers_what_either_level_set_does():
     best = register_best_of(whole, target, geometry, start)
     points = bone_points(bone, generator=torch.Generator().manual_seed(0))
     ok = [pose_errors(p, truth, points)["mtre"] < 10 for p in (best.results[0].pose, best.results[1].pose, best.pose)]
-    either = ok[0] | ok[1]
-    assert bool((ok[2] | ~either).all()), [o.tolist() for o in ok]
+    assert int(ok[2].sum()) >= int(ok[0].sum()) >= 1, [o.tolist() for o in ok]
+    judged = best.judged.clone()
+    judged[~torch.isfinite(judged)] = torch.inf
+    chosen = judged.argmin(1)
+    for b in range(8):
+        if torch.isfinite(judged[b]).any():
+            torch.testing.assert_close(best.pose[b], best.results[int(chosen[b])].pose[b].to(best.pose))
     assert best.results[1].stage_names == [f"local_ncc@{s}x{s}" for s in (16, 32)]
 
 

@@ -275,7 +275,8 @@ def test_identity_pose_is_parallel_projection_in_the_far_field():
     values = volume.values
     square = wd.Volume(values, (s0, 2.0, 2.0))
     sid = 1.0e6
-    g = wd.Geometry(sdd=sid + 10.0, sid=sid, height=H, width=W, pixel_size=2.0 * (sid + 10.0) / sid, step=0.05)
+    # The detector 50 mm past the isocentre, beyond the blob's +-20 mm: the whole blob is in the beam.
+    g = wd.Geometry(sdd=sid + 50.0, sid=sid, height=H, width=W, pixel_size=2.0 * (sid + 50.0) / sid, step=0.05)
     image = wd.render(square, torch.zeros(1, 6), g)[0]
     torch.testing.assert_close(image, values.sum(0) * s0, rtol=2e-3, atol=2e-4)
 
@@ -410,6 +411,23 @@ def test_ray_missing_the_volume_gives_zero():
     volume = blob_volume()
     image = wd.render(volume, torch.tensor([[0.0, 0.0, 0.0, 5000.0, 0.0, 0.0]]), GEOMETRY)
     assert torch.equal(image, torch.zeros_like(image))
+
+
+def test_only_anatomy_between_source_and_detector_is_in_the_beam(device):
+    # GEOMETRY's source is at z = -800 mm, its detector at z = +220; the blob is about 40 mm across.
+    volume = blob_volume(device)
+    depths = torch.tensor([-900.0, -800.0, 0.0, 220.0, 400.0], dtype=torch.float64)
+    pose = torch.zeros((5, 6), dtype=torch.float64)
+    pose[:, 5] = depths
+    image = wd.render(volume, pose.to(device), GEOMETRY).double().cpu()
+    torch.testing.assert_close(image, wd.render_reference(volume, pose.to(device), GEOMETRY).cpu(), rtol=1e-4, atol=1e-5)
+    total = image.sum((1, 2))
+    assert total[0] == 0 and total[4] == 0  # wholly behind the source, wholly beyond the detector
+    # Cut by the detector plane: the half before it only (the projection of the near half is smaller
+    # than the whole blob's, so compare with the whole blob's line integrals along the central ray).
+    centre = (GEOMETRY.height // 2, GEOMETRY.width // 2)
+    assert 0 < image[3][centre] < 0.75 * image[2][centre]
+    assert total[1] > 0  # straddling the source: the half ahead of it
 
 
 @pytest.mark.parametrize(
@@ -905,9 +923,13 @@ def test_a_step_so_large_that_rays_get_no_or_one_sample_is_refused(device):
     assert wd.render(volume, pose, replace(GEOMETRY, step=20.0)).max() > 0  # at most half the smallest side
 
 
-def test_a_step_so_small_that_rays_get_more_samples_than_the_kernels_count_is_refused():
-    volume = blob_volume()
-    with pytest.raises(ValueError, match="too small for this volume"):
+def test_a_step_so_small_that_rays_get_more_samples_than_the_kernels_count_is_refused(monkeypatch):
+    volume = blob_volume()  # smallest voxel side 1.8 mm
+    with pytest.raises(ValueError, match=r"too small for this volume: under 0.01 of its smallest voxel"):
+        wd.render(volume, torch.zeros(1, 6), replace(GEOMETRY, step=0.0179))
+    assert wd.render(volume, torch.zeros(1, 6), replace(GEOMETRY, step=0.018)).max() > 0  # the bound passes
+    monkeypatch.setattr(wd.geometry, "MIN_STEP_PER_VOXEL", 0.0)
+    with pytest.raises(ValueError, match=r"too small for this volume: its longest ray would get .* 2\*\*31"):
         wd.render(volume, torch.zeros(1, 6), replace(GEOMETRY, step=1e-8))
 
 

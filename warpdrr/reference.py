@@ -77,8 +77,9 @@ def render_reference(volume: Volume, pose: torch.Tensor, geometry: Geometry, max
         with torch.no_grad():
             safe = torch.where(du.abs() > 1e-12, du, torch.full_like(du, 1e-12))
             s0, s1 = (-1 - u0) / safe, (grid - u0) / safe
-            near = torch.minimum(s0, s1).amax(-1)
-            far = torch.maximum(s0, s1).amin(-1)
+            # Only the segment from the source (s = 0) to the pixel (sdd / d_z away) is in the beam.
+            near = torch.minimum(s0, s1).amax(-1).clamp_min(0)
+            far = torch.minimum(torch.maximum(s0, s1).amin(-1), geometry.sdd / directions[..., 2])
             k_first = torch.ceil(near / geometry.step - 0.5)
             k_last = torch.floor(far / geometry.step - 0.5)
             count = (k_last - k_first + 1).clamp_min(0)

@@ -325,6 +325,9 @@ def ray_samples(
     direction = ray_direction(i, j, height, width, sdd, detector)
     u0, du = ray_in_index_space(rot, trans, direction, sid, spacing, centre)
     span = support_interval(u0, du, grid)
+    # X-rays run from the source to the pixel: anatomy behind the source or beyond the detector is
+    # not in the beam (s is mm from the source; the pixel is sdd / direction.z away).
+    span = wp.vec2(wp.max(span[0], 0.0), wp.min(span[1], sdd / direction[2]))
     # A NaN or infinite pose gives no samples. The renderer rejects such poses, but on CUDA only
     # after its kernels are queued on them, and wp.min / wp.max drop a NaN operand, so the other axes
     # would leave a finite span of samples at NaN positions (reads out of bounds) or an unbounded one.
