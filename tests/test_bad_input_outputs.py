@@ -112,7 +112,7 @@ def _interrupt_at(monkeypatch, task_class, at_step: int):
     monkeypatch.setattr(task_class, "train_step", train_step)
 
 
-def test_an_interrupted_run_marks_its_state_and_a_rerun_warns_before_replacing_it(tmp_path, monkeypatch, capsys):
+def test_an_interrupted_run_marks_its_state_and_a_rerun_does_not_replace_it_unasked(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     argv = LEARN + ["--out", str(out), "--save-every", "1", "--steps", "4"]
     _interrupt_at(monkeypatch, LEARN_TRAIN.LearnTask, 2)
@@ -122,11 +122,12 @@ def test_an_interrupted_run_marks_its_state_and_a_rerun_warns_before_replacing_i
     assert not (out / "miccai.safetensors").exists()  # no checkpoint from an unfinished run
     assert "marked incomplete" in capsys.readouterr().out
     monkeypatch.undo()
-    # Starting afresh (no --resume) warns, naming the state it replaces, before any step runs.
+    # Starting afresh (no --resume) is refused, naming the state, before any work; --overwrite allows it.
     monkeypatch.setattr(LEARN_TRAIN, "cohort", _no_work)
-    with pytest.warns(UserWarning, match=r"miccai.state.pt' \(interrupted run at step 2\) will be replaced"):
-        assert learn_main(argv) == 1  # _no_work: the warning came first
+    assert learn_main(argv) == 2
+    assert "miccai.state.pt' (interrupted run at step 2) already exists" in _one_line(capsys.readouterr().err)
     assert torch.load(out / "miccai.state.pt", weights_only=True)["status"] == "interrupted"
+    assert learn_main(argv + ["--overwrite"]) == 1  # _no_work: the checks passed and work began
 
 
 def _no_work(*args, **kwargs):
