@@ -23,7 +23,7 @@ from torch import nn
 from warpdrr import POSE_RANGES, Geometry, Volume, render
 
 from warpdrr import checkpoint as ckpt
-from warpdrr.bridge import tensor_version
+from warpdrr.bridge import as_device, tensor_version
 from .encoding import (
     PE_CHANNELS,
     VARIANTS,
@@ -336,6 +336,7 @@ class Initializer(nn.Module):
     def load(cls, path, device="cpu") -> "Initializer":
         """Read a checkpoint written by :meth:`save` (no code executes: safetensors + JSON); weights
         are dequantised to float32 and the module is returned in eval mode on ``device``."""
+        device = as_device(device)
         tensors, meta = ckpt.read_checkpoint(path)
         # Every field that changes predictions is checked, and the ones that must agree do.
         fields = ckpt.MetadataFields(meta, path)

@@ -207,7 +207,8 @@ class PatientConfig:
     or ``"int8"`` (11 MB; then the last ``qat_fraction`` of the steps or of the time budget trains
     with int8-rounded weights, as cohort training does, so storing them changes nothing). ``out_dir``: folder
     of the checkpoint (None with ``save=True``: a run folder under ``runs/``); ``state_path``: the
-    resumable state (None: beside the checkpoint).
+    resumable state (None: beside the checkpoint). ``geometry``: the C-arm the X-rays come from, a
+    :class:`warpdrr.Geometry` or its ``to_dict()`` (stored as the latter).
     """
 
     variant: str = "1"
@@ -238,6 +239,10 @@ class PatientConfig:
     command: str | None = None
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        if isinstance(self.geometry, Geometry):  # a Geometry is stored as its fields (plain values)
+            self.geometry = self.geometry.to_dict()
+
     def check(self) -> None:
         check_variant(self.variant)
         if self.pose_range not in POSE_RANGES:
@@ -262,6 +267,8 @@ class PatientConfig:
             _, levels, _ = _simulator()
             if self.realism not in levels:
                 raise ValueError(f"unknown realism level {self.realism!r}: choose 'random' or one of {sorted(levels)}")
+        if not isinstance(self.geometry, dict):
+            raise TypeError(f"geometry must be a warpdrr.Geometry or its to_dict(), got {type(self.geometry).__name__}")
         Geometry.from_dict(self.geometry)
 
 

@@ -161,6 +161,11 @@ def test_predict_rejects_wrong_geometry_and_bad_images(volumes):
         net.predict(torch.zeros(1, 32, 32))
 
 
+def test_an_unknown_device_is_named():
+    with pytest.raises(ValueError, match="device 'tpu' is not a device"):
+        init_net.pretrained("1", "gao", device="tpu")
+
+
 def test_predict_refuses_non_finite_poses_of_damaged_weights(volumes):
     net = Initializer("1", GEO)
     image = render(volumes[0], torch.zeros(2, 6), GEO)

@@ -174,6 +174,12 @@ def test_bad_python_input_is_refused_before_training(volume, tmp_path, no_traini
         init_net.fit(type(volume)(volume.values, volume.spacing), time_budget=5, out_dir=str(tmp_path), **small)
     with pytest.raises(ValueError, match="does not describe this volume"):
         init_net.fit(volume, ct={"volume_sha256": "0" * 64}, time_budget=5, out_dir=str(tmp_path), **small)
+    with pytest.raises(ValueError, match="device 'tpu' is not a device"):
+        init_net.fit(volume, time_budget=5, out_dir=str(tmp_path), **{**small, "device": "tpu"})
+    with pytest.raises(TypeError, match="geometry must be a warpdrr.Geometry or its to_dict"):
+        init_net.fit(volume, time_budget=5, out_dir=str(tmp_path), **{**small, "geometry": "paper"})
+    # A Geometry itself is taken as its fields.
+    assert init_net.patient.PatientConfig(geometry=GEO).geometry == GEO.to_dict()
 
 
 def test_demo_patient_trains_then_registers_an_xray_like_image(tmp_path, capsys):

@@ -245,6 +245,9 @@ def test_bad_arguments_are_named(volume):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), loop="gpu")
     with pytest.raises(TypeError, match="unknown options"):
         register(volume, target, GEOMETRY, torch.zeros(1, 6), checkpoint="x.safetensors")
+    half = torch.ones(GEOMETRY.height // 2, GEOMETRY.width // 2, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"mask must have the targets' shape \(1, "):
+        register(volume, target, GEOMETRY, torch.zeros(1, 6), mask=half)
 
 
 # ----------------------------------------------------------------------------- honest statuses

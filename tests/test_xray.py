@@ -276,6 +276,7 @@ def test_a_drr_written_as_a_raw_dx_reads_back_as_the_drr(tmp_path):
         ({}, dict(intensity="bright"), "intensity must be one of"),
         ({}, dict(geometry=Geometry.paper()), "128 x 128 detector but"),
         ({}, dict(invert=True, intensity="linear"), "invert=True is for display"),
+        ({}, dict(i0=100.0), "i0 is the unattenuated intensity of a linear"),
         ({}, dict(detector=0), "detector must be a positive"),
     ],
 )
@@ -298,6 +299,14 @@ def test_file_level_errors(tmp_path):
     Image.fromarray(np.zeros((6, 6, 3), np.uint8) + np.array([10, 20, 30], np.uint8)).save(tmp_path / "c.png")
     with pytest.raises(ValueError, match="colour image"):
         read_xray(tmp_path / "c.png", sdd=1000.0, sid=700.0, pixel_size=0.5)
+    rgba = np.zeros((6, 6, 4), np.uint8) + np.array([90, 90, 90, 255], np.uint8)
+    rgba[0, 0] = (10, 10, 10, 255)
+    Image.fromarray(rgba).save(tmp_path / "opaque.png")
+    assert read_xray(tmp_path / "opaque.png", sdd=1000.0, sid=700.0, pixel_size=0.5)[0].shape == (6, 6)
+    rgba[2, 3, 3] = 0
+    Image.fromarray(rgba).save(tmp_path / "alpha.png")
+    with pytest.raises(ValueError, match="has transparent pixels"):
+        read_xray(tmp_path / "alpha.png", sdd=1000.0, sid=700.0, pixel_size=0.5)
     Image.fromarray(np.full((6, 6), 7, np.uint8)).save(tmp_path / "flat.png")
     with pytest.raises(ValueError, match="no contrast"):
         read_xray(tmp_path / "flat.png", sdd=1000.0, sid=700.0, pixel_size=0.5)

@@ -60,6 +60,7 @@ __all__ = [
     "MarchBuffers",
     "RayMarch",
     "check_channels",
+    "as_device",
     "check_march_options",
     "empty_space",
     "finite_test",
@@ -421,6 +422,23 @@ def _ray_args(spacing_xyz, poses, geometry: Geometry) -> list:
 # launch takes as long as its longest rays (a batch-1 render of 128 x 128 rays fills 64 blocks of 256
 # threads on 132 SMs). The speed benchmark's small-batch rows are what set it.
 SPLIT_RAYS_PER_SM = 340
+
+
+def as_device(device, name: str = "device") -> torch.device:
+    """``device`` ("cpu", "cuda", "cuda:N" or a torch.device) as a torch.device warpdrr can run on;
+    ValueError naming ``name`` for anything else, or for a CUDA device this machine lacks."""
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise ValueError(f"{name} {device!r} is not a device (cpu, cuda, cuda:N)") from None
+    if parsed.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name} {device!r}: warpdrr runs on cpu or cuda")
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{name} {device!r}: no CUDA GPU is available here")
+        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
+            raise ValueError(f"{name} {device!r}: there are {torch.cuda.device_count()} CUDA GPUs")
+    return parsed
 
 
 def synchronize(device: torch.device) -> None:

@@ -438,6 +438,8 @@ def _read_target(args):
             crop = ()
         if len(crop) != 4 or min(crop) < 0:
             raise UsageError(f"--crop {args.crop}: give header, auto, none or T,B,L,R (four pixel counts >= 0)")
+    if args.pixel_size_y is not None and args.pixel_size is None:
+        raise UsageError("--pixel-size-y needs --pixel-size (the column pitch, mm)")
     options = dict(sdd=args.sdd, sid=args.sid, pixel_size=args.pixel_size, pixel_size_y=args.pixel_size_y,
                    x0=args.x0, y0=args.y0)
     common = dict(frame=args.frame, intensity=args.intensity, i0=args.i0, invert=True if args.invert else None,

@@ -149,19 +149,12 @@ def check_device(text: str | None, option: str = "--device") -> str | None:
     UsageError naming ``option`` otherwise."""
     if text is None:
         return None
-    import torch
+    from .bridge import as_device
 
     try:
-        device = torch.device(text)
-    except (RuntimeError, ValueError):
-        raise UsageError(f"{option} {text!r} is not a device (cpu, cuda, cuda:N)") from None
-    if device.type not in ("cpu", "cuda"):
-        raise UsageError(f"{option} {text!r}: warpdrr runs on cpu or cuda")
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise UsageError(f"{option} {text!r}: no CUDA GPU is available here")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise UsageError(f"{option} {text!r}: there are {torch.cuda.device_count()} CUDA GPUs")
+        as_device(text, option)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     return text
 
 

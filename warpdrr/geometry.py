@@ -430,17 +430,32 @@ def check_render_inputs(
         check_pose(pose)
 
 
+# The finest ray step, as a fraction of the smallest voxel side. The interpolant is linear between
+# voxel centres, so a hundred samples per voxel already sum it as a four times finer step does, to
+# 5e-7 relative (tests/test_render.py's blob, float64); a finer step (a typo such as 1e-6 mm) would
+# only run for hours.
+MIN_STEP_PER_VOXEL = 0.01
+
+
 def check_step(geometry: Geometry, shape: tuple, spacing: tuple) -> None:
     """ValueError unless ``geometry.step`` samples a volume of ``shape`` voxels and ``spacing`` mm:
     every ray through the volume's centre gets at least two samples (it crosses the support, the
-    voxel box grown by one voxel, over at least its smallest side), and no ray more than 2**31 (the
-    kernels count samples in int32)."""
+    voxel box grown by one voxel, over at least its smallest side), the step is at least
+    :data:`MIN_STEP_PER_VOXEL` of the smallest voxel side, and no ray gets more than 2**31 samples
+    (the kernels count them in int32)."""
     sides = [(n + 1) * d for n, d in zip(shape, spacing)]
     if geometry.step > min(sides) / 2:
         raise ValueError(
             f"Geometry.step = {geometry.step:g} mm is too large for this volume: rays through it may get "
             f"no or one sample (its support is {' x '.join(f'{side:g}' for side in sides)} mm); "
             f"use a step of at most {min(sides) / 2:g} mm, e.g. the voxel size"
+        )
+    finest = MIN_STEP_PER_VOXEL * min(spacing)
+    if geometry.step < finest * (1 - 1e-9):  # the bound itself passes, whatever the float rounding
+        raise ValueError(
+            f"Geometry.step = {geometry.step:g} mm is too small for this volume: under "
+            f"{MIN_STEP_PER_VOXEL:g} of its smallest voxel ({min(spacing):g} mm) a finer step adds no accuracy "
+            f"and only work; use at least {finest:g} mm, e.g. the voxel size"
         )
     longest = math.sqrt(sum(side * side for side in sides))
     if longest / geometry.step >= 2**31 - 2:

@@ -53,6 +53,7 @@ import torch
 import torch.distributed as torch_dist
 from tqdm.auto import tqdm
 
+from .bridge import as_device
 from .outputs import atomic_write, check_output, package_folders
 
 __all__ = [
@@ -270,7 +271,7 @@ def distributed(device) -> Distributed:
     """This process's :class:`Distributed` on ``device`` ("cpu", "cuda", "cuda:N"); under torchrun
     (``WORLD_SIZE`` > 1) it joins (or starts) the process group (NCCL on CUDA, gloo on CPU) and
     moves each process to its ``LOCAL_RANK``'s GPU."""
-    device = torch.device(device)
+    device = as_device(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         if device.type == "cuda" and device.index is None:

@@ -393,6 +393,12 @@ def _read_plain(path: Path, where: str) -> np.ndarray:
         try:
             with Image.open(path) as im:
                 if im.mode in ("RGB", "RGBA", "P", "LA", "CMYK", "YCbCr"):
+                    if im.mode in ("RGBA", "LA", "P"):
+                        alpha = np.asarray(im.convert("RGBA"))[..., 3]
+                        if (alpha != 255).any():
+                            # Dropping it would change what the image shows; keeping it is not a radiograph.
+                            raise ValueError(f"{where} has transparent pixels (mode {im.mode}): save the radiograph "
+                                             "without an alpha channel")
                     rgb = np.asarray(im.convert("RGB"), dtype=np.float64)
                     if np.abs(rgb - rgb.mean(-1, keepdims=True)).max() > 0:
                         raise ValueError(f"{where} is a colour image (mode {im.mode}); a radiograph is grayscale")
@@ -581,6 +587,9 @@ def read_xray(
         fields = {k: v for k, v in geometry.to_dict().items() if k != "step"}
     if kind in ("linear", "line_integral") and invert:
         raise ValueError(f"invert=True is for display (log) images; {where} is read as {kind}")
+    if i0 is not None and kind != "linear":
+        raise ValueError(f"i0 is the unattenuated intensity of a linear (raw) image; {where} is read as {kind} "
+                         "(pass intensity='linear' with it)")
 
     # ---- crop
     rows, cols = values.shape

@@ -174,7 +174,7 @@ def _as_mask(mask, target: torch.Tensor) -> torch.Tensor | None:
     if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
         raise TypeError(f"mask must be a bool tensor of shape (B, H, W), got {getattr(mask, 'dtype', type(mask).__name__)}")
     B, H, W = target.shape
-    if mask.ndim == 2:
+    if mask.ndim == 2 and tuple(mask.shape) == (H, W):
         mask = mask[None].expand(B, H, W)
     if tuple(mask.shape) != (B, H, W):
         raise ValueError(f"mask must have the targets' shape {(B, H, W)} (or {(H, W)}), got {tuple(mask.shape)}")
