@@ -535,7 +535,8 @@ def _json_result(args, geometry, world_from_volume, result, row, start_name) -> 
         "credible": row["credible"],
         "check": "credible (warpdrr.register.credibility): the values stayed finite, the CT still projects onto "
                  "the detector with its centre between source and detector, and the final similarity is better "
-                 "than at the start; not the stopping rule (see converged)",
+                 "than at the start; not the stopping rule (see converged). It does not show that the pose is "
+                 "right: a wrong pose that fits as well passes (docs/estimator.md, 'What credible can tell')",
         "wall_time_s": result.wall_time,
     }
     if "mtre" in row:
@@ -593,7 +594,8 @@ def cmd_register(args) -> int:
     print(f"final pose (rx ry rz deg, tx ty tz mm): {_fmt_pose(r['pose'])}")
     print(f"iterations: {r['iterations']} ({r['status']}), similarity {r['initial_loss']:.6f} -> {r['final_loss']:.6f}, "
           f"time: {result.wall_time:.1f} s")
-    print(f"check: {'credible' if r['credible'] else 'NOT credible'}")
+    print(f"check: {'credible' if r['credible'] else 'NOT credible'}"
+          + (" (not diverged; this does not show that the pose is right)" if r["credible"] else ""))
     clear = _clear_fraction(volume, result.pose[:1], geometry)
     print(f"view: {clear:.0%} of the detector clear of anatomy beyond the CT's cut faces"
           + (f" (under {LOW_CLEAR_FRACTION:.0%}: such views are often registered wrongly, docs/estimator.md)"

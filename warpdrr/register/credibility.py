@@ -11,6 +11,10 @@ says it diverged:
   tolerance of 0, a match (every loss in :mod:`warpdrr.similarity` is 0 for matching images), as for
   a case that started at the optimum and stayed there (:func:`improved`).
 
+These catch a divergence, not a wrong answer: a pose that fits the target about as well as the truth
+does, or a fit to an image of something else, passes them (docs/estimator.md, "What credible can
+tell", gives the measurements behind leaving out a match test).
+
 Frames and units as in :mod:`warpdrr.geometry`: the source at the camera origin's ``z = -sid``, the
 detector plane at ``z = sdd - sid``, mm.
 """
