@@ -40,6 +40,24 @@ def _series_hu():
 # ---------------------------------------------------------------- compressed files
 
 
+def test_a_nifti_with_voxel_size_0_and_no_sform_or_qform_is_refused(tmp_path):
+    # nibabel reads such a pixdim as 1 mm with only a warning; the file's own header says 0.
+    volume = (np.arange(12 * 12 * 12, dtype=np.float32).reshape(12, 12, 12) % 7) * 100
+    path = tmp_path / "zero.nii"
+    nib.save(nib.Nifti1Image(volume, None), path)  # no affine: sform and qform codes 0
+    raw = bytearray(path.read_bytes())
+    raw[80:92] = np.zeros(3, "<f4").tobytes()  # pixdim[1:4]
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"zero.nii' has a voxel size of 0 in its header"):
+        load_ct(path)
+    spacings = []
+    for size in (1.0, 2.0):
+        raw[80:92] = np.full(3, size, "<f4").tobytes()
+        path.write_bytes(bytes(raw))
+        spacings.append(load_ct(path, shape=16).spacing)
+    assert spacings[1][0] > spacings[0][0]  # the header's size is used
+
+
 def test_gzip_with_flipped_bytes_is_refused_not_loaded(tmp_path):
     hu, affine = _ct()
     plain = tmp_path / "ct.nii"

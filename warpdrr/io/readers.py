@@ -32,6 +32,7 @@ import gzip
 import math
 import os
 import stat
+import struct
 import zlib
 from collections import defaultdict
 from pathlib import Path
@@ -141,6 +142,25 @@ def verify_compressed(path) -> None:
 _UNIT_MM = {"mm": 1.0, "meter": 1000.0, "micron": 1e-3, "unknown": 1.0}
 
 
+def _check_nifti1_voxel_size(path: Path) -> None:
+    """ValueError for a NIfTI-1 header with a voxel size of 0 and no sform or qform: its affine comes
+    from pixdim alone, and nibabel reads a 0 there as 1 mm (with a warning only), so the header's own
+    bytes are read here."""
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rb") as fh:
+        raw = fh.read(348)
+    if len(raw) < 348:
+        return  # nibabel has read the file; whatever it is, it is not a NIfTI-1 header
+    for order in "<>":
+        if struct.unpack(order + "i", raw[:4])[0] == 348:
+            qform_code, sform_code = struct.unpack(order + "hh", raw[252:256])
+            pixdim = struct.unpack(order + "8f", raw[76:108])[1:4]
+            if qform_code == 0 and sform_code == 0 and 0.0 in pixdim:
+                raise ValueError(f"{str(path)!r} has a voxel size of 0 in its header (pixdim {list(pixdim)}) and no "
+                                 "sform or qform to take one from")
+            return
+
+
 def read_nifti(path, *, max_bytes: float | None = None, bytes_per_voxel: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """Read a NIfTI (or other nibabel-readable) image: float32 (I, J, K) values after the header's
     scl_slope / scl_inter, and the RAS affine in mm (nibabel's choice of sform / qform, scaled from
@@ -167,6 +187,7 @@ def read_nifti(path, *, max_bytes: float | None = None, bytes_per_voxel: float =
         affine = np.asarray(image.affine, dtype=np.float64)
     except Exception as exc:
         raise ValueError(f"cannot read {str(path)!r} as a NIfTI image (corrupt or not an image?): {exc}") from exc
+    _check_nifti1_voxel_size(path)
     unit = "unknown"
     if hasattr(image.header, "get_xyzt_units"):
         unit = image.header.get_xyzt_units()[0] or "unknown"
