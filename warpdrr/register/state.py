@@ -91,7 +91,9 @@ class CaseState:
             grad = grad.new_zeros((B, 6)).index_copy(0, rows, grad)
             ran = ran.new_zeros(B).index_copy(0, rows, ran)
             pose_ok = torch.ones_like(ran).index_copy(0, rows, pose_ok)
-        k = self.k
+        # The loop never runs iteration max_iters, but a CUDA graph capture runs its step twice ahead
+        # (then restores this state) wherever the loop is: the columns stay inside the history then.
+        k = self.k.clamp(max=self.max_iters - 1)
         bad_pose = self.active & ~pose_ok
         good = ran & torch.isfinite(loss) & torch.isfinite(grad).all(-1)
         bad = bad_pose | (ran & ~good)
