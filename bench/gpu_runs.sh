@@ -68,8 +68,10 @@ patient_checkpoint() {  # patient_checkpoint RANGE: the checkpoint the train sta
 }
 
 stage_check() {
-  local rc
-  timeout "$DEADLINE" python -m pytest -q -m cuda -p no:cacheprovider --durations=10 tests \
+  local rc skip=()
+  # The trace tests need rerun, which a GPU machine without a package registry may lack.
+  python -c "import rerun" 2>/dev/null || { skip=(--ignore tests/test_trace.py); echo "rerun missing: tests/test_trace.py left out"; }
+  timeout "$DEADLINE" python -m pytest -q -m cuda -p no:cacheprovider --durations=10 "${skip[@]}" tests \
     > "$OUT/cuda_tests.txt" 2>&1
   rc=$?; echo "cuda tests: exit $rc"; tail -n 5 "$OUT/cuda_tests.txt"; return "$rc"
 }
