@@ -245,7 +245,7 @@ def test_missing_corrupt_and_not_3d_files(tmp_path):
         load_ct(four)
 
 
-def test_mask_errors(tmp_path):
+def test_mask_errors(tmp_path, capsys):
     hu, affine = _marker_ct()
     nib.save(nib.Nifti1Image(hu, affine), tmp_path / "ct.nii.gz")
     labels = np.zeros(hu.shape, np.uint8)
@@ -256,11 +256,22 @@ def test_mask_errors(tmp_path):
     nib.save(nib.Nifti1Image(labels, shifted), tmp_path / "seg_shifted.nii.gz")
     nib.save(nib.Nifti1Image(labels[:-1], affine), tmp_path / "seg_small.nii.gz")
     ct = tmp_path / "ct.nii.gz"
-    for other in ("seg_shifted.nii.gz", "seg_small.nii.gz"):
-        with pytest.raises(ValueError, match="another grid"):
+    for other, detail in (("seg_shifted.nii.gz", "affines up to 3 mm apart"), ("seg_small.nii.gz", "shape")):
+        with pytest.raises(ValueError, match=f"another grid than the CT: {detail}") as info:
             load_ct(ct, labels=tmp_path / other)
+        assert len(str(info.value).splitlines()) == 1
     with pytest.raises(ValueError, match="none of the labels"):
         load_ct(ct, labels=tmp_path / "seg.nii.gz", keep=[7, 8])
+    # The command line names the option whose file or value is at fault.
+    from warpdrr.cli import main
+    base = ["render", "--ct", str(ct), "--pose", *["0"] * 6, "--shape", "16", "--out", str(tmp_path / "x.npy")]
+    capsys.readouterr()
+    assert main([*base, "--labels", str(tmp_path / "seg_small.nii.gz")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error: --labels " in err and "resample it onto the CT grid" in err, err
+    assert main([*base, "--labels", str(tmp_path / "seg.nii.gz"), "--keep", "7"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error: --keep 7: none of the labels [7]" in err, err
     with pytest.raises(ValueError, match="keeps nothing"):
         load_ct(ct, threshold_hu=5000)
     with pytest.raises(ValueError, match="needs labels"):

@@ -275,9 +275,18 @@ def _load_volume(args, return_affine: bool = False):
         from .io import load_ct
 
         keep = _keep(args.keep)
-        with _option("--ct", args.ct):
-            volume, world = load_ct(args.ct, labels=args.labels, keep=keep, shape=args.shape, return_affine=True,
-                                    max_bytes=args.max_memory * 2**30)
+        try:
+            with _option("--ct", args.ct):
+                volume, world = load_ct(args.ct, labels=args.labels, keep=keep, shape=args.shape, return_affine=True,
+                                        max_bytes=args.max_memory * 2**30)
+        except UsageError as error:
+            # load_ct reads the label map too: name the option whose input it is.
+            text = str(error).split(": ", 1)[1]
+            if args.labels is not None and "none of the labels" in text:
+                raise UsageError(f"--keep {' '.join(args.keep)}: {text}") from error
+            if args.labels is not None and ("label map" in text or "labels=" in text):
+                raise UsageError(f"--labels {args.labels}: {text}") from error
+            raise
     if not bool((volume.values != 0).any()):
         name = "--phantom" if args.ct is None else ("--labels/--keep" if args.labels is not None else "--ct")
         value = args.phantom if args.ct is None else (args.labels if args.labels is not None else args.ct)

@@ -194,9 +194,11 @@ def _read_labels(labels, shape: tuple, affine: np.ndarray, ct_path=None, **read_
         raw, raw_affine = read_image(labels, **read_options)
         lab, lab_affine = _to_storage_axes(raw, raw_affine)
         if lab.shape != shape or not np.allclose(lab_affine, affine, atol=1e-3, rtol=1e-5):
+            apart = float(np.abs(lab_affine - affine).max()) if lab.shape == shape else None
             raise ValueError(
-                f"label map {str(labels)!r} is on another grid than the CT: shape {lab.shape} vs {shape}, "
-                f"affine\n{np.round(lab_affine, 4)}\nvs\n{np.round(affine, 4)}\n(resample it onto the CT grid first)"
+                f"label map {str(labels)!r} is on another grid than the CT: "
+                + (f"shape {lab.shape} vs {shape}" if apart is None else f"affines up to {apart:.4g} mm apart")
+                + "; resample it onto the CT grid first"
             )
         where = f"label map {str(labels)!r}"
     if not np.isfinite(lab).all():
