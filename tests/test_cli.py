@@ -214,6 +214,7 @@ def test_version(capsys):
         (["register", "--ct", "CT", "--keep", "25", "--xray", "XRAY"], "give --labels too"),
         (["register", "--phantom", "1", "--xray", "XRAY", "--method", "magic"], "invalid choice"),
         (["register", "--phantom", "1", "--xray", "XRAY", "--pixel-size-y", "2"], "--pixel-size-y needs --pixel-size"),
+        (["register", "--phantom", "1", "--xray", "TINY"], "a 2 x 2 image; registration needs at least 3 x 3 pixels"),
         (["register", "--phantom", "1", "--xray", "XRAY", "--i0", "5"], "i0 is the unattenuated intensity of a linear"),
         (["render", "--phantom", "1", "--pose", *["0"] * 6, "--out", "OUT.npy", "--step", "1e-6"],
          "step = 1e-06 mm is too small for this volume: under 0.01 of its smallest voxel"),
@@ -225,10 +226,12 @@ def test_version(capsys):
 def test_bad_values_are_one_line_naming_the_option_with_exit_2(argv, message, tmp_path, capsys):
     xray = tmp_path / "x.npy"
     np.save(xray, np.ones((16, 16), np.float32))
+    tiny = tmp_path / "tiny.npy"
+    np.save(tiny, np.arange(4, dtype=np.float32).reshape(2, 2))
     ct = tmp_path / "ct.nii.gz"
     ct.write_bytes(b"")
     subs = {"OUT.npy": tmp_path / "o.npy", "OUT.jpg": tmp_path / "o.jpg", "OUT.txt": tmp_path / "o.txt",
-            "XRAY": xray, "CT": ct, "L.nii.gz": tmp_path / "l.nii.gz"}
+            "XRAY": xray, "TINY": tiny, "CT": ct, "L.nii.gz": tmp_path / "l.nii.gz"}
     argv = [str(subs.get(a, a)) for a in argv]
     try:
         code = main(argv)

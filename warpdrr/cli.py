@@ -585,6 +585,10 @@ def cmd_register(args) -> int:
     trace = None if args.trace is None else _trace_options(args.trace, args.overwrite)
     _check_sources(args)
     image, geometry = _read_target(args)
+    if min(image.shape) < DETECTOR_RANGE[0]:
+        side = DETECTOR_RANGE[0]
+        raise UsageError(f"--xray {args.xray}: a {image.shape[0]} x {image.shape[1]} image; registration needs at least "
+                         f"{side} x {side} pixels")
     init = None if args.init is None else _check_pose_range(args.init, "--init", geometry)
     truth = None if args.truth is None else _check_pose_range(args.truth, "--truth", geometry)
     net = None if args.initializer is None else _load_initializer(args, geometry)
