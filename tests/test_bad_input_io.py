@@ -58,6 +58,15 @@ def test_a_nifti_with_voxel_size_0_and_no_sform_or_qform_is_refused(tmp_path):
     assert spacings[1][0] > spacings[0][0]  # the header's size is used
 
 
+def test_values_above_any_ct_scale_are_refused(tmp_path):
+    volume = np.full((12, 12, 12), -1000.0, np.float32)
+    volume[4:8, 4:8, 4:8] = 400.0
+    volume[6, 6, 6] = 1e30
+    nib.save(nib.Nifti1Image(volume, np.diag([2.0, 2.0, 2.0, 1.0])), tmp_path / "huge.nii.gz")
+    with pytest.raises(ValueError, match=r"huge.nii.gz' has voxel values up to 1e\+30, above any CT scale"):
+        load_ct(tmp_path / "huge.nii.gz")
+
+
 def test_gzip_with_flipped_bytes_is_refused_not_loaded(tmp_path):
     hu, affine = _ct()
     plain = tmp_path / "ct.nii"

@@ -216,6 +216,8 @@ def test_version(capsys):
         (["register", "--phantom", "1", "--xray", "XRAY", "--pixel-size-y", "2"], "--pixel-size-y needs --pixel-size"),
         (["register", "--phantom", "1", "--xray", "TINY"], "a 2 x 2 image; registration needs at least 3 x 3 pixels"),
         (["register", "--phantom", "1", "--xray", "XRAY", "--i0", "5"], "i0 is the unattenuated intensity of a linear"),
+        (["render", "--phantom", "1", "--pose", "0", "0", "0", "900", "0", "0", "--out", "OUT.npy"],
+         "nothing of the volume projects onto the detector at this pose"),
         (["render", "--phantom", "1", "--pose", *["0"] * 6, "--out", "OUT.npy", "--step", "1e-6"],
          "step = 1e-06 mm is too small for this volume: under 0.01 of its smallest voxel"),
         (["demo", "--subject", "3"], "--subject: must be an integer in 20..24, got '3'"),

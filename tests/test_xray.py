@@ -307,6 +307,11 @@ def test_file_level_errors(tmp_path):
     Image.fromarray(rgba).save(tmp_path / "alpha.png")
     with pytest.raises(ValueError, match="has transparent pixels"):
         read_xray(tmp_path / "alpha.png", sdd=1000.0, sid=700.0, pixel_size=0.5)
+    huge = np.ones((6, 6), np.float32)
+    huge[2, 2] = 1e30
+    np.save(tmp_path / "huge.npy", huge)
+    with pytest.raises(ValueError, match="pixel values up to 1e\\+30, too large to compare in float32"):
+        read_xray(tmp_path / "huge.npy", sdd=1000.0, sid=700.0, pixel_size=0.5)
     Image.fromarray(np.full((6, 6), 7, np.uint8)).save(tmp_path / "flat.png")
     with pytest.raises(ValueError, match="no contrast"):
         read_xray(tmp_path / "flat.png", sdd=1000.0, sid=700.0, pixel_size=0.5)

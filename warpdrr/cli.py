@@ -346,6 +346,11 @@ def cmd_render(args) -> int:
     _check_sources(args)
     volume = _load_volume(args)
     _check_step(args, volume, geometry)
+    from .register.credibility import content_corners, on_detector
+
+    if not bool(on_detector(content_corners(volume), pose.to(args.device), geometry)[0]):
+        raise UsageError(f"--pose {' '.join(f'{v:g}' for v in args.pose)}: nothing of the volume projects onto the "
+                         "detector at this pose (the image would be blank)")
     with torch.no_grad():
         image = render(volume, pose.to(args.device), geometry)[0].cpu().numpy()
     _save_image(image, out, args.overwrite)

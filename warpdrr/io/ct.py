@@ -74,6 +74,19 @@ _SLAB_VOXELS = 1 << 20
 _SLAB_BYTES = 56
 
 
+# Above any CT scale: 12-bit scanners stop at 3,071 HU, extended scales for metal at a few 10,000.
+MAX_HU = 1.0e6
+
+
+def check_hu_range(hu: np.ndarray, path) -> None:
+    """ValueError naming ``path`` when a voxel exceeds :data:`MAX_HU`: not CT numbers (a corrupt
+    file, or values in other units), which would render as images of 1e20 and more."""
+    top = float(np.max(hu)) if hu.size else 0.0
+    if top > MAX_HU:
+        raise ValueError(f"{str(path)!r} has voxel values up to {top:.3g}, above any CT scale ({MAX_HU:g} HU); "
+                         "is it a CT in Hounsfield units?")
+
+
 def hu_to_mu(hu, mu_water: float = MU_WATER, hu_floor: float | None = None) -> np.ndarray:
     """Hounsfield units -> linear attenuation coefficient, 1/mm (float32).
 
@@ -431,6 +444,7 @@ def load_ct(
             f"{str(path)!r} holds {raw.shape[int(np.argmin(raw.shape))]} slice along an axis (shape {raw.shape}): "
             "a CT volume needs at least 2 voxels along every axis"
         )
+    check_hu_range(raw, path)
     hu, affine = _to_storage_axes(raw, raw_affine)
     mask, lab, ids, names = _bone_mask(hu, labels, keep, threshold_hu, affine,
                                        ct_path=None if isinstance(labels, (np.ndarray, torch.Tensor)) else path,
@@ -502,6 +516,7 @@ def whole_ct_on_grid(path, grid: Volume, world_from_volume) -> Volume:
     -1000 HU (air). The result carries ``hu`` and mu from :func:`hu_to_mu`, so a radiograph of the
     whole CT and a DRR of the bone-only volume share one frame."""
     hu, affine = read_image(path)
+    check_hu_range(hu, path)
     d, h, w = grid.shape
     s0, s1, s2 = grid.spacing
     k, i, j = np.meshgrid(np.arange(d), np.arange(h), np.arange(w), indexing="ij")

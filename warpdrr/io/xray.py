@@ -74,6 +74,11 @@ MAX_NONPOSITIVE_FRACTION = 0.05
 BORDER_FLATNESS = 0.01
 
 
+
+# The largest pixel magnitude read_xray accepts: the similarities' sums of squared Sobel gradients
+# (up to 8 times a pixel's value) over a 4096^2 detector stay finite in float32 below it.
+MAX_PIXEL_MAGNITUDE = 1.0e14
+
 def _find(ds, keyword: str, frame: int | None):
     """A tag's value from the dataset's top level, else this frame's per-frame functional groups,
     else the shared functional groups (enhanced multi-frame objects keep geometry there)."""
@@ -576,6 +581,11 @@ def read_xray(
                           x0=overrides["x0"] or 0.0, y0=overrides["y0"] or 0.0)
     if not np.isfinite(values).all():
         raise ValueError(f"{where} contains NaN or infinite pixel values")
+    largest = float(np.abs(values).max()) if values.size else 0.0
+    if largest > MAX_PIXEL_MAGNITUDE:
+        # The similarities sum squares of (gradients of) pixel values in float32, which overflow.
+        raise ValueError(f"{where} has pixel values up to {largest:.3g}, too large to compare in float32 "
+                         f"(at most {MAX_PIXEL_MAGNITUDE:g}): rescale the image")
     if geometry is not None:
         if (geometry.height, geometry.width) != values.shape:
             raise ValueError(
