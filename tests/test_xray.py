@@ -318,6 +318,10 @@ def test_file_level_errors(tmp_path):
     (tmp_path / "broken.dcm").write_bytes(b"\0" * 128 + b"DICM" + b"\x02\x00")
     with pytest.raises(ValueError, match="broken.dcm.* is truncated"):
         read_xray(tmp_path / "broken.dcm")
+    whole = write_xray(tmp_path / "whole.dcm", _ramp()).read_bytes()
+    (tmp_path / "cut.dcm").write_bytes(whole[:300])  # cut inside its header
+    with pytest.raises(ValueError, match=r"cut.dcm.* has neither Modality .* it is truncated"):
+        read_xray(tmp_path / "cut.dcm")
 
 
 @pytest.mark.skipif(not hasattr(warpdrr, "simulate_xray"), reason="warpdrr.simulate_xray (branch sim) not merged")

@@ -318,6 +318,10 @@ def _read_dicom(path: Path, frame, voi_lut: bool, where: str):
     if ds is None:
         raise ValueError(f"{where} is not a readable DICOM file (no DICOM signature or header)")
     modality = str(ds.get("Modality", "")).upper()
+    if "PixelData" not in ds and not modality:
+        # pydicom reads a file cut inside its header as a short dataset without error.
+        raise ValueError(f"{where} has neither Modality (0008,0060) nor PixelData (7FE0,0010): it is truncated "
+                         "or not a radiograph")
     if modality not in RADIOGRAPH_MODALITIES:
         hint = "; read a CT series with warpdrr.load_ct" if modality == "CT" else ""
         raise ValueError(
