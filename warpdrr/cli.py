@@ -272,21 +272,16 @@ def _load_volume(args, return_affine: bool = False):
 
         volume, world = pelvis_phantom(args.phantom, shape=args.shape), np.eye(4)
     else:
-        from .io import load_ct
+        from .io import LabelMapError, load_ct
 
         keep = _keep(args.keep)
-        try:
-            with _option("--ct", args.ct):
+        with _option("--ct", args.ct):
+            try:
                 volume, world = load_ct(args.ct, labels=args.labels, keep=keep, shape=args.shape, return_affine=True,
                                         max_bytes=args.max_memory * 2**30)
-        except UsageError as error:
-            # load_ct reads the label map too: name the option whose input it is.
-            text = str(error).split(": ", 1)[1]
-            if args.labels is not None and "none of the labels" in text:
-                raise UsageError(f"--keep {' '.join(args.keep)}: {text}") from error
-            if args.labels is not None and ("label map" in text or "labels=" in text):
-                raise UsageError(f"--labels {args.labels}: {text}") from error
-            raise
+            except LabelMapError as exc:  # load_ct reads the label map too: name the option at fault
+                value = " ".join(args.keep) if exc.option == "keep" else args.labels
+                raise UsageError(f"--{exc.option} {value}: {str(exc).splitlines()[0]}") from exc
     if not bool((volume.values != 0).any()):
         name = "--phantom" if args.ct is None else ("--labels/--keep" if args.labels is not None else "--ct")
         value = args.phantom if args.ct is None else (args.labels if args.labels is not None else args.ct)

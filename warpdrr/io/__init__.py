@@ -10,6 +10,7 @@ the :class:`warpdrr.Geometry` of the C-arm that took it.
 from .ct import (
     DEFAULT_MAX_BYTES,
     MU_WATER,
+    LabelMapError,
     STORAGE_FROM_RAS,
     TOTALSEGMENTATOR_PELVIS,
     estimate_load_bytes,
@@ -29,6 +30,7 @@ __all__ = [
     "resample_xray",
     "hu_to_mu",
     "label_ids",
+    "LabelMapError",
     "estimate_load_bytes",
     "read_image",
     "read_nifti",

@@ -41,6 +41,7 @@ __all__ = [
     "whole_ct_on_grid",
     "hu_to_mu",
     "label_ids",
+    "LabelMapError",
     "estimate_load_bytes",
     "MU_WATER",
     "STORAGE_FROM_RAS",
@@ -185,6 +186,15 @@ def _to_storage_axes(data: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, 
     return out, new_affine
 
 
+class LabelMapError(ValueError):
+    """A problem with the label map ``load_ct`` was given (``option`` "labels") or with the labels
+    ``keep`` asks of it ("keep"), so that a caller can name its own input at fault."""
+
+    def __init__(self, message: str, option: str = "labels") -> None:
+        super().__init__(message)
+        self.option = option
+
+
 # A label map has a few labels (TotalSegmentator: 117); an image stored as integers has thousands of values.
 _MAX_DISTINCT_LABELS = 1000
 
@@ -248,17 +258,21 @@ def _bone_mask(hu, labels, keep, threshold_hu, affine, ct_path=None, **read_opti
     if threshold_hu is not None:
         raise ValueError("give either labels (with keep) or threshold_hu, not both")
     ids, names = (None, None) if keep is None else label_ids(keep)  # before reading: bad keep costs nothing
-    lab = _read_labels(labels, hu.shape, affine, ct_path=ct_path, **read_options)
+    try:
+        lab = _read_labels(labels, hu.shape, affine, ct_path=ct_path, **read_options)
+    except ValueError as exc:
+        raise LabelMapError(str(exc)) from exc
     present = np.unique(lab)
     if keep is None:
         mask = lab > 0  # the authors' CT * (seg > 0)
         if not mask.any():
-            raise ValueError("the label map has no positive label: the mask keeps nothing")
+            raise LabelMapError("the label map has no positive label: the mask keeps nothing")
         ids = tuple(int(i) for i in present if i > 0)
         return mask, lab, ids, (None,) * len(ids)
     mask = np.isin(lab, ids)
     if not mask.any():
-        raise ValueError(f"none of the labels {list(ids)} occurs in the label map (present: {present.tolist()})")
+        raise LabelMapError(f"none of the labels {list(ids)} occurs in the label map (present: {present.tolist()})",
+                            option="keep")
     return mask, lab, ids, names
 
 
